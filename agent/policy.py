@@ -1,0 +1,61 @@
+"""The interface every method (CMAD-DDQN, MAD-DDQN, MADDPG, random, hover) implements.
+
+The agent runtime (agent/runtime.py) is a state machine driven by messages; at each step it
+hands the policy the agent's own observation and the telemetry its neighbours sent, and
+sends what the policy returns. A policy never sees the world except through these messages,
+so the same object runs in the in-process swarm and as an OS process over Zenoh.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from typing import ClassVar, Literal
+
+from skycell.protocol.messages import Action, Observation, Telemetry
+
+Sends = Literal["none", "neighbours", "all"]
+
+
+class Policy(ABC):
+    """One UAV's decision maker.
+
+    `sends` declares who gets this agent's telemetry, so the overhead accounting follows
+    from what actually goes over the bus: "neighbours" (CMAD-DDQN: the observation's
+    audience), "all" (MADDPG: every other alive UAV, which the hub also puts in the
+    audience), "none" (MAD-DDQN, random, hover: no messages at all).
+    """
+
+    method: ClassVar[str]
+    sends: ClassVar[Sends] = "none"
+
+    def __init__(self, agent_id: int, n_agents: int, seed: int):
+        self.agent_id = agent_id
+        self.n_agents = n_agents
+        self.seed = seed
+        self.learning = False
+
+    def telemetry(self, obs: Observation) -> Telemetry | None:
+        """What this agent tells its audience this step (None: nothing is sent)."""
+        if self.sends == "none":
+            return None
+        return Telemetry(
+            sender=self.agent_id,
+            episode=obs.episode,
+            step=obs.step,
+            pos=obs.pos,
+            score=obs.score,
+            energy=obs.energy,
+        )
+
+    @abstractmethod
+    def act(self, obs: Observation, inbox: Mapping[int, Telemetry]) -> Action:
+        """Build the state from `obs` and the telemetry received this step (`inbox`, by
+        sender id; a neighbour whose message missed the deadline is simply absent), score
+        the previous transition, store and learn when `self.learning`, and choose an action
+        for step obs.step."""
+
+    def end_episode(self, obs: Observation, inbox: Mapping[int, Telemetry]) -> None:
+        """The episode ended at `obs` (obs.done): close the last transition (truncation),
+        advance schedules such as epsilon. Default: nothing to do."""
+        return None

@@ -1,0 +1,136 @@
+"""The agent's side of the lockstep step, as a state machine driven by messages.
+
+DESIGN.md's step 2-3: on an observation the agent sends its telemetry to its audience, waits
+for its neighbours' telemetry (until every expected sender has spoken or the transport calls
+`on_deadline`), then lets the policy act and replies to the hub. No blocking calls and no
+threads: the in-process bus drives it by delivering messages, the Zenoh process by feeding it
+from its subscriber queue. Either way the same bytes arrive in the same roles.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from skycell.agent.policy import Policy
+from skycell.protocol import keys
+from skycell.protocol.accounting import Ledger
+from skycell.protocol.codec import encode
+from skycell.protocol.errors import ProtocolError, RejectLog
+from skycell.protocol.messages import Action, Observation, Telemetry
+
+Send = Callable[[str, bytes], None]
+
+
+@dataclass
+class AgentCounters:
+    """What went wrong on this agent's side, for the summary and the log."""
+
+    missed_telemetry: int = 0
+    late_telemetry: int = 0
+    unexpected_telemetry: int = 0
+    steps: int = 0
+
+
+class AgentMachine:
+    """Runs one policy for one agent id; `send(key, payload)` is its transport."""
+
+    def __init__(
+        self,
+        policy: Policy,
+        send: Send,
+        n_agents: int,
+        prefix: str = "sc",
+        ledger: Ledger | None = None,
+        rejects: RejectLog | None = None,
+    ):
+        self.policy = policy
+        self.agent_id = policy.agent_id
+        self.send = send
+        self.prefix = prefix
+        self.known = range(n_agents)
+        self.ledger = ledger if ledger is not None else Ledger()
+        self.rejects = rejects if rejects is not None else RejectLog()
+        self.counters = AgentCounters()
+        self.obs: Observation | None = None
+        self.inbox: dict[int, Telemetry] = {}
+        self.waiting: set[int] = set()
+        self._early: dict[tuple[int, int], dict[int, Telemetry]] = {}
+        self._action_key = keys.action(self.agent_id, prefix)
+
+    @property
+    def busy(self) -> bool:
+        """True while it waits for neighbours' telemetry of the current step."""
+        return self.obs is not None and bool(self.waiting)
+
+    def on_observation(self, payload: bytes) -> None:
+        obs = self.rejects.safe_decode(payload, expect=Observation, known_agents=self.known)
+        if obs is None:
+            return
+        if obs.agent != self.agent_id:
+            self.rejects.reject(
+                ProtocolError("Observation", "agent", f"for agent {obs.agent}, not mine",
+                              reason="unexpected", value=obs.agent)
+            )
+            return
+        if self.busy:  # a new step began before the old one closed: close it as late
+            self.on_deadline()
+        self.obs = obs
+        self.counters.steps += 1
+        tel = self.policy.telemetry(obs) if obs.alive else None
+        if tel is not None and obs.audience:
+            data = encode(tel)
+            for k in obs.audience:
+                key = keys.telemetry(k, self.prefix)
+                self.send(key, data)
+                self.ledger.record(obs.episode, obs.step, self.agent_id, k, len(data), key)
+        expect = obs.neighbours if (self.policy.sends != "none" and obs.alive) else ()
+        self.inbox = self._early.pop((obs.episode, obs.step), {})
+        self._early = {k: v for k, v in self._early.items() if k > (obs.episode, obs.step)}
+        self.inbox = {s: t for s, t in self.inbox.items() if s in expect}
+        self.waiting = set(expect) - set(self.inbox)
+        if not self.waiting:
+            self._finish()
+
+    def on_telemetry(self, payload: bytes) -> None:
+        tel = self.rejects.safe_decode(payload, expect=Telemetry, known_agents=self.known)
+        if tel is None:
+            return
+        obs = self.obs
+        here = (tel.episode, tel.step)
+        now = (obs.episode, obs.step) if obs is not None else (-1, -1)
+        if here > now:  # a neighbour is ahead of our observation: keep it for that step
+            self._early.setdefault(here, {})[tel.sender] = tel
+            return
+        if here < now or tel.sender not in self.waiting:
+            if here == now and obs is not None and tel.sender not in obs.neighbours:
+                self.counters.unexpected_telemetry += 1
+            else:
+                self.counters.late_telemetry += 1
+            return
+        self.inbox[tel.sender] = tel
+        self.waiting.discard(tel.sender)
+        if not self.waiting:
+            self._finish()
+
+    def on_deadline(self) -> None:
+        """The transport's clock ran out for this step: pad the missing neighbours, go on."""
+        if not self.busy:
+            return
+        self.counters.missed_telemetry += len(self.waiting)
+        self.waiting = set()
+        self._finish()
+
+    def _finish(self) -> None:
+        obs = self.obs
+        assert obs is not None
+        if obs.done:
+            self.policy.end_episode(obs, self.inbox)
+            action = Action(agent=self.agent_id, episode=obs.episode, step=obs.step, index=6)
+        else:
+            action = self.policy.act(obs, self.inbox)
+        self.send(self._action_key, encode(action))
+        self.obs = None if obs.done else obs
+        if obs.done:
+            self.waiting = set()
+

@@ -1,0 +1,198 @@
+"""The world's configuration: every default of SPEC.md sections 1 and 2, in one place.
+
+A scenario file's `[world...]` tables fill these dataclasses (see tools/scenario.py); each
+`validate()` refuses values the model cannot run with, naming the field and what is allowed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+from skycell.protocol.config import check
+
+Placement = Literal["uniform", "clusters", "blocks", "csv"]
+Mobility = Literal["static", "rw", "rwp", "gmm"]
+
+
+@dataclass
+class AreaConfig:
+    """The served square and the altitude band (SPEC 1)."""
+
+    width: float = 1000.0
+    height: float = 1000.0
+    h_min: float = 50.0
+    h_max: float = 300.0
+
+    def validate(self) -> None:
+        check(self.width > 0, "width", self.width, "must be > 0 (metres)")
+        check(self.height > 0, "height", self.height, "must be > 0 (metres)")
+        check(self.h_min > 0, "h_min", self.h_min, "must be > 0 (metres)")
+        check(self.h_max > self.h_min, "h_max", self.h_max, f"must be > h_min = {self.h_min}")
+
+
+@dataclass
+class UAVConfig:
+    """Fleet size, start, kinematics (SPEC 1.4) and battery (SPEC 1.3)."""
+
+    count: int = 8
+    initial_altitude: float = 100.0
+    d_col: float = 20.0
+    xy_step: float = 20.0
+    z_step: float = 10.0
+    battery_mah: float = 16000.0
+    battery_voltage: float = 22.2
+
+    @property
+    def battery_j(self) -> float:
+        """16 Ah x 22.2 V x 3600 s/h = 1.279 MJ with the defaults."""
+        return self.battery_mah / 1000.0 * self.battery_voltage * 3600.0
+
+    def validate(self) -> None:
+        check(1 <= self.count <= 1000, "count", self.count, "must be 1..1000")
+        check(self.d_col >= 0, "d_col", self.d_col, "must be >= 0 (metres)")
+        check(self.xy_step > 0, "xy_step", self.xy_step, "must be > 0 (metres)")
+        check(self.z_step > 0, "z_step", self.z_step, "must be > 0 (metres)")
+        check(self.battery_mah > 0, "battery_mah", self.battery_mah, "must be > 0")
+        check(self.battery_voltage > 0, "battery_voltage", self.battery_voltage, "must be > 0")
+
+
+@dataclass
+class ChannelConfig:
+    """LoS channel, SINR association (SPEC 1.1). dB values are converted once, in the world."""
+
+    model: Literal["sinr", "interference-free", "disk"] = "sinr"
+    tx_power_dbm: float = 20.0
+    noise_dbm: float = -130.0
+    path_loss_exponent: float = 2.0
+    bandwidth_hz: float = 1.0e6
+    sinr_threshold_db: float = 5.0
+    carrier_hz: float = 2.0e9
+    disk_factor: float = 1.21
+
+    @property
+    def beta(self) -> float:
+        """Free-space gain at 1 m, (c / (4 pi f))^2 (~1.42e-4 at 2 GHz)."""
+        return (299_792_458.0 / (4.0 * math.pi * self.carrier_hz)) ** 2
+
+    def validate(self) -> None:
+        check(self.path_loss_exponent > 0, "path_loss_exponent", self.path_loss_exponent, "> 0")
+        check(self.bandwidth_hz > 0, "bandwidth_hz", self.bandwidth_hz, "must be > 0 (Hz)")
+        check(self.carrier_hz > 0, "carrier_hz", self.carrier_hz, "must be > 0 (Hz)")
+        check(self.disk_factor > 1, "disk_factor", self.disk_factor, "must be > 1")
+
+
+@dataclass
+class EnergyConfig:
+    """Rotary-wing propulsion power (Zeng et al. 2019; SPEC 1.3 on the printed sign)."""
+
+    model: Literal["zeng2019", "paper-eq5"] = "zeng2019"
+    k0: float = 79.85
+    k1: float = 88.63
+    k2: float = 0.018
+    u_tip: float = 120.0
+    v0: float = 4.03
+
+    def validate(self) -> None:
+        for name in ("k0", "k1", "u_tip", "v0"):
+            value = getattr(self, name)
+            check(value > 0, name, value, "must be > 0")
+        check(self.k2 >= 0, "k2", self.k2, "must be >= 0")
+
+
+@dataclass
+class UserGroup:
+    """A set of ground users placed one way and moving one way (SPEC 1.5, 1.6)."""
+
+    count: int = 200
+    placement: Placement = "uniform"
+    mobility: Mobility = "static"
+    # clusters: number of Gaussian clusters and their spread (metres)
+    clusters: int = 4
+    cluster_sigma: float = 60.0
+    # csv: a path (relative paths resolve against the scenario file), and what to do with
+    # positions outside the area: "scale" min-max normalises into it, "clip" clamps.
+    csv_path: str = ""
+    csv_fit: Literal["scale", "clip", "none"] = "none"
+    # lat,lon files are projected to metres around this origin (degrees; 0,0 = their mean)
+    csv_origin_lat: float = 0.0
+    csv_origin_lon: float = 0.0
+
+    def validate(self) -> None:
+        check(0 <= self.count <= 1_000_000, "count", self.count, "must be 0..1000000")
+        check(self.clusters >= 1, "clusters", self.clusters, "must be >= 1")
+        check(self.cluster_sigma > 0, "cluster_sigma", self.cluster_sigma, "must be > 0")
+        if self.placement == "csv":
+            check(bool(self.csv_path), "csv_path", self.csv_path,
+                  "placement 'csv' needs a path (in the file or --csv PATH)")
+
+
+@dataclass
+class MobilityConfig:
+    """Parameters of the three user mobility models (SPEC 1.5); angles in radians."""
+
+    speed_max: float = 2.0
+    rwp_speed_min: float = 0.1
+    rwp_pause_max: float = 30.0
+    gmm_alpha: float = 0.75
+    gmm_speed_mean: float = 1.0
+    gmm_sigma_speed: float = 0.5
+    gmm_sigma_dir: float = math.pi / 4
+    gmm_edge_fraction: float = 0.1
+
+    def validate(self) -> None:
+        check(self.speed_max > 0, "speed_max", self.speed_max, "must be > 0 (m/s)")
+        check(0 <= self.rwp_speed_min <= self.speed_max, "rwp_speed_min", self.rwp_speed_min,
+              f"must be in [0, speed_max = {self.speed_max}]")
+        check(self.rwp_pause_max >= 0, "rwp_pause_max", self.rwp_pause_max, "must be >= 0 (s)")
+        check(0 <= self.gmm_alpha <= 1, "gmm_alpha", self.gmm_alpha, "must be in [0, 1]")
+        check(0 <= self.gmm_edge_fraction < 0.5, "gmm_edge_fraction", self.gmm_edge_fraction,
+              "must be in [0, 0.5)")
+
+
+@dataclass
+class CommsConfig:
+    """Neighbour relations (SPEC 2): alive UAVs within range_m, nearest first, at most K."""
+
+    range_m: float = 500.0
+    max_neighbours: int = 6
+
+    def validate(self) -> None:
+        check(self.range_m > 0, "range_m", self.range_m, "must be > 0 (metres)")
+        check(0 <= self.max_neighbours <= 64, "max_neighbours", self.max_neighbours, "0..64")
+
+
+def _default_users() -> list[UserGroup]:
+    return [
+        UserGroup(count=200, placement="uniform", mobility="static"),
+        UserGroup(count=200, placement="blocks", mobility="gmm"),
+    ]
+
+
+@dataclass
+class WorldConfig:
+    """Everything the hub's world needs; nothing about learning."""
+
+    dt: float = 1.0
+    steps: int = 1500
+    area: AreaConfig = field(default_factory=AreaConfig)
+    uavs: UAVConfig = field(default_factory=UAVConfig)
+    channel: ChannelConfig = field(default_factory=ChannelConfig)
+    energy: EnergyConfig = field(default_factory=EnergyConfig)
+    users: list[UserGroup] = field(default_factory=_default_users)
+    mobility: MobilityConfig = field(default_factory=MobilityConfig)
+    comms: CommsConfig = field(default_factory=CommsConfig)
+
+    @property
+    def n_users(self) -> int:
+        return sum(g.count for g in self.users)
+
+    def validate(self) -> None:
+        check(self.dt > 0, "dt", self.dt, "must be > 0 (seconds)")
+        check(self.steps >= 1, "steps", self.steps, "must be >= 1")
+        check(self.n_users >= 1, "users", self.n_users, "needs at least one user in all groups")
+        check(self.uavs.initial_altitude >= self.area.h_min
+              and self.uavs.initial_altitude <= self.area.h_max,
+              "uavs.initial_altitude", self.uavs.initial_altitude,
+              f"must be within [{self.area.h_min}, {self.area.h_max}]")

@@ -1,0 +1,187 @@
+"""The hub's side of the lockstep step for one live world, as a state machine.
+
+DESIGN.md's steps 1 and 4: publish each agent's observation, collect one action per agent
+(until all have answered or the transport calls `on_deadline`: a missing action hovers and
+is counted), advance the world, repeat. Telemetry never passes through here. Like the agent
+machine it never blocks, so the in-process bus and the Zenoh hub drive the same code.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from skycell.hub.world import StepInfo, World
+from skycell.protocol import keys
+from skycell.protocol.codec import encode
+from skycell.protocol.errors import ProtocolError, RejectLog
+from skycell.protocol.messages import Action, End, Observation
+
+Send = Callable[[str, bytes], None]
+Topology = Literal["anr", "global"]
+HOVER = 6
+
+
+@dataclass
+class HubCounters:
+    missed_actions: int = 0
+    stale_actions: int = 0
+    impostor_actions: int = 0
+    duplicate_actions: int = 0
+    world_steps: int = 0
+    episodes_done: int = 0
+    episode_summaries: list[dict] = field(default_factory=list)
+
+
+class Coordinator:
+    """Clock and world of one live swarm (a World with R = 1).
+
+    `topology` says what each agent's observation lists as neighbours and audience: "anr"
+    (the nearest-K within range, SPEC 2) or "global" (every other alive UAV: MADDPG's global
+    telemetry). It is the only thing the hub knows of the method.
+    """
+
+    def __init__(
+        self,
+        world: World,
+        episodes: int,
+        send: Send,
+        topology: Topology = "anr",
+        prefix: str = "sc",
+        rejects: RejectLog | None = None,
+        on_step: Callable[[Coordinator, StepInfo], None] | None = None,
+    ):
+        if world.R != 1:
+            raise ValueError(f"a live swarm runs one world, got R = {world.R}")
+        self.world = world
+        self.episodes = episodes
+        self.steps = world.cfg.steps
+        self.send = send
+        self.topology = topology
+        self.prefix = prefix
+        self.rejects = rejects if rejects is not None else RejectLog()
+        self.on_step = on_step
+        self.counters = HubCounters()
+        self.episode = -1
+        self.info: StepInfo | None = None
+        self.actions: dict[int, Action] = {}
+        self.pending: set[int] = set()
+        self.finished = False
+        self.known = range(world.U)
+        self.last_moves = np.zeros((1, world.U, 3))
+
+    # -- publishing -------------------------------------------------------------------------
+    def start_episode(self) -> None:
+        self.episode += 1
+        self.info = self.world.reset()
+        self._publish()
+
+    def observation(self, j: int) -> Observation:
+        info = self.info
+        assert info is not None
+        alive = info.alive[0]
+        if self.topology == "global":
+            neighbours = tuple(int(k) for k in np.flatnonzero(alive) if k != j) if alive[j] else ()
+            audience = neighbours
+        else:
+            row = info.neighbours[0, j]
+            neighbours = tuple(int(k) for k in row[row >= 0])
+            audience = tuple(
+                int(i) for i in range(self.world.U) if i != j and j in info.neighbours[0, i]
+            )
+        return Observation(
+            episode=self.episode,
+            step=int(info.step),
+            agent=j,
+            pos=tuple(float(v) for v in info.pos[0, j]),
+            score=int(info.score[0, j]),
+            energy=float(info.energy[0, j]),
+            energy_used=float(info.energy_used[0, j]),
+            energy_left=float(info.energy_left[0, j]),
+            alive=bool(alive[j]),
+            executed=bool(info.executed[0, j]),
+            neighbours=neighbours,
+            audience=audience,
+            neighbourhood_score=int(info.neighbourhood_score[0, j]),
+            score_free=int(info.score_free[0, j]),
+            fairness_free=float(info.fairness_free[0]),
+            n_users=int(self.world.N),
+            done=bool(info.step >= self.steps),
+        )
+
+    def _publish(self) -> None:
+        self.actions = {}
+        self.pending = set(self.known)
+        for j in self.known:
+            self.send(keys.obs(j, self.prefix), encode(self.observation(j)))
+        if self.on_step is not None and self.info is not None:
+            self.on_step(self, self.info)
+
+    # -- collecting -------------------------------------------------------------------------
+    def on_action(self, key: str, payload: bytes) -> None:
+        act = self.rejects.safe_decode(payload, expect=Action, known_agents=self.known)
+        if act is None:
+            return
+        if keys.action(act.agent, self.prefix) != key:
+            self.counters.impostor_actions += 1
+            self.rejects.reject(
+                ProtocolError("Action", "agent", f"id {act.agent} arrived on key {key}",
+                              reason="unexpected", value=act.agent)
+            )
+            return
+        if (act.episode, act.step) != (self.episode, int(self.info.step)):
+            self.counters.stale_actions += 1
+            return
+        if act.agent not in self.pending:
+            self.counters.duplicate_actions += 1
+            return
+        self.actions[act.agent] = act
+        self.pending.discard(act.agent)
+
+    @property
+    def ready(self) -> bool:
+        return not self.pending
+
+    def on_deadline(self) -> None:
+        """The step's clock ran out: agents that did not answer hover this step."""
+        self.counters.missed_actions += len(self.pending)
+        self.pending = set()
+
+    # -- advancing --------------------------------------------------------------------------
+    def advance(self) -> None:
+        """Apply the collected actions, step the world, publish; or close the episode/run."""
+        info = self.info
+        assert info is not None and self.ready
+        if info.step >= self.steps:
+            self.counters.episodes_done += 1
+            self.counters.episode_summaries.append(
+                {k: float(v[0]) for k, v in self.world.episode_summary().items()}
+            )
+            if self.episode + 1 >= self.episodes:
+                self.finished = True
+                self.send(keys.end(self.prefix), encode(End(reason="done")))
+                return
+            self.start_episode()
+            return
+        moves = self.moves()
+        self.last_moves = moves
+        self.info = self.world.step(moves)
+        self.counters.world_steps += 1
+        self._publish()
+
+    def moves(self) -> np.ndarray:
+        """Desired displacements (1, U, 3) from the collected actions; missing: hover."""
+        index = np.full((1, self.world.U), HOVER, dtype=np.int64)
+        cont: dict[int, tuple[float, float, float]] = {}
+        for j, act in self.actions.items():
+            if act.move is not None:
+                cont[j] = act.move
+            else:
+                index[0, j] = act.index
+        moves = np.asarray(World.discrete_moves(index, self.world.cfg), dtype=np.float64)
+        for j, mv in cont.items():
+            moves[0, j] = mv
+        return moves

@@ -1,0 +1,73 @@
+"""`make bench`: run every benchmark section and write docs/BENCHMARKS.md.
+
+Each section is a module with `run(quick: bool) -> str` returning Markdown, measured side by
+side within the section (ratios, not absolute numbers, are what survives a shared, noisy
+machine). `python -m skycell.tools.bench --only world,learn --quick` runs a subset quickly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import importlib
+import platform
+import sys
+import time
+from pathlib import Path
+
+SECTIONS = {
+    "world": "skycell.tools.bench_world",
+    "learn": "skycell.tools.bench_learn",
+    "swarm": "skycell.tools.bench_swarm",
+    "record": "skycell.tools.bench_record",
+}
+OUT = Path(__file__).resolve().parents[1] / "docs" / "BENCHMARKS.md"
+
+
+def machine() -> str:
+    import numpy as np
+    import torch
+
+    try:
+        cores = len(__import__("os").sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        cores = __import__("os").cpu_count()
+    return (
+        f"{platform.processor() or platform.machine()}, {cores} cores, Python "
+        f"{platform.python_version()}, numpy {np.__version__}, torch {torch.__version__}"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--only", default=",".join(SECTIONS), help="comma-separated sections")
+    ap.add_argument("--quick", action="store_true", help="short runs (for a smoke check)")
+    ap.add_argument("--out", default=str(OUT), help="where to write the Markdown")
+    args = ap.parse_args(argv)
+    names = [n.strip() for n in args.only.split(",") if n.strip()]
+    unknown = [n for n in names if n not in SECTIONS]
+    if unknown:
+        print(f"bench: unknown section(s) {unknown}; allowed: {', '.join(SECTIONS)}")
+        return 2
+    command = "make bench" if not argv else "python -m skycell.tools.bench " + " ".join(argv)
+    parts = [
+        "# Benchmarks",
+        "",
+        f"Produced by `{command}` on {dt.date.today().isoformat()} ({machine()}).",
+        "Every ratio below was measured side by side in one run; absolute numbers move with "
+        "the load of this shared machine.",
+        "",
+    ]
+    for name in names:
+        t0 = time.perf_counter()
+        print(f"bench: {name} ...", flush=True)
+        module = importlib.import_module(SECTIONS[name])
+        parts.append(module.run(quick=args.quick).rstrip() + "\n")
+        print(f"bench: {name} done in {time.perf_counter() - t0:.0f} s", flush=True)
+    Path(args.out).write_text("\n".join(parts))
+    print(f"bench: wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,139 @@
+"""The `skycell` command line.
+
+Each subcommand is a thin front for one module; run `skycell COMMAND --help` for its flags.
+Errors in user input (scenario files, --set overrides, checkpoints) end with a one-line
+message naming the field, the value and what is allowed, and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from skycell.protocol.config import ConfigError
+
+# Modules that add their own subcommands: each has `register(subparsers)`, which adds a parser
+# whose `func(args) -> int` runs the command. Imports stay inside the command functions so
+# `skycell --help` starts fast.
+PLUGIN_COMMANDS: list[str] = []
+
+
+def _scenario_args(p: argparse.ArgumentParser, default: str = "paper-gmm") -> None:
+    p.add_argument("--scenario", default=default,
+                   help=f"a shipped scenario name or a TOML file (default {default})")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario field, e.g. --set uavs.count=12 (repeatable)")
+    p.add_argument("--csv", default=None,
+                   help="real user positions for the scenario's csv user group(s)")
+    p.add_argument("--seed", type=int, default=None, help="run seed (default: the scenario's)")
+    p.add_argument("--steps", type=int, default=None, help="steps per episode")
+    p.add_argument("--summary-json", default=None, metavar="PATH",
+                   help="write the run's summary as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _load(args: argparse.Namespace, extra: Sequence[str] = ()):
+    from skycell.tools import scenario as sc
+
+    overrides = list(args.overrides)
+    if args.steps is not None:
+        overrides.append(f"steps={args.steps}")
+    if args.seed is not None:
+        overrides.append(f"seed={args.seed}")
+    overrides.extend(extra)
+    return sc.load(args.scenario, overrides, csv=args.csv)
+
+
+def cmd_scenarios(args: argparse.Namespace) -> int:
+    from skycell.tools import scenario as sc
+
+    for name in sc.available():
+        s = sc.load(name) if name != "dublin" else None
+        desc = s.description if s else "126 real positions from a CSV you name + 274 synthetic"
+        print(f"{name:<14} {desc}")
+    return 0
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from skycell.tools.simulate import simulate
+    from skycell.tools.summary import format_table, write_json
+
+    scenario = _load(args)
+    out = simulate(scenario, runs=args.runs, policy=args.policy, progress=not args.quiet,
+                   device=args.device)
+    print(format_table(out, f"simulate {scenario.name}: {args.runs} run(s), {args.policy}"))
+    write_json(args.summary_json, out)
+    return 0
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    from skycell.tools.summary import format_table, write_json
+    from skycell.tools.up import run_up
+
+    extra = [f"uavs.count={args.agents}", f"method={args.method}"]
+    if args.episodes is not None:
+        extra.append(f"episodes={args.episodes}")
+    scenario = _load(args, extra)
+    out = run_up(scenario, transport=args.transport, checkpoint=args.checkpoint,
+                 learn=args.learn, progress=not args.quiet, log=args.log)
+    print(format_table(out, f"up ({args.transport}) {scenario.name}: {args.agents} agents, "
+                            f"{args.method}"))
+    write_json(args.summary_json, out)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="skycell",
+        description="UAV aerial base stations learning energy-efficient 3D trajectories "
+        "(CMAD-DDQN and baselines) as a swarm of processes.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("scenarios", help="list the shipped scenarios")
+    p.set_defaults(func=cmd_scenarios)
+
+    p = sub.add_parser("simulate", help="the world alone, R runs in one batch")
+    _scenario_args(p)
+    p.add_argument("--runs", type=int, default=1)
+    p.add_argument("--policy", choices=["random", "hover"], default="random")
+    p.add_argument("--device", default="cpu", help="torch device for the world (cpu, cuda)")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("up", help="run a swarm: one hub and N agents")
+    _scenario_args(p)
+    p.add_argument("--transport", choices=["zenoh", "local"], default="zenoh",
+                   help="zenoh: one OS process per agent on loopback; local: in-process bus")
+    p.add_argument("--agents", type=int, default=8)
+    p.add_argument("--method", choices=["cmad", "mad", "maddpg", "random", "hover"],
+                   default="random")
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--checkpoint", default=None, metavar="DIR",
+                   help="load trained agents from this folder")
+    p.add_argument("--learn", action=argparse.BooleanOptionalAction, default=False,
+                   help="keep learning while running (default: off)")
+    p.add_argument("--log", default=None, metavar="PATH.mcap", help="record the run to MCAP")
+    p.set_defaults(func=cmd_up)
+
+    for module in PLUGIN_COMMANDS:
+        importlib.import_module(module).register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as exc:
+        print(f"skycell: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("skycell: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,109 @@
+"""The in-process swarm: one hub and N agent state machines over the in-process bus.
+
+The same Coordinator and AgentMachine objects, and the very same encoded bytes, as the Zenoh
+swarm; only the transport differs. The bus delivers everything it holds before any deadline
+is declared, so a run here never misses a message and is exactly reproducible: it is the
+reference the Zenoh swarm is checked against.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from skycell.agent.methods import make_policy
+from skycell.agent.policy import Policy
+from skycell.agent.runtime import AgentMachine
+from skycell.hub.coordinator import Coordinator
+from skycell.hub.world import StepInfo, World
+from skycell.protocol import keys
+from skycell.protocol.accounting import Ledger
+from skycell.protocol.bus import LocalBus
+from skycell.protocol.errors import RejectLog
+from skycell.protocol.swarm import agent_seed
+from skycell.tools.scenario import Scenario
+
+
+@dataclass
+class SwarmRun:
+    """Everything a finished run leaves for summaries, tests and checkpoints."""
+
+    scenario: Scenario
+    hub: Coordinator
+    agents: list[AgentMachine]
+    ledger: Ledger
+    rejects: RejectLog
+    wall_s: float = 0.0
+    trajectory: list = field(default_factory=list)
+
+    @property
+    def policies(self) -> list[Policy]:
+        return [a.policy for a in self.agents]
+
+
+def topology_for(policy: Policy) -> str:
+    return "global" if policy.sends == "all" else "anr"
+
+
+def build_policies(scenario: Scenario, n_agents: int, learn: bool) -> list[Policy]:
+    policies = [
+        make_policy(scenario.method, j, n_agents, agent_seed(scenario.seed, j), scenario.agent)
+        for j in range(n_agents)
+    ]
+    for p in policies:
+        p.learning = learn
+    return policies
+
+
+def run_local(
+    scenario: Scenario,
+    policies: list[Policy] | None = None,
+    learn: bool = False,
+    record_trajectory: bool = False,
+    on_step: Callable[[Coordinator, StepInfo], None] | None = None,
+) -> SwarmRun:
+    """Run `scenario.episodes` episodes of `scenario.world.steps` steps in this process."""
+    n = scenario.world.uavs.count
+    prefix = scenario.swarm.key_prefix
+    if policies is None:
+        policies = build_policies(scenario, n, learn)
+    if len(policies) != n:
+        raise ValueError(f"{len(policies)} policies for {n} UAVs")
+    bus = LocalBus()
+    ledger = Ledger()
+    rejects = RejectLog()
+    agents = []
+    for j, policy in enumerate(policies):
+        ep = bus.endpoint(f"agent-{j}")
+        machine = AgentMachine(policy, ep.publish, n, prefix=prefix, ledger=ledger,
+                               rejects=rejects)
+        ep.subscribe(keys.obs(j, prefix), lambda _k, b, m=machine: m.on_observation(b))
+        ep.subscribe(keys.telemetry(j, prefix), lambda _k, b, m=machine: m.on_telemetry(b))
+        agents.append(machine)
+    trajectory: list = []
+
+    def step_hook(hub: Coordinator, info: StepInfo) -> None:
+        if record_trajectory:
+            trajectory.append((hub.episode, int(info.step), info.pos[0].copy()))
+        if on_step is not None:
+            on_step(hub, info)
+
+    hub_ep = bus.endpoint("hub")
+    world = World(scenario.world, seeds=[scenario.seed])
+    hub = Coordinator(world, scenario.episodes, hub_ep.publish, topology_for(policies[0]),
+                      prefix=prefix, rejects=rejects, on_step=step_hook)
+    hub_ep.subscribe(keys.Keys(prefix).all_actions(), hub.on_action)
+    t0 = time.perf_counter()
+    hub.start_episode()
+    while not hub.finished:
+        bus.pump()
+        if any(a.busy for a in agents):
+            for a in agents:
+                a.on_deadline()
+            bus.pump()
+        if not hub.ready:
+            hub.on_deadline()
+        hub.advance()
+    bus.pump()
+    return SwarmRun(scenario, hub, agents, ledger, rejects, time.perf_counter() - t0, trajectory)

@@ -1,0 +1,156 @@
+"""Scenario files: one TOML file holds a whole experiment (world, learners, swarm timing).
+
+A scenario is named (`paper-gmm`, looked up in the repository's `scenarios/` folder) or a path.
+`--set section.field=value` overrides any field; the world's sections may be named without
+their `world.` prefix (`--set uavs.count=12`), the learners' without `agent.`
+(`--set ddqn.lr=3e-4`). Unknown keys and ill-typed values are errors naming the field, the
+value and what is allowed (protocol/config.py).
+
+The agent's state normalisers (area, altitude band, range, e_ref) are derived here from the
+world, once: agent/ knows no physics, so the numbers reach it as configuration.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from skycell.agent.config import AgentConfig
+from skycell.hub.config import WorldConfig
+from skycell.protocol.config import (
+    ConfigError,
+    apply_override,
+    check,
+    from_mapping,
+    parse_override,
+    to_mapping,
+)
+from skycell.protocol.swarm import SwarmConfig
+
+SCENARIO_DIR = Path(__file__).resolve().parents[1] / "scenarios"
+Method = Literal["cmad", "mad", "maddpg", "random", "hover"]
+_WORLD_KEYS = {f.name for f in dataclasses.fields(WorldConfig)}
+_AGENT_KEYS = {f.name for f in dataclasses.fields(AgentConfig)}
+
+
+@dataclass
+class Scenario:
+    """An experiment: what world, which method, how long, how the swarm keeps time."""
+
+    name: str = "custom"
+    description: str = ""
+    seed: int = 0
+    method: Method = "cmad"
+    episodes: int = 250
+    world: WorldConfig = field(default_factory=WorldConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    swarm: SwarmConfig = field(default_factory=SwarmConfig)
+    source: str = field(default="", compare=False)
+
+    def validate(self) -> None:
+        check(self.seed >= 0, "seed", self.seed, "must be >= 0")
+        check(self.episodes >= 1, "episodes", self.episodes, "must be >= 1")
+
+    def to_dict(self) -> dict[str, Any]:
+        data = to_mapping(self)
+        data.pop("source", None)
+        return data
+
+
+def available() -> list[str]:
+    """Names of the scenarios shipped in scenarios/."""
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def resolve_path(name_or_path: str) -> Path:
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists():
+        if not path.is_file():
+            raise ConfigError("--scenario", name_or_path, "no such file")
+        return path
+    candidate = SCENARIO_DIR / f"{name_or_path}.toml"
+    if not candidate.is_file():
+        raise ConfigError(
+            "--scenario", name_or_path, "unknown; shipped: " + ", ".join(available())
+        )
+    return candidate
+
+
+def _qualify(path: list[str]) -> list[str]:
+    if path[0] in _WORLD_KEYS:
+        return ["world", *path]
+    if path[0] in _AGENT_KEYS:
+        return ["agent", *path]
+    return path
+
+
+def load(
+    name_or_path: str | None = None,
+    overrides: Iterable[str] = (),
+    csv: str | None = None,
+    data: dict[str, Any] | None = None,
+) -> Scenario:
+    """Read a scenario (name, path or an already-parsed mapping), apply `--set` overrides and
+    `--csv PATH` (the path of every csv user group), derive the agents' normalisers."""
+    source = "<defaults>"
+    base_dir = Path.cwd()
+    if data is None:
+        data = {}
+        if name_or_path is not None:
+            path = resolve_path(name_or_path)
+            source = str(path)
+            base_dir = path.parent
+            try:
+                data = tomllib.loads(path.read_text())
+            except tomllib.TOMLDecodeError as exc:
+                raise ConfigError("<file>", source, f"is not valid TOML: {exc}") from None
+    else:
+        data = _deep_copy(data)
+    for text in overrides:
+        keys, value = parse_override(text)
+        apply_override(data, _qualify(keys), value)
+    if csv is not None:
+        groups = data.setdefault("world", {}).get("users", [])
+        hits = [g for g in groups if g.get("placement") == "csv"]
+        if not hits:
+            raise ConfigError("--csv", csv, "the scenario has no user group with placement 'csv'")
+        for g in hits:
+            g["csv_path"] = str(Path(csv).resolve())
+    for g in data.get("world", {}).get("users", []) or []:
+        if isinstance(g, dict) and g.get("csv_path"):
+            p = Path(g["csv_path"])
+            g["csv_path"] = str(p if p.is_absolute() else (base_dir / p).resolve())
+    scenario = from_mapping(Scenario, data, source=source)
+    scenario.source = source
+    derive(scenario)
+    return scenario
+
+
+def derive(scenario: Scenario) -> None:
+    """Fill the fields of the agent config that follow from the world (SPEC 3 normalisers)."""
+    from skycell.hub.energy import propulsion_power
+
+    w = scenario.world
+    st = scenario.agent.state
+    st.width, st.height = w.area.width, w.area.height
+    st.h_min, st.h_max = w.area.h_min, w.area.h_max
+    st.range_m = w.comms.range_m
+    st.max_neighbours = w.comms.max_neighbours
+    max_speed = max(w.uavs.xy_step, w.uavs.z_step) / w.dt
+    st.e_ref = float(w.dt * propulsion_power(max_speed, w.energy))
+    scenario.agent.ddqn.episodes = scenario.episodes
+    scenario.agent.maddpg.episodes = scenario.episodes
+    scenario.agent.maddpg.altitude = w.uavs.initial_altitude
+    scenario.agent.maddpg.max_distance = w.uavs.xy_step
+
+
+def _deep_copy(data: Any) -> Any:
+    if isinstance(data, dict):
+        return {k: _deep_copy(v) for k, v in data.items()}
+    if isinstance(data, list):
+        return [_deep_copy(v) for v in data]
+    return data

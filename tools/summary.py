@@ -1,0 +1,101 @@
+"""Run summaries: the JSON object every command writes and the table it prints.
+
+One function builds the summary for both transports, so `simulate`, `up --transport local`
+and `up --transport zenoh` answer with the same keys.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+METRIC_KEYS = (
+    "energy_efficiency_bits_per_joule",
+    "coverage_pct",
+    "total_energy_j",
+    "fairness_users",
+    "fairness_load",
+    "deaths",
+)
+
+
+def mean_ci95(values: Sequence[float] | np.ndarray) -> tuple[float, float]:
+    """Mean and the half-width of its 95% confidence interval (normal approximation; with
+    fewer than 2 values the interval is 0)."""
+    x = np.asarray(values, dtype=np.float64)
+    if x.size == 0:
+        return math.nan, math.nan
+    if x.size < 2:
+        return float(x.mean()), 0.0
+    return float(x.mean()), float(1.96 * x.std(ddof=1) / math.sqrt(x.size))
+
+
+def combine_episodes(episodes: Sequence[Mapping[str, float]]) -> dict[str, float]:
+    """Whole-run figures from per-episode ones: EE is total bits over total energy (Eq. 8
+    over the run), energy and deaths add up, the rest average over episodes."""
+    if not episodes:
+        return {k: 0.0 for k in METRIC_KEYS}
+    bits = sum(e["total_bits"] for e in episodes)
+    energy = sum(e["total_energy_j"] for e in episodes)
+    return {
+        "energy_efficiency_bits_per_joule": bits / energy if energy > 0 else 0.0,
+        "coverage_pct": float(np.mean([e["coverage_pct"] for e in episodes])),
+        "total_energy_j": energy,
+        "total_bits": bits,
+        "fairness_users": float(np.mean([e["fairness_users"] for e in episodes])),
+        "fairness_load": float(np.mean([e["fairness_load"] for e in episodes])),
+        "deaths": float(sum(e["deaths"] for e in episodes)),
+    }
+
+
+def write_json(path: str | Path | None, summary: Mapping[str, Any]) -> None:
+    if path is None:
+        return
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps(summary, indent=2, sort_keys=True, default=_plain) + "\n")
+
+
+def _plain(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def format_table(summary: Mapping[str, Any], title: str) -> str:
+    """A readable block for the terminal: the metrics first, then counters."""
+    rows = [
+        ("energy efficiency", "energy_efficiency_bits_per_joule", "{:,.0f} bit/J"),
+        ("coverage", "coverage_pct", "{:.2f} %"),
+        ("total energy", "total_energy_j", "{:,.0f} J"),
+        ("fairness (users)", "fairness_users", "{:.4f}"),
+        ("fairness (load)", "fairness_load", "{:.4f}"),
+        ("UAV deaths", "deaths", "{:.0f}"),
+        ("overhead payload", "overhead_payload_bits", "{:,.0f} bit"),
+        ("overhead on wire", "overhead_wire_bits", "{:,.0f} bit"),
+        ("overhead / UAV / step", "overhead_bits_per_uav_step", "{:,.1f} bit"),
+        ("paper bound / UAV / step", "paper_bound_bits_per_uav_step", "{:,.1f} bit"),
+        ("missed actions", "missed_actions", "{:.0f}"),
+        ("missed telemetry", "missed_telemetry", "{:.0f}"),
+        ("rejected messages", "rejected_messages", "{:.0f}"),
+        ("steps", "steps", "{:.0f}"),
+        ("steps / s", "steps_per_second", "{:,.1f}"),
+    ]
+    lines = [title]
+    for label, key, fmt in rows:
+        if key not in summary:
+            continue
+        value = summary[key]
+        ci = summary.get(f"{key}_ci95")
+        text = fmt.format(value)
+        if ci:
+            text += f"  (± {fmt.format(ci).split(' ')[0]})"
+        lines.append(f"  {label:<26} {text}")
+    return "\n".join(lines)

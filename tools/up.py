@@ -1,0 +1,98 @@
+"""`skycell up`: run a swarm and summarise it, over either transport.
+
+The summary's keys are the same for both transports (tools/summary.py); the overhead figures
+come from the agents' own ledgers of what they sent, merged, and sit beside the paper's bound
+(U_L - 1) E for CMAD-DDQN or (U_G - 1) E for MADDPG, E being the measured telemetry size.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from tqdm import tqdm
+
+from skycell.protocol.accounting import Ledger, paper_bound_bits
+from skycell.tools.scenario import Scenario
+from skycell.tools.summary import combine_episodes
+
+
+def overhead_figures(
+    ledger: Ledger, n_agents: int, steps: int, sends: str, max_neighbours: int
+) -> dict[str, Any]:
+    """Overhead totals, per UAV per step, and the paper's bound beside them: U_L is the UAV
+    and its at most K neighbours, U_G the whole fleet."""
+    tot = ledger.totals()
+    per_uav_step = tot["payload_bits"] / (n_agents * steps) if steps and n_agents else 0.0
+    messages = tot["messages"]
+    e_bits = tot["payload_bits"] / messages if messages else 0.0
+    if sends == "all":
+        peers = n_agents
+    elif sends == "neighbours":
+        peers = min(max_neighbours, n_agents - 1) + 1
+    else:
+        peers = 1
+    return {
+        "overhead_payload_bits": tot["payload_bits"],
+        "overhead_wire_bits": tot["wire_bits"],
+        "overhead_messages": messages,
+        "overhead_bits_per_uav_step": per_uav_step,
+        "telemetry_message_bits": e_bits,
+        "paper_bound_bits_per_uav_step": paper_bound_bits(peers, e_bits) if messages else 0.0,
+    }
+
+
+def run_up(
+    scenario: Scenario,
+    transport: str = "zenoh",
+    checkpoint: str | None = None,
+    learn: bool = False,
+    progress: bool = True,
+    log: str | None = None,
+) -> dict[str, Any]:
+    if transport != "local":
+        from skycell.tools.zenoh_swarm import run_zenoh
+
+        return run_zenoh(scenario, checkpoint=checkpoint, learn=learn, progress=progress,
+                         log=log)
+    from skycell.tools.local_swarm import build_policies, run_local
+
+    n = scenario.world.uavs.count
+    policies = build_policies(scenario, n, learn)
+    if checkpoint is not None:
+        from skycell.agent.checkpoint import load_checkpoint
+
+        policies = load_checkpoint(checkpoint, expect_method=scenario.method, n_agents=n)
+        for p in policies:
+            p.learning = learn
+    total = scenario.episodes * (scenario.world.steps + 1)
+    bar = tqdm(total=total, desc=f"up local {scenario.method}", unit="step",
+               disable=not progress, leave=False)
+    run = run_local(scenario, policies=policies, on_step=lambda hub, info: bar.update(1))
+    bar.close()
+    return summarise_run(scenario, run.hub.counters, run.ledger, run.wall_s, policies[0].sends,
+                         missed_telemetry=sum(a.counters.missed_telemetry for a in run.agents),
+                         rejected=run.rejects.total, transport="local")
+
+
+def summarise_run(scenario: Scenario, counters, ledger: Ledger, wall_s: float, sends: str,
+                  missed_telemetry: int, rejected: int, transport: str) -> dict[str, Any]:
+    n = scenario.world.uavs.count
+    steps = counters.world_steps
+    out: dict[str, Any] = combine_episodes(counters.episode_summaries)
+    out.update(overhead_figures(ledger, n, steps, sends, scenario.world.comms.max_neighbours))
+    out.update(
+        agents=n,
+        method=scenario.method,
+        transport=transport,
+        scenario=scenario.name,
+        seed=scenario.seed,
+        episodes=counters.episodes_done,
+        steps=steps,
+        steps_per_second=steps / wall_s if wall_s > 0 else 0.0,
+        wall_s=wall_s,
+        missed_actions=counters.missed_actions,
+        missed_telemetry=missed_telemetry,
+        rejected_messages=rejected,
+        per_episode=counters.episode_summaries,
+    )
+    return out
