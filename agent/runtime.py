@@ -69,8 +69,13 @@ class AgentMachine:
             return
         if obs.agent != self.agent_id:
             self.rejects.reject(
-                ProtocolError("Observation", "agent", f"for agent {obs.agent}, not mine",
-                              reason="unexpected", value=obs.agent)
+                ProtocolError(
+                    "Observation",
+                    "agent",
+                    f"for agent {obs.agent}, not mine",
+                    reason="unexpected",
+                    value=obs.agent,
+                )
             )
             return
         if self.busy:  # a new step began before the old one closed: close it as late
@@ -133,4 +138,3 @@ class AgentMachine:
         self.obs = None if obs.done else obs
         if obs.done:
             self.waiting = set()
-

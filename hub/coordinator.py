@@ -128,8 +128,13 @@ class Coordinator:
         if keys.action(act.agent, self.prefix) != key:
             self.counters.impostor_actions += 1
             self.rejects.reject(
-                ProtocolError("Action", "agent", f"id {act.agent} arrived on key {key}",
-                              reason="unexpected", value=act.agent)
+                ProtocolError(
+                    "Action",
+                    "agent",
+                    f"id {act.agent} arrived on key {key}",
+                    reason="unexpected",
+                    value=act.agent,
+                )
             )
             return
         if (act.episode, act.step) != (self.episode, int(self.info.step)):

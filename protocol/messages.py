@@ -42,13 +42,14 @@ class Observation:
     """Hub -> agent j at step t: its local sensing after the world advanced to step t.
 
     `neighbours` are the ids whose telemetry this agent needs (CMAD: the ANR list, alive
-    UAVs within range, nearest first, at most K; MADDPG: every other alive UAV);
-    `audience` the ids that need this agent's telemetry (those that list it as a neighbour:
-    nearest-K is not symmetric). Telemetry then flows between agents directly. `neighbourhood_score` (own score plus the
-    neighbours' scores, computed by the hub) is only for MAD-DDQN, whose U comes from the
-    environment. `score_free` and `fairness_free` (interference-free coverage) feed MADDPG's
-    own training signal. `done` marks the last step of an episode (truncation), `alive` false
-    a dead UAV (terminal)."""
+    UAVs within range, nearest first, at most K; MADDPG: every other alive UAV).
+    `audience` are the ids that need this agent's telemetry (those that list it as a
+    neighbour: nearest-K is not symmetric). Telemetry then flows between agents directly.
+    `neighbourhood_score` (own score plus the neighbours' scores, computed by the hub) is
+    only for MAD-DDQN, whose U comes from the environment. `score_free` and
+    `fairness_free` (interference-free coverage) feed MADDPG's own training signal.
+    `done` marks the last step of an episode (truncation), `alive` false a dead UAV
+    (terminal)."""
 
     episode: int
     step: int

@@ -35,8 +35,10 @@ def test_every_shipped_scenario_is_listed():
 
 
 def test_override_reaches_world_and_agent_sections():
-    s = sc.load("paper-gmm", ["uavs.count=12", "ddqn.lr=3e-4", "steps=40", "seed=7",
-                              "energy.model=paper-eq5"])
+    s = sc.load(
+        "paper-gmm",
+        ["uavs.count=12", "ddqn.lr=3e-4", "steps=40", "seed=7", "energy.model=paper-eq5"],
+    )
     assert s.world.uavs.count == 12
     assert s.agent.ddqn.lr == pytest.approx(3e-4)
     assert s.world.steps == 40 and s.seed == 7
@@ -96,8 +98,10 @@ def test_a_scenario_round_trips_through_its_dict():
 
 def test_dublin_reads_the_real_positions_by_path():
     if not SHARED_CSV.is_file():
-        pytest.skip("needs ../shared/data/drumcondra_bins_126.csv beside the repository "
-                    "(CI has it; a user's own clone passes --csv PATH instead)")
+        pytest.skip(
+            "needs ../shared/data/drumcondra_bins_126.csv beside the repository "
+            "(CI has it; a user's own clone passes --csv PATH instead)"
+        )
     s = sc.load("dublin")
     csv_groups = [g for g in s.world.users if g.placement == "csv"]
     assert len(csv_groups) == 1 and csv_groups[0].count == 126

@@ -21,16 +21,27 @@ PLUGIN_COMMANDS: list[str] = []
 
 
 def _scenario_args(p: argparse.ArgumentParser, default: str = "paper-gmm") -> None:
-    p.add_argument("--scenario", default=default,
-                   help=f"a shipped scenario name or a TOML file (default {default})")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario field, e.g. --set uavs.count=12 (repeatable)")
-    p.add_argument("--csv", default=None,
-                   help="real user positions for the scenario's csv user group(s)")
+    p.add_argument(
+        "--scenario",
+        default=default,
+        help=f"a shipped scenario name or a TOML file (default {default})",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scenario field, e.g. --set uavs.count=12 (repeatable)",
+    )
+    p.add_argument(
+        "--csv", default=None, help="real user positions for the scenario's csv user group(s)"
+    )
     p.add_argument("--seed", type=int, default=None, help="run seed (default: the scenario's)")
     p.add_argument("--steps", type=int, default=None, help="steps per episode")
-    p.add_argument("--summary-json", default=None, metavar="PATH",
-                   help="write the run's summary as JSON")
+    p.add_argument(
+        "--summary-json", default=None, metavar="PATH", help="write the run's summary as JSON"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -61,8 +72,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from skycell.tools.summary import format_table, write_json
 
     scenario = _load(args)
-    out = simulate(scenario, runs=args.runs, policy=args.policy, progress=not args.quiet,
-                   device=args.device)
+    out = simulate(
+        scenario, runs=args.runs, policy=args.policy, progress=not args.quiet, device=args.device
+    )
     print(format_table(out, f"simulate {scenario.name}: {args.runs} run(s), {args.policy}"))
     write_json(args.summary_json, out)
     return 0
@@ -76,10 +88,19 @@ def cmd_up(args: argparse.Namespace) -> int:
     if args.episodes is not None:
         extra.append(f"episodes={args.episodes}")
     scenario = _load(args, extra)
-    out = run_up(scenario, transport=args.transport, checkpoint=args.checkpoint,
-                 learn=args.learn, progress=not args.quiet, log=args.log)
-    print(format_table(out, f"up ({args.transport}) {scenario.name}: {args.agents} agents, "
-                            f"{args.method}"))
+    out = run_up(
+        scenario,
+        transport=args.transport,
+        checkpoint=args.checkpoint,
+        learn=args.learn,
+        progress=not args.quiet,
+        log=args.log,
+    )
+    print(
+        format_table(
+            out, f"up ({args.transport}) {scenario.name}: {args.agents} agents, {args.method}"
+        )
+    )
     write_json(args.summary_json, out)
     return 0
 
@@ -104,16 +125,26 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("up", help="run a swarm: one hub and N agents")
     _scenario_args(p)
-    p.add_argument("--transport", choices=["zenoh", "local"], default="zenoh",
-                   help="zenoh: one OS process per agent on loopback; local: in-process bus")
+    p.add_argument(
+        "--transport",
+        choices=["zenoh", "local"],
+        default="zenoh",
+        help="zenoh: one OS process per agent on loopback; local: in-process bus",
+    )
     p.add_argument("--agents", type=int, default=8)
-    p.add_argument("--method", choices=["cmad", "mad", "maddpg", "random", "hover"],
-                   default="random")
+    p.add_argument(
+        "--method", choices=["cmad", "mad", "maddpg", "random", "hover"], default="random"
+    )
     p.add_argument("--episodes", type=int, default=1)
-    p.add_argument("--checkpoint", default=None, metavar="DIR",
-                   help="load trained agents from this folder")
-    p.add_argument("--learn", action=argparse.BooleanOptionalAction, default=False,
-                   help="keep learning while running (default: off)")
+    p.add_argument(
+        "--checkpoint", default=None, metavar="DIR", help="load trained agents from this folder"
+    )
+    p.add_argument(
+        "--learn",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="keep learning while running (default: off)",
+    )
     p.add_argument("--log", default=None, metavar="PATH.mcap", help="record the run to MCAP")
     p.set_defaults(func=cmd_up)
 

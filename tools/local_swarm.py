@@ -76,8 +76,7 @@ def run_local(
     agents = []
     for j, policy in enumerate(policies):
         ep = bus.endpoint(f"agent-{j}")
-        machine = AgentMachine(policy, ep.publish, n, prefix=prefix, ledger=ledger,
-                               rejects=rejects)
+        machine = AgentMachine(policy, ep.publish, n, prefix=prefix, ledger=ledger, rejects=rejects)
         ep.subscribe(keys.obs(j, prefix), lambda _k, b, m=machine: m.on_observation(b))
         ep.subscribe(keys.telemetry(j, prefix), lambda _k, b, m=machine: m.on_telemetry(b))
         agents.append(machine)
@@ -91,8 +90,15 @@ def run_local(
 
     hub_ep = bus.endpoint("hub")
     world = World(scenario.world, seeds=[scenario.seed])
-    hub = Coordinator(world, scenario.episodes, hub_ep.publish, topology_for(policies[0]),
-                      prefix=prefix, rejects=rejects, on_step=step_hook)
+    hub = Coordinator(
+        world,
+        scenario.episodes,
+        hub_ep.publish,
+        topology_for(policies[0]),
+        prefix=prefix,
+        rejects=rejects,
+        on_step=step_hook,
+    )
     hub_ep.subscribe(keys.Keys(prefix).all_actions(), hub.on_action)
     t0 = time.perf_counter()
     hub.start_episode()

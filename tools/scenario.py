@@ -74,9 +74,7 @@ def resolve_path(name_or_path: str) -> Path:
         return path
     candidate = SCENARIO_DIR / f"{name_or_path}.toml"
     if not candidate.is_file():
-        raise ConfigError(
-            "--scenario", name_or_path, "unknown; shipped: " + ", ".join(available())
-        )
+        raise ConfigError("--scenario", name_or_path, "unknown; shipped: " + ", ".join(available()))
     return candidate
 
 

@@ -52,8 +52,7 @@ def run_up(
     if transport != "local":
         from skycell.tools.zenoh_swarm import run_zenoh
 
-        return run_zenoh(scenario, checkpoint=checkpoint, learn=learn, progress=progress,
-                         log=log)
+        return run_zenoh(scenario, checkpoint=checkpoint, learn=learn, progress=progress, log=log)
     from skycell.tools.local_swarm import build_policies, run_local
 
     n = scenario.world.uavs.count
@@ -65,17 +64,37 @@ def run_up(
         for p in policies:
             p.learning = learn
     total = scenario.episodes * (scenario.world.steps + 1)
-    bar = tqdm(total=total, desc=f"up local {scenario.method}", unit="step",
-               disable=not progress, leave=False)
+    bar = tqdm(
+        total=total,
+        desc=f"up local {scenario.method}",
+        unit="step",
+        disable=not progress,
+        leave=False,
+    )
     run = run_local(scenario, policies=policies, on_step=lambda hub, info: bar.update(1))
     bar.close()
-    return summarise_run(scenario, run.hub.counters, run.ledger, run.wall_s, policies[0].sends,
-                         missed_telemetry=sum(a.counters.missed_telemetry for a in run.agents),
-                         rejected=run.rejects.total, transport="local")
+    return summarise_run(
+        scenario,
+        run.hub.counters,
+        run.ledger,
+        run.wall_s,
+        policies[0].sends,
+        missed_telemetry=sum(a.counters.missed_telemetry for a in run.agents),
+        rejected=run.rejects.total,
+        transport="local",
+    )
 
 
-def summarise_run(scenario: Scenario, counters, ledger: Ledger, wall_s: float, sends: str,
-                  missed_telemetry: int, rejected: int, transport: str) -> dict[str, Any]:
+def summarise_run(
+    scenario: Scenario,
+    counters,
+    ledger: Ledger,
+    wall_s: float,
+    sends: str,
+    missed_telemetry: int,
+    rejected: int,
+    transport: str,
+) -> dict[str, Any]:
     n = scenario.world.uavs.count
     steps = counters.world_steps
     out: dict[str, Any] = combine_episodes(counters.episode_summaries)

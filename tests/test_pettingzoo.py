@@ -1,0 +1,82 @@
+"""The world as a PettingZoo ParallelEnv: the API test, terminations, truncation, and the
+same observations the swarm's CMAD-DDQN agents build from messages."""
+
+from __future__ import annotations
+
+import numpy as np
+from pettingzoo.test import parallel_api_test
+
+from skycell.agent.methods import CmadPolicy
+from skycell.tools import scenario as sc
+from skycell.tools.local_swarm import run_local
+from skycell.tools.pettingzoo_env import SkycellParallelEnv
+
+SMALL = ["uavs.count=4", "steps=30", "users.0.count=50", "users.1.count=50"]
+
+
+def test_passes_pettingzoo_parallel_api_test():
+    env = SkycellParallelEnv("paper-gmm", overrides=SMALL)
+    parallel_api_test(env, num_cycles=60)
+
+
+def test_spaces_are_the_cmad_ddqn_ones():
+    env = SkycellParallelEnv("paper-gmm", overrides=SMALL)
+    obs, _ = env.reset(seed=1)
+    assert set(obs) == {"uav_0", "uav_1", "uav_2", "uav_3"}
+    assert env.observation_space("uav_0").shape == (23,)
+    assert env.action_space("uav_0").n == 7
+    for v in obs.values():
+        assert v.dtype == np.float32 and env.observation_space("uav_0").contains(v)
+
+
+def test_truncation_ends_everyone_at_the_step_limit():
+    env = SkycellParallelEnv("paper-gmm", overrides=SMALL)
+    env.reset(seed=0)
+    for t in range(30):
+        _, _, terms, truncs, _ = env.step({a: 6 for a in env.agents})
+        if t < 29:
+            assert not any(truncs.values())
+    assert all(truncs.values()) and not any(terms.values())
+    assert env.agents == []
+
+
+def test_a_uav_that_runs_out_of_battery_is_terminated_and_leaves():
+    # 1 mAh at 22.2 V is 79.9 J: less than one hover step (168.48 J)
+    env = SkycellParallelEnv("paper-gmm", overrides=[*SMALL, "uavs.battery_mah=1"])
+    env.reset(seed=0)
+    _, rewards, terms, truncs, infos = env.step({a: 6 for a in env.agents})
+    assert all(terms.values()) and not any(truncs.values())
+    assert all(not i["alive"] for i in infos.values())
+    assert env.agents == []
+
+
+def test_observations_equal_the_states_swarm_agents_build_from_messages(monkeypatch):
+    """Same seed, same actions: the env's observation of every agent at every step is the
+    23-number state a CMAD-DDQN agent of the in-process swarm built from its observation
+    message and its neighbours' telemetry."""
+    built: dict[tuple[int, int], np.ndarray] = {}
+    chosen: dict[tuple[int, int], int] = {}
+    real_state = CmadPolicy.build_state
+    real_act = CmadPolicy.act
+
+    def spy_state(self, obs, inbox):
+        s = real_state(self, obs, inbox)
+        built[(obs.step, self.agent_id)] = s.copy()
+        return s
+
+    def spy_act(self, obs, inbox):
+        a = real_act(self, obs, inbox)
+        chosen[(obs.step, self.agent_id)] = a.index
+        return a
+
+    monkeypatch.setattr(CmadPolicy, "build_state", spy_state)
+    monkeypatch.setattr(CmadPolicy, "act", spy_act)
+    scenario = sc.load("paper-gmm", [*SMALL, "episodes=1", "method=cmad", "seed=3"])
+    run_local(scenario)
+    env = SkycellParallelEnv(scenario)
+    obs, _ = env.reset(seed=3)
+    for t in range(30):
+        for j in range(4):
+            np.testing.assert_array_equal(obs[f"uav_{j}"], built[(t, j)])
+        obs, *_ = env.step({f"uav_{j}": chosen[(t, j)] for j in range(4)})
+    assert len({a for a in chosen.values()}) > 1  # not a trivially constant policy
