@@ -124,8 +124,12 @@ class UserGroup:
         check(self.clusters >= 1, "clusters", self.clusters, "must be >= 1")
         check(self.cluster_sigma > 0, "cluster_sigma", self.cluster_sigma, "must be > 0")
         if self.placement == "csv":
-            check(bool(self.csv_path), "csv_path", self.csv_path,
-                  "placement 'csv' needs a path (in the file or --csv PATH)")
+            check(
+                bool(self.csv_path),
+                "csv_path",
+                self.csv_path,
+                "placement 'csv' needs a path (in the file or --csv PATH)",
+            )
 
 
 @dataclass
@@ -143,12 +147,20 @@ class MobilityConfig:
 
     def validate(self) -> None:
         check(self.speed_max > 0, "speed_max", self.speed_max, "must be > 0 (m/s)")
-        check(0 <= self.rwp_speed_min <= self.speed_max, "rwp_speed_min", self.rwp_speed_min,
-              f"must be in [0, speed_max = {self.speed_max}]")
+        check(
+            0 <= self.rwp_speed_min <= self.speed_max,
+            "rwp_speed_min",
+            self.rwp_speed_min,
+            f"must be in [0, speed_max = {self.speed_max}]",
+        )
         check(self.rwp_pause_max >= 0, "rwp_pause_max", self.rwp_pause_max, "must be >= 0 (s)")
         check(0 <= self.gmm_alpha <= 1, "gmm_alpha", self.gmm_alpha, "must be in [0, 1]")
-        check(0 <= self.gmm_edge_fraction < 0.5, "gmm_edge_fraction", self.gmm_edge_fraction,
-              "must be in [0, 0.5)")
+        check(
+            0 <= self.gmm_edge_fraction < 0.5,
+            "gmm_edge_fraction",
+            self.gmm_edge_fraction,
+            "must be in [0, 0.5)",
+        )
 
 
 @dataclass
@@ -192,7 +204,10 @@ class WorldConfig:
         check(self.dt > 0, "dt", self.dt, "must be > 0 (seconds)")
         check(self.steps >= 1, "steps", self.steps, "must be >= 1")
         check(self.n_users >= 1, "users", self.n_users, "needs at least one user in all groups")
-        check(self.uavs.initial_altitude >= self.area.h_min
-              and self.uavs.initial_altitude <= self.area.h_max,
-              "uavs.initial_altitude", self.uavs.initial_altitude,
-              f"must be within [{self.area.h_min}, {self.area.h_max}]")
+        check(
+            self.uavs.initial_altitude >= self.area.h_min
+            and self.uavs.initial_altitude <= self.area.h_max,
+            "uavs.initial_altitude",
+            self.uavs.initial_altitude,
+            f"must be within [{self.area.h_min}, {self.area.h_max}]",
+        )

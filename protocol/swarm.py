@@ -26,12 +26,20 @@ class SwarmConfig:
 
     def validate(self) -> None:
         check(self.action_deadline_s > 0, "action_deadline_s", self.action_deadline_s, "> 0 s")
-        check(self.telemetry_deadline_s > 0, "telemetry_deadline_s", self.telemetry_deadline_s,
-              "must be > 0 (seconds)")
+        check(
+            self.telemetry_deadline_s > 0,
+            "telemetry_deadline_s",
+            self.telemetry_deadline_s,
+            "must be > 0 (seconds)",
+        )
         check(self.join_timeout_s > 0, "join_timeout_s", self.join_timeout_s, "> 0 s")
         check(self.lease_s >= 0.1, "lease_s", self.lease_s, "must be >= 0.1 (seconds)")
-        check(self.key_prefix.isidentifier(), "key_prefix", self.key_prefix,
-              "must be a short identifier such as 'sc'")
+        check(
+            self.key_prefix.isidentifier(),
+            "key_prefix",
+            self.key_prefix,
+            "must be a short identifier such as 'sc'",
+        )
 
 
 def agent_seed(run_seed: int, agent_id: int) -> int:

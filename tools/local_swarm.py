@@ -16,6 +16,7 @@ from skycell.agent.methods import make_policy
 from skycell.agent.policy import Policy
 from skycell.agent.runtime import AgentMachine
 from skycell.hub.coordinator import Coordinator
+from skycell.hub.recorder import Recorder
 from skycell.hub.world import StepInfo, World
 from skycell.protocol import keys
 from skycell.protocol.accounting import Ledger
@@ -62,8 +63,13 @@ def run_local(
     learn: bool = False,
     record_trajectory: bool = False,
     on_step: Callable[[Coordinator, StepInfo], None] | None = None,
+    recorder: Recorder | None = None,
 ) -> SwarmRun:
-    """Run `scenario.episodes` episodes of `scenario.world.steps` steps in this process."""
+    """Run `scenario.episodes` episodes of `scenario.world.steps` steps in this process.
+
+    With a `recorder` (hub/recorder.py) the hub records what it would see over Zenoh: every
+    observation it sends and action it gets (the very bytes), each step's world, and the
+    agents' telemetry accounting; the caller closes it."""
     n = scenario.world.uavs.count
     prefix = scenario.swarm.key_prefix
     if policies is None:
@@ -72,6 +78,8 @@ def run_local(
         raise ValueError(f"{len(policies)} policies for {n} UAVs")
     bus = LocalBus()
     ledger = Ledger()
+    if recorder is not None:
+        recorder.tap(ledger)
     rejects = RejectLog()
     agents = []
     for j, policy in enumerate(policies):
@@ -87,19 +95,36 @@ def run_local(
             trajectory.append((hub.episode, int(info.step), info.pos[0].copy()))
         if on_step is not None:
             on_step(hub, info)
+        if recorder is not None:
+            recorder.on_step(hub, info)
 
     hub_ep = bus.endpoint("hub")
+    hub_send = hub_ep.publish
+    if recorder is not None:
+        for j in range(n):
+            recorder.event("join", agent=j, method=scenario.method, transport="local")
+
+        def hub_send(key: str, payload: bytes) -> None:
+            recorder.message(key, payload)
+            hub_ep.publish(key, payload)
     world = World(scenario.world, seeds=[scenario.seed])
     hub = Coordinator(
         world,
         scenario.episodes,
-        hub_ep.publish,
+        hub_send,
         topology_for(policies[0]),
         prefix=prefix,
         rejects=rejects,
         on_step=step_hook,
     )
-    hub_ep.subscribe(keys.Keys(prefix).all_actions(), hub.on_action)
+    on_action = hub.on_action
+    if recorder is not None:
+
+        def on_action(key: str, payload: bytes) -> None:
+            recorder.message(key, payload)
+            hub.on_action(key, payload)
+
+    hub_ep.subscribe(keys.Keys(prefix).all_actions(), on_action)
     t0 = time.perf_counter()
     hub.start_episode()
     while not hub.finished:

@@ -13,7 +13,6 @@ environment for training elsewhere, not a replacement for the swarm's measuremen
 
 from __future__ import annotations
 
-import functools
 from typing import Any
 
 import numpy as np
@@ -45,19 +44,19 @@ class SkycellParallelEnv(ParallelEnv):
         self._seed = scenario.seed if seed is None else int(seed)
         self.possible_agents = [f"uav_{j}" for j in range(self.cfg.uavs.count)]
         self.agents: list[str] = []
-        self._n = cmad_state_size(self.state_cfg.max_neighbours)
+        n = cmad_state_size(self.state_cfg.max_neighbours)
+        # every term is scaled to [0, 1] (SPEC 3); a little headroom for float rounding
+        self._obs_space = spaces.Box(low=0.0, high=1.01, shape=(n,), dtype=np.float32)
+        self._act_space = spaces.Discrete(7)
         self.world: World | None = None
         self.info: StepInfo | None = None
         self._prev: list[Snapshot] = []
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019 - PettingZoo's documented idiom
     def observation_space(self, agent: str) -> spaces.Box:
-        # every term is scaled to [0, 1] (SPEC 3); a little headroom for float rounding
-        return spaces.Box(low=0.0, high=1.01, shape=(self._n,), dtype=np.float32)
+        return self._obs_space
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019
     def action_space(self, agent: str) -> spaces.Discrete:
-        return spaces.Discrete(7)
+        return self._act_space
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
