@@ -31,6 +31,7 @@ class HubCounters:
     stale_actions: int = 0
     impostor_actions: int = 0
     duplicate_actions: int = 0
+    absent_actions: int = 0  # steps an absent (gone) agent's UAV hovered without being waited for
     world_steps: int = 0
     episodes_done: int = 0
     episode_summaries: list[dict] = field(default_factory=list)
@@ -72,6 +73,10 @@ class Coordinator:
         self.finished = False
         self.known = range(world.U)
         self.last_moves = np.zeros((1, world.U, 3))
+        # Agents the transport reports gone (liveliness token lost): their UAVs hover without
+        # being waited for and drop out of the others' neighbour lists until they rejoin. The
+        # in-process swarm never marks anyone absent.
+        self.absent: set[int] = set()
 
     # -- publishing -------------------------------------------------------------------------
     def start_episode(self) -> None:
@@ -92,6 +97,9 @@ class Coordinator:
             audience = tuple(
                 int(i) for i in range(self.world.U) if i != j and j in info.neighbours[0, i]
             )
+        if self.absent:
+            neighbours = tuple(k for k in neighbours if k not in self.absent)
+            audience = tuple(k for k in audience if k not in self.absent)
         return Observation(
             episode=self.episode,
             step=int(info.step),
@@ -114,7 +122,8 @@ class Coordinator:
 
     def _publish(self) -> None:
         self.actions = {}
-        self.pending = set(self.known)
+        self.pending = set(self.known) - self.absent
+        self.counters.absent_actions += len(self.absent)
         for j in self.known:
             self.send(keys.obs(j, self.prefix), encode(self.observation(j)))
         if self.on_step is not None and self.info is not None:
@@ -145,6 +154,18 @@ class Coordinator:
             return
         self.actions[act.agent] = act
         self.pending.discard(act.agent)
+
+    def mark_absent(self, j: int) -> None:
+        """Agent `j` is gone (transport): stop waiting for it; its UAV hovers."""
+        if j in self.known and j not in self.absent:
+            self.absent.add(j)
+            if j in self.pending:
+                self.pending.discard(j)
+                self.counters.missed_actions += 1
+
+    def mark_present(self, j: int) -> None:
+        """Agent `j` is back (rejoined): from the next step on it is waited for again."""
+        self.absent.discard(j)
 
     @property
     def ready(self) -> bool:

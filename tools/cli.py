@@ -17,7 +17,12 @@ from skycell.protocol.config import ConfigError
 # Modules that add their own subcommands: each has `register(subparsers)`, which adds a parser
 # whose `func(args) -> int` runs the command. Imports stay inside the command functions so
 # `skycell --help` starts fast.
-PLUGIN_COMMANDS: list[str] = []
+PLUGIN_COMMANDS: list[str] = [
+    "skycell.tools.hub_process",
+    "skycell.tools.agent_process",
+    "skycell.tools.replay",
+    "skycell.tools.overhead",
+]
 
 
 def _scenario_args(p: argparse.ArgumentParser, default: str = "paper-gmm") -> None:
@@ -45,7 +50,9 @@ def _scenario_args(p: argparse.ArgumentParser, default: str = "paper-gmm") -> No
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def _load(args: argparse.Namespace, extra: Sequence[str] = ()):
+def _load(args: argparse.Namespace, extra: Sequence[str] = (), data: dict | None = None):
+    """The scenario of --scenario (or, when that is not given, `data`: a checkpoint's),
+    with --steps, --seed, --set and `extra` applied."""
     from skycell.tools import scenario as sc
 
     overrides = list(args.overrides)
@@ -54,6 +61,8 @@ def _load(args: argparse.Namespace, extra: Sequence[str] = ()):
     if args.seed is not None:
         overrides.append(f"seed={args.seed}")
     overrides.extend(extra)
+    if args.scenario is None:
+        return sc.load(None, overrides, csv=args.csv, data=data)
     return sc.load(args.scenario, overrides, csv=args.csv)
 
 
@@ -105,6 +114,70 @@ def cmd_up(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    import time
+
+    from skycell.tools.summary import write_json
+    from skycell.tools.train import train
+
+    extra = [f"method={args.method}"]
+    if args.episodes is not None:
+        extra.append(f"episodes={args.episodes}")
+    scenario = _load(args, extra)
+    out = args.out or f"runs/train-{args.method}-{time.strftime('%Y%m%d-%H%M%S')}"
+    last = train(scenario, out, progress=not args.quiet)
+    print(
+        f"train: {scenario.episodes} episode(s) of {scenario.method} on {scenario.name}; "
+        f"checkpoint in {out}/checkpoint, curves in {out}/curves.csv and curves.png"
+    )
+    if last:
+        print(
+            f"  last episode: EE {last['energy_efficiency_bits_per_joule']:,.0f} bit/J, "
+            f"coverage {last['coverage_pct']:.2f} %, mean reward {last['reward_mean']:.2f}"
+        )
+    write_json(args.summary_json, last)
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from skycell.tools.evaluate import evaluate
+    from skycell.tools.summary import format_table, write_json
+
+    policies = None
+    if args.checkpoint:
+        from skycell.agent.checkpoint import load_checkpoint
+
+        ckpt = load_checkpoint(args.checkpoint)
+        # by default, evaluate in the world it was trained in
+        scenario = _load(args, [f"method={ckpt.method}"], data=ckpt.scenario)
+        policies = ckpt.policies(scenario.agent)
+        if len(policies) != scenario.world.uavs.count:
+            raise ConfigError(
+                "uavs.count",
+                scenario.world.uavs.count,
+                f"the checkpoint holds {len(policies)} agents",
+            )
+    elif args.method is not None:
+        scenario = _load(args, [f"method={args.method}"])
+    else:
+        raise ConfigError("--method", None, "give --checkpoint DIR or --method random|hover")
+    out = evaluate(
+        scenario,
+        policies,
+        runs=args.runs,
+        seed=args.eval_seed,
+        progress=not args.quiet,
+        device=args.device,
+    )
+    print(
+        format_table(
+            out, f"eval {scenario.method} on {scenario.name}: {args.runs} runs (mean, 95% CI)"
+        )
+    )
+    write_json(args.summary_json, out)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="skycell",
@@ -148,6 +221,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", default=None, metavar="PATH.mcap", help="record the run to MCAP")
     p.set_defaults(func=cmd_up)
 
+    p = sub.add_parser("train", help="train a method through the in-process swarm")
+    _scenario_args(p)
+    p.add_argument("--method", choices=["cmad", "mad", "maddpg"], default="cmad")
+    p.add_argument("--episodes", type=int, default=None, help="default: the scenario's")
+    p.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help="checkpoint and curves folder; an existing one resumes",
+    )
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("eval", help="evaluate trained agents over R runs in one batch")
+    _scenario_args(p, default=None)
+    p.add_argument("--checkpoint", default=None, metavar="DIR")
+    p.add_argument(
+        "--method",
+        choices=["random", "hover"],
+        default=None,
+        help="evaluate a fixed policy instead of a checkpoint",
+    )
+    p.add_argument("--runs", type=int, default=20)
+    p.add_argument(
+        "--eval-seed",
+        type=int,
+        default=None,
+        help="run r is seeded EVAL_SEED + r (default: scenario seed + 1000000)",
+    )
+    p.add_argument("--device", default="cpu", help="torch device for inference")
+    p.set_defaults(func=cmd_eval)
+
     for module in PLUGIN_COMMANDS:
         importlib.import_module(module).register(sub)
     return parser
@@ -161,6 +265,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"skycell: error: {exc}", file=sys.stderr)
         return 2
+    except Exception as exc:
+        from skycell.agent.checkpoint import CheckpointError
+
+        if isinstance(exc, CheckpointError):
+            print(f"skycell: error: {exc}", file=sys.stderr)
+            return 2
+        raise
     except KeyboardInterrupt:
         print("skycell: interrupted", file=sys.stderr)
         return 130

@@ -64,8 +64,13 @@ def run_local(
     record_trajectory: bool = False,
     on_step: Callable[[Coordinator, StepInfo], None] | None = None,
     recorder: Recorder | None = None,
+    first_episode: int = 0,
+    n_episodes: int | None = None,
 ) -> SwarmRun:
-    """Run `scenario.episodes` episodes of `scenario.world.steps` steps in this process.
+    """Run episodes `first_episode` .. `first_episode + n_episodes - 1` (default: all of
+    `scenario.episodes`) of `scenario.world.steps` steps in this process. Episode numbers
+    key the world's random streams, so a training run resumed at episode k sees exactly the
+    episodes an uninterrupted one would.
 
     With a `recorder` (hub/recorder.py) the hub records what it would see over Zenoh: every
     observation it sends and action it gets (the very bytes), each step's world, and the
@@ -108,15 +113,18 @@ def run_local(
             recorder.message(key, payload)
             hub_ep.publish(key, payload)
     world = World(scenario.world, seeds=[scenario.seed])
+    if n_episodes is None:
+        n_episodes = scenario.episodes - first_episode
     hub = Coordinator(
         world,
-        scenario.episodes,
+        first_episode + n_episodes,
         hub_send,
         topology_for(policies[0]),
         prefix=prefix,
         rejects=rejects,
         on_step=step_hook,
     )
+    world.episode = hub.episode = first_episode - 1
     on_action = hub.on_action
     if recorder is not None:
 

@@ -7,6 +7,8 @@ come from the agents' own ledgers of what they sent, merged, and sit beside the 
 
 from __future__ import annotations
 
+import time
+from pathlib import Path
 from typing import Any
 
 from tqdm import tqdm
@@ -20,7 +22,8 @@ def overhead_figures(
     ledger: Ledger, n_agents: int, steps: int, sends: str, max_neighbours: int
 ) -> dict[str, Any]:
     """Overhead totals, per UAV per step, and the paper's bound beside them: U_L is the UAV
-    and its at most K neighbours, U_G the whole fleet."""
+    and its at most K neighbours, U_G the whole fleet. `steps` counts exchanges: every
+    observation, the episode's step 0 and its last one included."""
     tot = ledger.totals()
     per_uav_step = tot["payload_bits"] / (n_agents * steps) if steps and n_agents else 0.0
     messages = tot["messages"]
@@ -60,7 +63,9 @@ def run_up(
     if checkpoint is not None:
         from skycell.agent.checkpoint import load_checkpoint
 
-        policies = load_checkpoint(checkpoint, expect_method=scenario.method, n_agents=n)
+        policies = load_checkpoint(checkpoint, expect_method=scenario.method, n_agents=n).policies(
+            scenario.agent
+        )
         for p in policies:
             p.learning = learn
     total = scenario.episodes * (scenario.world.steps + 1)
@@ -71,18 +76,63 @@ def run_up(
         disable=not progress,
         leave=False,
     )
-    run = run_local(scenario, policies=policies, on_step=lambda hub, info: bar.update(1))
-    bar.close()
-    return summarise_run(
-        scenario,
-        run.hub.counters,
-        run.ledger,
-        run.wall_s,
-        policies[0].sends,
-        missed_telemetry=sum(a.counters.missed_telemetry for a in run.agents),
-        rejected=run.rejects.total,
-        transport="local",
+    recorder = open_recorder(scenario, log, "local")
+    try:
+        run = run_local(
+            scenario,
+            policies=policies,
+            on_step=lambda hub, info: bar.update(1),
+            recorder=recorder,
+        )
+        bar.close()
+        out = summarise_run(
+            scenario,
+            run.hub.counters,
+            run.ledger,
+            run.wall_s,
+            policies[0].sends,
+            missed_telemetry=sum(a.counters.missed_telemetry for a in run.agents),
+            rejected=run.rejects.total,
+            transport="local",
+        )
+        if recorder is not None:
+            out["log"] = str(recorder.path)
+            recorder.close(out)
+        return out
+    finally:
+        if recorder is not None:
+            recorder.close()
+
+
+def default_log_path(root: str | Path = "runs") -> Path:
+    """runs/<UTC timestamp>/run.mcap (a suffix keeps two runs of one second apart)."""
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+    folder = Path(root) / stamp
+    n = 1
+    while (folder / "run.mcap").exists():
+        n += 1
+        folder = Path(root) / f"{stamp}-{n}"
+    return folder / "run.mcap"
+
+
+def open_recorder(scenario: Scenario, log: str | Path | None, transport: str):
+    """The run's MCAP Recorder (hub/recorder.py), or None when `log` is None (--no-log).
+
+    `log` "auto" records to default_log_path(). SIGTERM/SIGINT then close the file properly.
+    Both transports' hubs open theirs here."""
+    if log is None:
+        return None
+    from skycell.hub.recorder import Recorder
+
+    path = default_log_path() if str(log) == "auto" else Path(log)
+    rec = Recorder(
+        path,
+        scenario.to_dict(),
+        {"transport": transport, "scenario_source": scenario.source},
+        dt=scenario.world.dt,
     )
+    rec.install_signal_handlers()
+    return rec
 
 
 def summarise_run(
@@ -97,8 +147,9 @@ def summarise_run(
 ) -> dict[str, Any]:
     n = scenario.world.uavs.count
     steps = counters.world_steps
+    exchanges = steps + counters.episodes_done
     out: dict[str, Any] = combine_episodes(counters.episode_summaries)
-    out.update(overhead_figures(ledger, n, steps, sends, scenario.world.comms.max_neighbours))
+    out.update(overhead_figures(ledger, n, exchanges, sends, scenario.world.comms.max_neighbours))
     out.update(
         agents=n,
         method=scenario.method,

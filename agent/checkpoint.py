@@ -1,0 +1,178 @@
+"""Checkpoints: one file per agent, because each agent is its own process and loads only its own.
+
+A file (`agent-007.pt`, a `torch.save` of a plain dict, loadable with `weights_only=True`)
+holds what resumes or evaluates a learner bit-for-bit: weights, target weights, optimiser
+state, counters (env steps, gradient steps, episode, epsilon / noise) and RNG states, but not
+the replay buffer (10,000 transitions x 8 agents would dwarf the weights, and evaluation
+never needs it). Alongside: method, state size, number of agents, the agent's seed, the
+learners' hyperparameters, the scenario and the command line that trained it, so a checkpoint
+explains itself and a mismatched one is refused with the reason.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from skycell.agent.config import AgentConfig
+from skycell.agent.methods import ALIASES, make_policy
+from skycell.agent.policy import Policy
+from skycell.protocol.config import from_mapping, to_mapping
+
+FORMAT = "skycell-agent-checkpoint"
+VERSION = 1
+_NAME = re.compile(r"^agent-(\d+)\.pt$")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, damaged, or does not fit what the caller runs."""
+
+
+def agent_file(directory: str | Path, agent_id: int) -> Path:
+    return Path(directory) / f"agent-{agent_id:03d}.pt"
+
+
+def policy_state(policy: Policy, scenario: dict, command: str) -> dict[str, Any]:
+    learner = getattr(policy, "learner", None)
+    cfg = getattr(policy, "cfg", None)
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        "method": policy.method,
+        "agent_id": policy.agent_id,
+        "n_agents": policy.n_agents,
+        "seed": policy.seed,
+        "state_size": int(getattr(policy, "state_size", 0)),
+        "learner": learner.learner_state() if learner is not None else {},
+        "hyperparameters": to_mapping(cfg) if cfg is not None else {},
+        "scenario": scenario,
+        "command": command,
+        "torch": str(torch.__version__),
+    }
+
+
+def save_checkpoint(
+    directory: str | Path, policies: Sequence[Policy], scenario: dict, command: str
+) -> list[Path]:
+    """Write one file per policy (written to a temporary name, then renamed, so a crash never
+    leaves a half-written checkpoint that loads)."""
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for p in policies:
+        path = agent_file(d, p.agent_id)
+        tmp = path.with_suffix(".pt.tmp")
+        torch.save(policy_state(p, scenario, command), tmp)
+        tmp.replace(path)
+        paths.append(path)
+    return paths
+
+
+@dataclass
+class Checkpoint:
+    directory: Path
+    method: str
+    n_agents: int
+    state_size: int
+    agents: dict[int, dict[str, Any]]
+
+    @property
+    def scenario(self) -> dict:
+        return next(iter(self.agents.values()))["scenario"]
+
+    @property
+    def command(self) -> str:
+        return next(iter(self.agents.values()))["command"]
+
+    def config(self) -> AgentConfig:
+        hyper = next(iter(self.agents.values()))["hyperparameters"]
+        return from_mapping(AgentConfig, hyper) if hyper else AgentConfig()
+
+    def policy(self, agent_id: int, cfg: AgentConfig | None = None) -> Policy:
+        """Agent `agent_id`'s policy with its learner state restored (learning off). `cfg`
+        defaults to the hyperparameters it was trained with."""
+        if agent_id not in self.agents:
+            raise CheckpointError(
+                f"{self.directory}: no checkpoint for agent {agent_id} (has {sorted(self.agents)})"
+            )
+        st = self.agents[agent_id]
+        pol = make_policy(self.method, agent_id, self.n_agents, st["seed"], cfg or self.config())
+        if getattr(pol, "state_size", 0) != self.state_size:
+            raise CheckpointError(
+                f"{self.directory}: state size differs: checkpoint {self.state_size}, "
+                f"this configuration builds {pol.state_size}"
+            )
+        learner = getattr(pol, "learner", None)
+        if learner is not None:
+            learner.load_learner_state(st["learner"])
+        return pol
+
+    def policies(self, cfg: AgentConfig | None = None) -> list[Policy]:
+        return [self.policy(j, cfg) for j in sorted(self.agents)]
+
+
+def _read(path: Path) -> dict[str, Any]:
+    try:
+        st = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any failure to read is the same to the user
+        raise CheckpointError(f"{path}: not a readable checkpoint ({exc})") from exc
+    if not isinstance(st, dict) or st.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a skycell agent checkpoint")
+    if st.get("version") != VERSION:
+        raise CheckpointError(f"{path}: checkpoint version {st.get('version')}, need {VERSION}")
+    return st
+
+
+def load_checkpoint(
+    directory: str | Path,
+    expect_method: str | None = None,
+    n_agents: int | None = None,
+    state_size: int | None = None,
+    agents: Sequence[int] | None = None,
+) -> Checkpoint:
+    """Read the files in `directory` (all of them, or only `agents`: an agent process reads
+    its own) and refuse, naming what differs, a method, fleet size or state size other than
+    expected, or a set of files that disagree among themselves."""
+    d = Path(directory)
+    if not d.is_dir():
+        raise CheckpointError(f"{d}: no such checkpoint directory")
+    if agents is None:
+        files = sorted(p for p in d.iterdir() if _NAME.match(p.name))
+    else:
+        files = [agent_file(d, j) for j in agents]
+        missing = [str(f.name) for f in files if not f.is_file()]
+        if missing:
+            raise CheckpointError(f"{d}: missing {', '.join(missing)}")
+    if not files:
+        raise CheckpointError(f"{d}: holds no agent-NNN.pt files")
+    states = {}
+    for f in files:
+        st = _read(f)
+        states[int(st["agent_id"])] = st
+    first = states[min(states)]
+    for j, st in states.items():
+        for key in ("method", "n_agents", "state_size"):
+            if st[key] != first[key]:
+                raise CheckpointError(
+                    f"{d}: files disagree on {key}: agent {min(states)} has {first[key]!r}, "
+                    f"agent {j} has {st[key]!r}"
+                )
+    ck = Checkpoint(d, first["method"], first["n_agents"], first["state_size"], states)
+    problems = []
+    if expect_method is not None and ALIASES.get(expect_method, expect_method) != ck.method:
+        problems.append(f"method: checkpoint has {ck.method!r}, expected {expect_method!r}")
+    if n_agents is not None and n_agents != ck.n_agents:
+        problems.append(f"number of agents: checkpoint has {ck.n_agents}, expected {n_agents}")
+    if state_size is not None and state_size != ck.state_size:
+        problems.append(f"state size: checkpoint has {ck.state_size}, expected {state_size}")
+    if problems:
+        raise CheckpointError(f"{d}: checkpoint does not fit: " + "; ".join(problems))
+    if agents is None and sorted(states) != list(range(ck.n_agents)):
+        have = sorted(states)
+        raise CheckpointError(f"{d}: {ck.n_agents} agents expected, files for agents {have}")
+    return ck

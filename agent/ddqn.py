@@ -1,0 +1,216 @@
+"""Double DQN for one UAV (paper Sec. IV-C, Alg. 1, Table 3; SPEC 4.1), top to bottom.
+
+The learner is observation-agnostic: it takes state vectors and scalar rewards; building them
+from messages is `state.py` and `reward.py`, wiring them per method is `methods.py`.
+
+Decisions the paper leaves open, settled here:
+- A transition is stored with `terminal` True only when the UAV died (no bootstrap). The end
+  of an episode by step count is a truncation: stored with terminal False, so the target
+  bootstraps from s' like any other step.
+- Learning waits until the buffer holds `learning_starts` (>= one minibatch) transitions; then
+  one gradient step every `train_every` stored transitions.
+- The target network is copied from the online one after exactly every `target_period`
+  gradient steps (the paper's "every 100th time-step"; counting gradient steps rather than
+  environment steps keeps the copy aligned with learning even before learning starts).
+- Epsilon is linear in the episode index: eps_start in episode 0, eps_end in episode
+  `episodes - 1` and after, constant within an episode.
+- Network weights use PyTorch's default Linear init, drawn from a torch.Generator seeded from
+  the agent's seed, so two agents with the same seed start bit-identical; replay sampling and
+  epsilon draws use numpy Generators derived from the same seed. torch runs on fixed threads
+  (`torch_threads`): a different thread count may change reduction order, hence the bits.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from skycell.agent.config import DDQNConfig
+from skycell.agent.replay import ReplayBuffer
+
+
+def seed_streams(seed: int, agent_id: int, n: int) -> list[int]:
+    """`n` independent 63-bit seeds for one agent. The runtime may hand every agent the run's
+    seed, so the agent id is mixed in: agents of one run never share a stream."""
+    ss = np.random.SeedSequence([int(seed) & 0xFFFFFFFFFFFFFFFF, int(agent_id)])
+    return [int(s) for s in ss.generate_state(n, dtype=np.uint64) >> np.uint64(1)]
+
+
+def init_linear_(layer: nn.Linear, gen: torch.Generator) -> None:
+    """PyTorch's default Linear init (kaiming_uniform with a = sqrt(5), i.e. U(+-1/sqrt(fan_in))
+    for weights and bias), drawn from `gen` instead of the global RNG."""
+    bound = 1.0 / math.sqrt(layer.in_features)
+    with torch.no_grad():
+        nn.init.uniform_(layer.weight, -bound, bound, generator=gen)
+        nn.init.uniform_(layer.bias, -bound, bound, generator=gen)
+
+
+def mlp(sizes: list[int], gen: torch.Generator, out_act: nn.Module | None = None) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        lin = nn.Linear(sizes[i], sizes[i + 1])
+        init_linear_(lin, gen)
+        layers.append(lin)
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    if out_act is not None:
+        layers.append(out_act)
+    return nn.Sequential(*layers)
+
+
+class QNetwork(nn.Module):
+    def __init__(self, state_size: int, n_actions: int, hidden: tuple[int, ...], gen):
+        super().__init__()
+        self.net = mlp([state_size, *hidden, n_actions], gen)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+def linear_schedule(start: float, end: float, episodes: int, episode: int) -> float:
+    if episodes <= 1:
+        return end
+    frac = min(1.0, max(0, episode) / (episodes - 1))
+    return start + frac * (end - start)
+
+
+def double_dqn_target(
+    q_online: nn.Module,
+    q_target: nn.Module,
+    reward: torch.Tensor,
+    next_state: torch.Tensor,
+    terminal: torch.Tensor,
+    gamma: float,
+) -> torch.Tensor:
+    """y = r + gamma (1 - terminal) Q_target(s', argmax_a Q_online(s', a))."""
+    with torch.no_grad():
+        a_max = q_online(next_state).argmax(dim=1, keepdim=True)
+        q_next = q_target(next_state).gather(1, a_max).squeeze(1)
+        return reward + gamma * (1.0 - terminal) * q_next
+
+
+class DDQN:
+    """One agent's Double-DQN learner: networks, optimiser, replay and schedules."""
+
+    def __init__(
+        self, state_size: int, n_actions: int, cfg: DDQNConfig, seed: int, agent_id: int = 0
+    ):
+        cfg.validate()
+        self.cfg = cfg
+        self.state_size = state_size
+        self.n_actions = n_actions
+        torch.set_num_threads(cfg.torch_threads)
+        self.device = torch.device(cfg.device)
+        s_torch, s_replay, s_explore = seed_streams(seed, agent_id, 3)
+        self.torch_gen = torch.Generator().manual_seed(s_torch)
+        self.q = QNetwork(state_size, n_actions, cfg.hidden, self.torch_gen).to(self.device)
+        self.q_target = QNetwork(state_size, n_actions, cfg.hidden, self.torch_gen).to(self.device)
+        self.q_target.load_state_dict(self.q.state_dict())
+        self.optimizer = torch.optim.RMSprop(
+            self.q.parameters(), lr=cfg.lr, alpha=cfg.rms_alpha, eps=cfg.rms_eps
+        )
+        self.replay = ReplayBuffer(
+            cfg.buffer_size,
+            {
+                "state": ((state_size,), np.float32),
+                "action": ((), np.int64),
+                "reward": ((), np.float32),
+                "next_state": ((state_size,), np.float32),
+                "terminal": ((), np.float32),
+            },
+            np.random.default_rng(s_replay),
+        )
+        self.explore_rng = np.random.default_rng(s_explore)
+        self.env_steps = 0  # transitions stored
+        self.grad_steps = 0
+        self.episode = 0  # completed training episodes: drives epsilon
+        self.last_loss = float("nan")
+
+    # ------------------------------------------------------------ acting
+    @property
+    def epsilon(self) -> float:
+        c = self.cfg
+        return linear_schedule(c.eps_start, c.eps_end, c.episodes, self.episode)
+
+    def greedy(self, state: np.ndarray) -> int:
+        with torch.no_grad():
+            x = torch.as_tensor(state, dtype=torch.float32, device=self.device)
+            return int(self.q(x[None]).argmax(dim=1).item())
+
+    def act(self, state: np.ndarray, explore: bool) -> int:
+        """Epsilon-greedy when `explore`, greedy from the online net otherwise. The uniform
+        draw is made every exploring step, so the random stream does not depend on Q."""
+        if explore and self.explore_rng.random() < self.epsilon:
+            return int(self.explore_rng.integers(self.n_actions))
+        return self.greedy(state)
+
+    # ------------------------------------------------------------ learning
+    def observe(self, state, action: int, reward: float, next_state, terminal: bool) -> bool:
+        """Store one transition, then take a gradient step when due. True if it learned."""
+        self.replay.add(
+            state=state,
+            action=action,
+            reward=reward,
+            next_state=next_state,
+            terminal=float(terminal),
+        )
+        self.env_steps += 1
+        if len(self.replay) >= self.cfg.learning_starts and (
+            self.env_steps % self.cfg.train_every == 0
+        ):
+            self.update(self.replay.sample(self.cfg.batch_size))
+            return True
+        return False
+
+    def update(self, batch: dict[str, np.ndarray]) -> float:
+        """One gradient step on a minibatch (numpy arrays, as `ReplayBuffer.sample` gives)."""
+        dev = self.device
+        s = torch.as_tensor(batch["state"], device=dev)
+        a = torch.as_tensor(batch["action"], device=dev)
+        r = torch.as_tensor(batch["reward"], device=dev)
+        s2 = torch.as_tensor(batch["next_state"], device=dev)
+        term = torch.as_tensor(batch["terminal"], device=dev)
+        y = double_dqn_target(self.q, self.q_target, r, s2, term, self.cfg.gamma)
+        q_sa = self.q(s).gather(1, a[:, None]).squeeze(1)
+        loss = nn.functional.mse_loss(q_sa, y)
+        self.optimizer.zero_grad()
+        loss.backward()
+        self.optimizer.step()
+        self.grad_steps += 1
+        if self.grad_steps % self.cfg.target_period == 0:
+            self.q_target.load_state_dict(self.q.state_dict())
+        self.last_loss = float(loss.detach())
+        return self.last_loss
+
+    def end_episode(self) -> None:
+        self.episode += 1
+
+    # ------------------------------------------------------------ checkpoints
+    def learner_state(self) -> dict:
+        """Everything but the replay: weights, optimiser, counters and RNG states."""
+        return {
+            "q": self.q.state_dict(),
+            "q_target": self.q_target.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "env_steps": self.env_steps,
+            "grad_steps": self.grad_steps,
+            "episode": self.episode,
+            "epsilon": self.epsilon,
+            "torch_rng": self.torch_gen.get_state(),
+            "replay_rng": self.replay.rng.bit_generator.state,
+            "explore_rng": self.explore_rng.bit_generator.state,
+        }
+
+    def load_learner_state(self, st: dict) -> None:
+        self.q.load_state_dict(st["q"])
+        self.q_target.load_state_dict(st["q_target"])
+        self.optimizer.load_state_dict(st["optimizer"])
+        self.env_steps = int(st["env_steps"])
+        self.grad_steps = int(st["grad_steps"])
+        self.episode = int(st["episode"])
+        self.torch_gen.set_state(st["torch_rng"])
+        self.replay.rng.bit_generator.state = st["replay_rng"]
+        self.explore_rng.bit_generator.state = st["explore_rng"]

@@ -1,0 +1,209 @@
+"""MADDPG for one UAV, decentralised execution *and* decentralised training (SPEC 4.3).
+
+Liu et al. 2020 as the CMAD-DDQN paper uses it: fixed altitude, 2D continuous action
+(heading in [0, 2 pi), distance in [0, max_distance]), an actor per agent on its own
+observation, a centralised critic per agent on every agent's observation and action.
+
+Each agent is its own process, so "centralised" here means "built from global telemetry":
+- every agent's observation is rebuilt from the telemetry table (state.maddpg_joint_obs);
+- every other agent's action is the (heading, distance) it reported in `Telemetry.last_action`.
+
+The critic target needs the other agents' *next* actions, a'_k = mu'_k(o'_k), but a
+decentralised agent does not hold their (target) actors. Our choice: use the actions they
+actually took at the next step (reported in the telemetry one step later), so a transition is
+stored one step late; the agent's own next action is its own target actor on its own next
+observation, as in MADDPG. The others' taken actions carry their exploration noise: this is a
+sampled, on-behaviour estimate of their policies rather than the target policies (Lowe et al.
+2017 Sec. 4.2 infer others' policies; we use the samples directly). The episode's last
+(truncated) transition has no next action from anyone: there we hold the others' last actions.
+
+Actions enter the critic as (cos heading, sin heading, distance / max_distance): the heading
+is circular, so 0 and 2 pi must look the same. The actor's tanh output u in [-1, 1]^2 maps to
+heading = pi (u0 + 1) and distance = max_distance (u1 + 1) / 2; exploration adds Gaussian noise
+in u space (clipped to [-1, 1]), its std linear in the episode index.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from skycell.agent.config import MADDPGConfig
+from skycell.agent.ddqn import linear_schedule, mlp, seed_streams
+from skycell.agent.replay import ReplayBuffer
+
+ACTION_FEATURES = 3  # cos heading, sin heading, distance / max_distance
+TWO_PI = 2.0 * math.pi
+
+
+def u_to_heading_distance(u: np.ndarray, max_distance: float) -> tuple[float, float]:
+    heading = math.fmod(math.pi * (float(u[0]) + 1.0), TWO_PI)
+    distance = max_distance * (float(u[1]) + 1.0) / 2.0
+    return heading, min(max(distance, 0.0), max_distance)
+
+
+def encode_action(heading, distance, max_distance: float) -> np.ndarray:
+    """(heading, distance) -> critic features (..., 3), numpy."""
+    heading = np.asarray(heading, dtype=np.float64)
+    distance = np.asarray(distance, dtype=np.float64)
+    return np.stack([np.cos(heading), np.sin(heading), distance / max_distance], axis=-1)
+
+
+def encode_u(u: torch.Tensor) -> torch.Tensor:
+    """The actor's tanh output (B, 2) -> critic features (B, 3), differentiably."""
+    heading = math.pi * (u[:, 0] + 1.0)
+    return torch.stack([torch.cos(heading), torch.sin(heading), (u[:, 1] + 1.0) / 2.0], dim=1)
+
+
+def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
+    with torch.no_grad():
+        for t, o in zip(target.parameters(), online.parameters(), strict=True):
+            t.mul_(1.0 - tau).add_(o, alpha=tau)
+
+
+class MADDPG:
+    """Agent `agent_id`'s actor, centralised critic, their targets, optimisers and replay."""
+
+    def __init__(self, obs_size: int, n_agents: int, agent_id: int, cfg: MADDPGConfig, seed: int):
+        cfg.validate()
+        self.cfg = cfg
+        self.obs_size = obs_size
+        self.n_agents = n_agents
+        self.agent_id = agent_id
+        torch.set_num_threads(cfg.torch_threads)
+        self.device = torch.device(cfg.device)
+        s_torch, s_replay, s_noise = seed_streams(seed, agent_id, 3)
+        self.torch_gen = torch.Generator().manual_seed(s_torch)
+        self.critic_in = n_agents * (obs_size + ACTION_FEATURES)
+        a_sizes = [obs_size, *cfg.actor_hidden, 2]
+        c_sizes = [self.critic_in, *cfg.critic_hidden, 1]
+        g = self.torch_gen
+        self.actor = mlp(a_sizes, g, nn.Tanh()).to(self.device)
+        self.actor_target = mlp(a_sizes, g, nn.Tanh()).to(self.device)
+        self.critic = mlp(c_sizes, g).to(self.device)
+        self.critic_target = mlp(c_sizes, g).to(self.device)
+        self.actor_target.load_state_dict(self.actor.state_dict())
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
+        u, d = n_agents, obs_size
+        self.replay = ReplayBuffer(
+            cfg.buffer_size,
+            {
+                "obs": ((u, d), np.float32),
+                "act": ((u, ACTION_FEATURES), np.float32),
+                "reward": ((), np.float32),
+                "next_obs": ((u, d), np.float32),
+                "next_act": ((u, ACTION_FEATURES), np.float32),  # own slot: recomputed
+                "terminal": ((), np.float32),
+            },
+            np.random.default_rng(s_replay),
+        )
+        self.noise_rng = np.random.default_rng(s_noise)
+        self.env_steps = 0
+        self.grad_steps = 0
+        self.episode = 0
+        self.last_losses = (float("nan"), float("nan"))
+
+    @property
+    def noise_std(self) -> float:
+        c = self.cfg
+        return linear_schedule(c.noise_start, c.noise_end, c.episodes, self.episode)
+
+    def act_u(self, obs: np.ndarray, explore: bool) -> np.ndarray:
+        """The actor's output in [-1, 1]^2, with exploration noise when `explore`."""
+        with torch.no_grad():
+            x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+            u = self.actor(x[None])[0].cpu().numpy().astype(np.float64)
+        if explore:
+            u = np.clip(u + self.noise_rng.normal(0.0, self.noise_std, size=2), -1.0, 1.0)
+        return u
+
+    def critic_input(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """(B, U, D) observations and (B, U, 3) actions -> (B, U (D + 3)): every agent's."""
+        b = obs.shape[0]
+        return torch.cat([obs.reshape(b, -1), act.reshape(b, -1)], dim=1)
+
+    def observe(self, obs, act, reward, next_obs, next_act, terminal: bool) -> bool:
+        self.replay.add(
+            obs=obs,
+            act=act,
+            reward=reward,
+            next_obs=next_obs,
+            next_act=next_act,
+            terminal=float(terminal),
+        )
+        self.env_steps += 1
+        if len(self.replay) >= self.cfg.learning_starts and (
+            self.env_steps % self.cfg.train_every == 0
+        ):
+            self.update(self.replay.sample(self.cfg.batch_size))
+            return True
+        return False
+
+    def update(self, batch: dict[str, np.ndarray]) -> tuple[float, float]:
+        dev, i, c = self.device, self.agent_id, self.cfg
+        obs = torch.as_tensor(batch["obs"], device=dev)
+        act = torch.as_tensor(batch["act"], device=dev)
+        r = torch.as_tensor(batch["reward"], device=dev)
+        obs2 = torch.as_tensor(batch["next_obs"], device=dev)
+        act2 = torch.as_tensor(batch["next_act"], device=dev).clone()
+        term = torch.as_tensor(batch["terminal"], device=dev)
+
+        with torch.no_grad():
+            act2[:, i] = encode_u(self.actor_target(obs2[:, i]))
+            q_next = self.critic_target(self.critic_input(obs2, act2)).squeeze(1)
+            y = r + c.gamma * (1.0 - term) * q_next
+        q = self.critic(self.critic_input(obs, act)).squeeze(1)
+        critic_loss = nn.functional.mse_loss(q, y)
+        self.critic_opt.zero_grad()
+        critic_loss.backward()
+        self.critic_opt.step()
+
+        act_pi = act.clone()
+        act_pi[:, i] = encode_u(self.actor(obs[:, i]))
+        actor_loss = -self.critic(self.critic_input(obs, act_pi)).mean()
+        self.actor_opt.zero_grad()
+        actor_loss.backward()
+        self.actor_opt.step()
+
+        soft_update(self.actor_target, self.actor, c.tau)
+        soft_update(self.critic_target, self.critic, c.tau)
+        self.grad_steps += 1
+        self.last_losses = (float(critic_loss.detach()), float(actor_loss.detach()))
+        return self.last_losses
+
+    def end_episode(self) -> None:
+        self.episode += 1
+
+    def learner_state(self) -> dict:
+        return {
+            "actor": self.actor.state_dict(),
+            "actor_target": self.actor_target.state_dict(),
+            "critic": self.critic.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "env_steps": self.env_steps,
+            "grad_steps": self.grad_steps,
+            "episode": self.episode,
+            "noise_std": self.noise_std,
+            "torch_rng": self.torch_gen.get_state(),
+            "replay_rng": self.replay.rng.bit_generator.state,
+            "noise_rng": self.noise_rng.bit_generator.state,
+        }
+
+    def load_learner_state(self, st: dict) -> None:
+        for name in ("actor", "actor_target", "critic", "critic_target"):
+            getattr(self, name).load_state_dict(st[name])
+        self.actor_opt.load_state_dict(st["actor_opt"])
+        self.critic_opt.load_state_dict(st["critic_opt"])
+        self.env_steps = int(st["env_steps"])
+        self.grad_steps = int(st["grad_steps"])
+        self.episode = int(st["episode"])
+        self.torch_gen.set_state(st["torch_rng"])
+        self.replay.rng.bit_generator.state = st["replay_rng"]
+        self.noise_rng.bit_generator.state = st["noise_rng"]

@@ -1,0 +1,224 @@
+"""LoS channel, SINR and association (SPEC 1.1), vectorised over runs, UAVs and users.
+
+Why it is shaped this way: with equal transmit powers and LoS the strongest UAV is the nearest
+(3D) one, so a user needs only two reductions over UAVs, the sum and the maximum of the path
+gains g_ij = d_ij^-alpha; then SINR = g_max / (sum g - g_max + N0 / (beta P)) and only the
+serving link needs a log2. The common factor beta*P is divided out once.
+
+The heavy (runs x UAVs x users) part is computed in float32 tiles of a few runs by a block of
+users, small enough to stay in the CPU cache, optionally on two threads. Every per-user number
+depends only on that run's UAVs and that user (reductions over UAVs run in a fixed order), so
+tiling and threading never change a result: a batch equals its single runs bit for bit.
+
+Dead UAVs get an infinite height: their gain is exactly 0 (no service, no interference).
+
+Coverage-disk model: a user is covered by an alive UAV whose horizontal distance is at most
+h * sqrt(disk_factor^2 - 1); among covering UAVs the nearest (3D) serves it, with rate
+B log2(1 + SINR) of that link, interference included. The interference-free figures always use
+the nearest UAV and SINR = g_max / noise.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from skycell.hub.config import ChannelConfig
+
+CHANNEL_DTYPE = np.float32
+TILE_ELEMENTS = 1 << 16  # runs x UAVs x users per tile, ~0.5 MB per float32 temporary
+THREADS = max(1, min(2, os.cpu_count() or 1))
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _pool() -> ThreadPoolExecutor:
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=THREADS, thread_name_prefix="skycell-channel")
+    return _POOL
+
+
+def db_to_linear(db: float) -> float:
+    return 10.0 ** (db / 10.0)
+
+
+def dbm_to_watt(dbm: float) -> float:
+    return 10.0 ** ((dbm - 30.0) / 10.0)
+
+
+@dataclass(frozen=True)
+class ChannelConstants:
+    """The channel's dB figures converted once to linear units."""
+
+    noise_over_signal: float  # N0 / (beta * P), in units of the path gain d^-alpha
+    threshold: float  # linear SINR threshold
+    alpha: float
+    bandwidth: float
+    model: str
+    disk_k2: float  # (disk_factor^2 - 1)
+
+    @staticmethod
+    def from_config(cfg: ChannelConfig) -> ChannelConstants:
+        p = dbm_to_watt(cfg.tx_power_dbm)
+        n0 = dbm_to_watt(cfg.noise_dbm)
+        return ChannelConstants(
+            noise_over_signal=n0 / (cfg.beta * p),
+            threshold=db_to_linear(cfg.sinr_threshold_db),
+            alpha=cfg.path_loss_exponent,
+            bandwidth=cfg.bandwidth_hz,
+            model=cfg.model,
+            disk_k2=cfg.disk_factor * cfg.disk_factor - 1.0,
+        )
+
+
+@dataclass
+class ChannelResult:
+    """Per user (R, N): who serves it (-1: nobody), that link's SINR (float32) and rate; the
+    nearest UAV and its interference-free connectivity. Per UAV (R, U): the connectivity score,
+    the interference-free score and the served rate (bit/s)."""
+
+    serving: np.ndarray
+    sinr: np.ndarray
+    rate: np.ndarray
+    nearest: np.ndarray
+    free_connected: np.ndarray
+    score: np.ndarray
+    score_free: np.ndarray
+    uav_rate: np.ndarray
+
+
+def compute_channel(
+    user_xy: np.ndarray, pos: np.ndarray, alive: np.ndarray, k: ChannelConstants
+) -> ChannelResult:
+    """The channel of every run; user_xy (R, N, 2), pos (R, U, 3), alive (R, U)."""
+    R, N, _ = user_xy.shape
+    U = pos.shape[1]
+    dt = CHANNEL_DTYPE
+    p = pos.astype(dt)
+    h = np.where(alive, p[..., 2], dt(np.inf))
+    h2 = (h * h)[:, :, None]
+    px = np.ascontiguousarray(p[..., 0])[:, :, None]
+    py = np.ascontiguousarray(p[..., 1])[:, :, None]
+    rad2 = np.where(alive, p[..., 2] * p[..., 2] * dt(k.disk_k2), dt(-1.0))[:, :, None]
+    itype = np.uint8 if U < 255 else np.uint16
+    weight = (U - np.arange(U)).astype(itype)[None, :, None]  # lower id wins ties
+    noise = dt(k.noise_over_signal)
+    thr = dt(k.threshold)
+    disk = k.model == "disk"
+    free_model = k.model == "interference-free"
+
+    serving = np.empty((R, N), np.int64)
+    nearest = np.empty((R, N), np.int64)
+    sinr_out = np.empty((R, N), dt)
+    rate_out = np.empty((R, N), dt)
+    free_out = np.empty((R, N), bool)
+    score = np.zeros((R, U), np.int64)
+    score_free = np.zeros((R, U), np.int64)
+    uav_rate = np.zeros((R, U))
+
+    def first_max(g: np.ndarray, gm: np.ndarray) -> np.ndarray:
+        # argmax over the UAV axis without np.argmax (slow on a middle axis): the largest
+        # weight U - j among the maxima is the lowest id j.
+        eq = np.equal(g, gm[:, None, :]).view(np.uint8)
+        return U - np.multiply(eq, weight, dtype=itype).max(axis=1).astype(np.int64)
+
+    def tile(r0: int, r1: int, n0: int, n1: int) -> None:
+        ux = user_xy[r0:r1, n0:n1, 0].astype(dt)[:, None, :]
+        uy = user_xy[r0:r1, n0:n1, 1].astype(dt)[:, None, :]
+        dx = np.subtract(ux, px[r0:r1])
+        hd = np.multiply(dx, dx, out=dx)
+        dy = np.subtract(uy, py[r0:r1])
+        hd += np.multiply(dy, dy, out=dy)
+        d2 = np.add(hd, h2[r0:r1], out=dy)
+        if k.alpha == 2.0:
+            g = np.reciprocal(d2, out=d2)
+        else:
+            g = np.power(d2, dt(-k.alpha / 2.0), out=d2)
+        gsum = g.sum(axis=1)
+        gmax = g.max(axis=1)
+        near = first_max(g, gmax)
+        nearest[r0:r1, n0:n1] = near
+        free = gmax / noise > thr
+        free_out[r0:r1, n0:n1] = free
+        if disk:
+            cov = np.less_equal(hd, rad2[r0:r1])
+            cand = np.where(cov, g, dt(-1.0))
+            gserv = cand.max(axis=1)
+            conn = gserv > 0
+            who = first_max(cand, gserv)
+            sinr = gserv / (np.maximum(gsum - gserv, dt(0.0)) + noise)
+            sinr *= conn
+        else:
+            who = near
+            if free_model:
+                sinr = gmax / noise
+            else:
+                sinr = gmax / (np.maximum(gsum - gmax, dt(0.0)) + noise)
+            conn = sinr > thr
+        rate = np.log2(sinr + dt(1.0))
+        rate *= dt(k.bandwidth)
+        rate *= conn
+        sinr_out[r0:r1, n0:n1] = sinr
+        rate_out[r0:r1, n0:n1] = rate
+        serving[r0:r1, n0:n1] = np.where(conn, who, -1)
+        nr = r1 - r0
+        base = (np.arange(nr) * (U + 1))[:, None]
+        # bin U of each run collects the users nobody serves (index -1 -> U)
+        idx = (np.where(conn, who, U) + base).ravel()
+        fidx = (np.where(free, near, U) + base).ravel()
+        m = nr * (U + 1)
+        sc = np.bincount(idx, minlength=m).reshape(nr, U + 1)[:, :U]
+        ur = np.bincount(idx, weights=rate.ravel(), minlength=m).reshape(nr, U + 1)[:, :U]
+        sf = np.bincount(fidx, minlength=m).reshape(nr, U + 1)[:, :U]
+        return r0, r1, sc, ur, sf
+
+    per_run = U * N
+    if per_run >= TILE_ELEMENTS:
+        nb = max(1, TILE_ELEMENTS // U)
+        tiles = [(r, r + 1, n, min(n + nb, N)) for r in range(R) for n in range(0, N, nb)]
+    else:
+        rb = max(1, TILE_ELEMENTS // per_run)
+        tiles = [(r, min(r + rb, R), 0, N) for r in range(0, R, rb)]
+    if len(tiles) > 1 and THREADS > 1:
+        parts = list(_pool().map(lambda t: tile(*t), tiles))
+    else:
+        parts = [tile(*t) for t in tiles]
+    # Per-UAV sums are added in tile order, whatever thread computed them: the user tiling
+    # depends on U and N only, so a run's sums never depend on R.
+    for r0, r1, sc, ur, sf in parts:
+        score[r0:r1] += sc
+        uav_rate[r0:r1] += ur
+        score_free[r0:r1] += sf
+    return ChannelResult(
+        serving, sinr_out, rate_out, nearest, free_out, score, score_free, uav_rate
+    )
+
+
+def per_uav_sums(serving: np.ndarray, U: int, weights: np.ndarray | None = None) -> np.ndarray:
+    """(R, U) count (or weighted sum) of users per serving UAV; -1 entries ignored."""
+    R = serving.shape[0]
+    ok = serving >= 0
+    idx = (serving + (np.arange(R) * U)[:, None])[ok]
+    if weights is None:
+        return np.bincount(idx, minlength=R * U).reshape(R, U)
+    return np.bincount(idx, weights=weights[ok], minlength=R * U).reshape(R, U)
+
+
+def gain_to_sinr_db(sinr: np.ndarray) -> np.ndarray:
+    """SINR in dB for display; 0 linear maps to -inf."""
+    with np.errstate(divide="ignore"):
+        return 10.0 * np.log10(sinr)
+
+
+__all__ = [
+    "ChannelConstants",
+    "ChannelResult",
+    "compute_channel",
+    "db_to_linear",
+    "dbm_to_watt",
+    "per_uav_sums",
+    "gain_to_sinr_db",
+]

@@ -1,0 +1,32 @@
+"""Rotary-wing propulsion power (SPEC 1.3): Zeng, Xu, Zhang 2019, and the paper's printed Eq. 5.
+
+The two differ only in the sign inside the induced-power root: Zeng's model has a minus
+(induced power falls with forward speed); the paper prints a plus. Both are kept so results can
+be compared with the paper's as printed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from skycell.hub.config import EnergyConfig
+
+
+def propulsion_power(speed: np.ndarray | float, cfg: EnergyConfig) -> np.ndarray:
+    """P(V) in watts for horizontal-equivalent speed V (m/s), elementwise."""
+    v = np.asarray(speed, dtype=np.float64)
+    v2 = v * v
+    v0sq = cfg.v0 * cfg.v0
+    blade = cfg.k0 * (1.0 + 3.0 * v2 / (cfg.u_tip * cfg.u_tip))
+    root = np.sqrt(1.0 + v2 * v2 / (4.0 * v0sq * v0sq))
+    sign = -1.0 if cfg.model == "zeng2019" else 1.0
+    induced = cfg.k1 * np.sqrt(np.maximum(root + sign * v2 / (2.0 * v0sq), 0.0))
+    parasite = 0.5 * cfg.k2 * v2 * v
+    return blade + induced + parasite
+
+
+def step_energy(displacement: np.ndarray, dt: float, cfg: EnergyConfig) -> np.ndarray:
+    """Energy (J) of one step of length dt for executed displacements (..., 3)."""
+    d = np.asarray(displacement, dtype=np.float64)
+    speed = np.sqrt(np.einsum("...k,...k->...", d, d)) / dt
+    return dt * propulsion_power(speed, cfg)

@@ -1,0 +1,82 @@
+"""UAV moves (SPEC 1.4): which desired displacements are executed, resolved deterministically.
+
+Rule: a move is rejected (the UAV hovers, executed=False) when its target leaves the box
+[0, width] x [0, height] x [h_min, h_max], when its norm exceeds the largest step
+(max(xy_step, z_step) + 1e-9), or when the target is closer than d_col (3D) to another alive
+UAV. UAVs are resolved in id order, each against the *final* positions of the UAVs already
+resolved and the *current* positions of the rest. Because a hovering UAV stays where it was and
+every accepted target clears everyone's position at the time it is checked, every alive pair is
+still >= d_col apart after the step (by induction from a valid start). Dead UAVs never move and
+take no part in collision checks (they have landed).
+
+Speed: the sequential rule is evaluated in one vectorised pass whenever no target comes within
+d_col of any other UAV's current *or* target position (then the order cannot matter); only the
+runs where some target is contested go through the id-order loop.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from skycell.hub.config import WorldConfig
+
+
+def box_ok(target: np.ndarray, cfg: WorldConfig) -> np.ndarray:
+    """(R, U) bool: targets inside the area and the altitude band."""
+    a = cfg.area
+    x, y, z = target[..., 0], target[..., 1], target[..., 2]
+    return (x >= 0) & (x <= a.width) & (y >= 0) & (y <= a.height) & (z >= a.h_min) & (z <= a.h_max)
+
+
+def max_step(cfg: WorldConfig) -> float:
+    return max(cfg.uavs.xy_step, cfg.uavs.z_step) + 1e-9
+
+
+def resolve_moves(
+    pos: np.ndarray, moves: np.ndarray, alive: np.ndarray, cfg: WorldConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """New positions (R, U, 3) and executed (R, U) for desired displacements `moves`."""
+    moves = np.asarray(moves, dtype=np.float64)
+    if moves.shape != pos.shape:
+        raise ValueError(f"moves must have shape {pos.shape}, got {moves.shape}")
+    target = pos + moves
+    norm2 = np.einsum("ruk,ruk->ru", moves, moves)
+    ms = max_step(cfg)
+    ok = alive & box_ok(target, cfg) & (norm2 <= ms * ms) & np.isfinite(norm2)
+    d2col = cfg.uavs.d_col * cfg.uavs.d_col
+    R, U, _ = pos.shape
+    if U == 1 or d2col == 0.0:
+        return np.where(ok[..., None], target, pos), ok
+    # Contested: j's target within d_col of another alive k's current or target position.
+    eye = np.eye(U, dtype=bool)[None]
+    other = alive[:, None, :] & ~eye
+    dc = target[:, :, None, :] - pos[:, None, :, :]
+    near_cur = np.einsum("rjkc,rjkc->rjk", dc, dc) < d2col
+    dt_ = target[:, :, None, :] - target[:, None, :, :]
+    near_tgt = np.einsum("rjkc,rjkc->rjk", dt_, dt_) < d2col
+    contested = ((near_cur | near_tgt) & other).any(axis=2) & ok
+    new = np.where(ok[..., None], target, pos)
+    executed = ok.copy()
+    runs = np.flatnonzero(contested.any(axis=1))
+    if runs.size:
+        p_new, ex = _sequential(pos[runs], target[runs], ok[runs], alive[runs], d2col)
+        new[runs] = p_new
+        executed[runs] = ex
+    return new, executed
+
+
+def _sequential(
+    pos: np.ndarray, target: np.ndarray, ok: np.ndarray, alive: np.ndarray, d2col: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The id-order rule itself, vectorised over runs only."""
+    cur = pos.copy()
+    executed = np.zeros(ok.shape, dtype=bool)
+    U = pos.shape[1]
+    for j in range(U):
+        d = target[:, j : j + 1, :] - cur
+        clash = (np.einsum("rkc,rkc->rk", d, d) < d2col) & alive
+        clash[:, j] = False
+        accept = ok[:, j] & ~clash.any(axis=1)
+        cur[accept, j] = target[accept, j]
+        executed[:, j] = accept
+    return cur, executed

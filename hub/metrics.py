@@ -1,0 +1,97 @@
+"""Per-run evaluation figures (SPEC 1.2, 1.3, 5), accumulated step by step.
+
+Only steps taken by World.step count (the reset observation is a snapshot, not a step), so an
+episode of T steps has t = T in every average. Jain's index of an all-zero vector is 0 (the
+formula is 0/0 there, and "nobody served" should not read as perfectly fair).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def jain(x: np.ndarray, mask: np.ndarray | None = None, axis: int = -1) -> np.ndarray:
+    """Jain's index (sum x)^2 / (n sum x^2) along `axis`, over the entries where `mask`."""
+    x = np.asarray(x, dtype=np.float64)
+    if mask is None:
+        n = np.float64(x.shape[axis])
+        s, s2 = x.sum(axis=axis), (x * x).sum(axis=axis)
+    else:
+        xm = np.where(mask, x, 0.0)
+        n = mask.sum(axis=axis).astype(np.float64)
+        s, s2 = xm.sum(axis=axis), (xm * xm).sum(axis=axis)
+    denom = n * s2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(denom > 0, s * s / np.where(denom > 0, denom, 1.0), 0.0)
+
+
+def jain_counts(c: np.ndarray) -> np.ndarray:
+    """Jain's index along the last axis of a count array (cheaper than jain on floats)."""
+    f = c.astype(np.float64)
+    s = f.sum(axis=-1)
+    s2 = np.einsum("...i,...i->...", f, f)
+    denom = c.shape[-1] * s2
+    return np.where(denom > 0, s * s / np.where(denom > 0, denom, 1.0), 0.0)
+
+
+class EpisodeMetrics:
+    """Running sums for R runs; `summary()` gives the per-run episode figures."""
+
+    def __init__(self, R: int, U: int, N: int):
+        self.R, self.U, self.N = R, U, N
+        self.reset()
+
+    def reset(self) -> None:
+        R, N = self.R, self.N
+        self.steps = 0
+        self.total_bits = np.zeros(R)
+        self.total_energy = np.zeros(R)
+        self.coverage_sum = np.zeros(R)
+        self.fairness_load_sum = np.zeros(R)
+        self.deaths = np.zeros(R, dtype=np.int64)
+        self.connected_steps = np.zeros((R, N), dtype=np.int32)
+
+    def update(
+        self,
+        rate: np.ndarray,
+        energy: np.ndarray,
+        connected: np.ndarray,
+        score: np.ndarray,
+        alive: np.ndarray,
+        died: np.ndarray,
+        dt: float,
+    ) -> np.ndarray:
+        """Add one step; returns its coverage fraction (R,)."""
+        self.steps += 1
+        self.total_bits += rate.sum(axis=1) * dt
+        self.total_energy += energy.sum(axis=1)
+        cov = connected.mean(axis=1)
+        self.coverage_sum += cov
+        self.fairness_load_sum += jain(score, alive)
+        self.deaths += died.sum(axis=1)
+        self.connected_steps += connected
+        return cov
+
+    def fairness_users(self) -> np.ndarray:
+        if self.steps == 0:
+            return np.zeros(self.R)
+        return jain_counts(self.connected_steps)  # Jain is scale-free: / t changes nothing
+
+    def summary(self) -> dict[str, np.ndarray]:
+        t = max(self.steps, 1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ee = np.where(
+                self.total_energy > 0,
+                self.total_bits / np.where(self.total_energy > 0, self.total_energy, 1.0),
+                0.0,
+            )
+        return {
+            "energy_efficiency_bits_per_joule": ee,
+            "coverage_pct": 100.0 * self.coverage_sum / t,
+            "total_energy_j": self.total_energy.copy(),
+            "total_bits": self.total_bits.copy(),
+            "fairness_users": self.fairness_users(),
+            "fairness_load": self.fairness_load_sum / t,
+            "deaths": self.deaths.copy(),
+            "steps": np.full(self.R, self.steps, dtype=np.int64),
+        }

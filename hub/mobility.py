@@ -1,0 +1,217 @@
+"""Ground-user mobility (SPEC 1.5): static, random walk, random waypoint, Gauss-Markov.
+
+Each model keeps its own state for one user group (a contiguous slice of the world's user
+axis) and moves the group's positions in place. Angles are radians throughout; speeds are
+m/s, displacements speed * dt.
+
+- RW: each step a fresh speed U[0, speed_max] and heading U[0, 2 pi); borders reflect (the
+  position is folded back into the area, so it can never leave it).
+- RWP: destination U(area), speed U[v_min, speed_max]; on arrival (when the remaining distance
+  is within this step's travel) the user stops on its destination and pauses U[0, pause_max]
+  seconds, counted down in whole steps, then leaves for a fresh destination at a fresh speed.
+  v_min > 0 keeps the long-run mean speed from decaying to zero (Yoon et al. 2003).
+- GMM (Camp et al. 2002): x_n = x_{n-1} + s_{n-1} cos d_{n-1} dt (y with sin), then
+  s_n = a s_{n-1} + (1-a) s_mean + sqrt(1-a^2) sigma_s z and likewise d_n. Since angles are
+  circular, d_mean enters as its representative nearest to d_{n-1} (otherwise a heading of
+  6.2 rad pulled towards 0 would swing the long way round). d_mean is the user's initial
+  heading, replaced while within edge_fraction of a side by Camp's edge rule (pointing into
+  the area: 0, pi/2, pi, 3pi/2, diagonals in corners). The speed is clipped to
+  [0, speed_max]; a user that still reaches a border is reflected like RW (heading mirrored).
+
+Randomness: counter-based (hub/rng.py), keyed by (episode, stream of the group, step, user).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from skycell.hub.config import AreaConfig, MobilityConfig
+from skycell.hub.rng import RunRNG, to_uniform_pair
+
+TWO_PI = 2.0 * math.pi
+_F32 = np.float32
+
+
+def cos_sin(angle: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin in float32 (numpy vectorises those; float64 trig here is ~25x slower),
+    returned as float64. A heading good to 1e-7 is ample for a pedestrian."""
+    a = np.ascontiguousarray(angle, dtype=_F32)
+    return np.cos(a).astype(np.float64), np.sin(a).astype(np.float64)
+
+
+def wrap_2pi(a: np.ndarray) -> np.ndarray:
+    """Into [0, 2 pi) (np.mod is slow on float64)."""
+    return a - TWO_PI * np.floor(a * (1.0 / TWO_PI))
+
+
+def reflect_into(v: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray | None]:
+    """Fold coordinates into [0, size] (mirror at the borders); also says who was mirrored an
+    odd number of times (None when nobody left), so a heading can be mirrored too."""
+    outside = (v < 0.0) | (v > size)
+    if not outside.any():
+        return v, None
+    m = np.mod(v, 2.0 * size)
+    folded = np.where(m > size, 2.0 * size - m, m)
+    # mirrored an odd number of times <=> floor(v / size) is odd
+    odd = outside & (np.floor(v / size).astype(np.int64) % 2 != 0)
+    return np.where(outside, folded, v), odd
+
+
+class Mobility:
+    """One group's mobility model; it owns the group's (R, n) positions x, y."""
+
+    def __init__(self, area: AreaConfig, cfg: MobilityConfig, dt: float, stream: int):
+        self.area, self.cfg, self.dt, self.stream = area, cfg, dt, stream
+        self.moves = True
+
+    def reset(self, x: np.ndarray, y: np.ndarray, rng: RunRNG, episode: int) -> None:
+        self.x = np.ascontiguousarray(x, dtype=np.float64)
+        self.y = np.ascontiguousarray(y, dtype=np.float64)
+
+    def step(self, rng: RunRNG, episode: int, step: int) -> None:
+        pass
+
+
+class Static(Mobility):
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        self.moves = False
+
+
+class RandomWalk(Mobility):
+    def step(self, rng, episode, step):
+        n = self.x.shape[1]
+        u1, u2 = rng.uniform_pair(episode, self.stream, step, n)
+        dist = (self.cfg.speed_max * self.dt) * u1
+        c, s = cos_sin(TWO_PI * u2)
+        self.x = reflect_into(self.x + dist * c, self.area.width)[0]
+        self.y = reflect_into(self.y + dist * s, self.area.height)[0]
+
+
+class RandomWaypoint(Mobility):
+    def reset(self, x, y, rng, episode):
+        super().reset(x, y, rng, episode)
+        n = x.shape[1]
+        u1, u2 = rng.uniform_pair(episode, self.stream, 0, 2 * n)
+        self.dest_x = u1[:, :n] * self.area.width
+        self.dest_y = u2[:, :n] * self.area.height
+        self.speed = self._speed(u1[:, n:])
+        self.pause = np.zeros_like(self.speed)
+
+    def _speed(self, u: np.ndarray) -> np.ndarray:
+        lo = self.cfg.rwp_speed_min
+        return lo + (self.cfg.speed_max - lo) * u
+
+    def step(self, rng, episode, step):
+        x, y = self.x, self.y
+        moving = self.pause <= 0.0
+        self.pause = np.where(moving, 0.0, self.pause - self.dt)
+        ex = self.dest_x - x
+        ey = self.dest_y - y
+        dist = np.hypot(ex, ey)
+        travel = self.speed * self.dt
+        arrive = moving & (dist <= travel)
+        go = moving & ~arrive
+        frac = np.where(go, travel / np.where(dist > 0, dist, 1.0), 0.0)
+        self.x = np.where(arrive, self.dest_x, x + frac * ex)
+        self.y = np.where(arrive, self.dest_y, y + frac * ey)
+        runs, items = np.nonzero(arrive)
+        if runs.size:
+            b0 = rng.bits_at(episode, self.stream, step, runs, 2 * items)
+            b1 = rng.bits_at(episode, self.stream, step, runs, 2 * items + 1)
+            ua, ub = to_uniform_pair(b0)
+            uc, ud = to_uniform_pair(b1)
+            self.dest_x[runs, items] = ua * self.area.width
+            self.dest_y[runs, items] = ub * self.area.height
+            self.speed[runs, items] = self._speed(uc)
+            self.pause[runs, items] = ud * self.cfg.rwp_pause_max
+
+
+# Camp's edge rule: mean heading by (left/right, bottom/top) zone code; NaN = not near an edge.
+_EDGE_TABLE = np.full(9, np.nan)
+for _vx in (-1, 0, 1):
+    for _vy in (-1, 0, 1):
+        if _vx or _vy:
+            _EDGE_TABLE[(_vx + 1) * 3 + _vy + 1] = math.atan2(_vy, _vx) % TWO_PI
+
+
+class GaussMarkov(Mobility):
+    def reset(self, x, y, rng, episode):
+        super().reset(x, y, rng, episode)
+        n = x.shape[1]
+        u1, u2 = rng.uniform_pair(episode, self.stream, 0, n)
+        # speed and heading state in float32: half the memory traffic, ample precision
+        self.speed = (u1 * self.cfg.speed_max).astype(_F32)
+        self.dir = (TWO_PI * u2).astype(_F32)
+        self.dir_mean = self.dir.copy()
+        self.cos, self.sin = np.cos(self.dir), np.sin(self.dir)
+
+    def _mean_heading(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        W, H, f = self.area.width, self.area.height, self.cfg.gmm_edge_fraction
+        code = (x >= f * W).view(np.int8) + (x > (1.0 - f) * W).view(np.int8)
+        code *= 3
+        code += (y >= f * H).view(np.int8) + (y > (1.0 - f) * H).view(np.int8)
+        # code = 3 cx + cy with cx 0 left, 1 middle, 2 right (cy: bottom, middle, top); the
+        # inward direction (vx, vy) = (1 - cx, 1 - cy) sits at table index 8 - code.
+        edge = code != 4
+        if not edge.any():
+            return self.dir_mean
+        mean = self.dir_mean.copy()
+        mean[edge] = _EDGE_TABLE[8 - code[edge]]
+        return mean
+
+    def step(self, rng, episode, step):
+        c = self.cfg
+        d = self.speed * self.dt
+        nx, fx = reflect_into(self.x + d * self.cos, self.area.width)
+        ny, fy = reflect_into(self.y + d * self.sin, self.area.height)
+        self.x, self.y = nx, ny
+        f = _F32
+        heading = self.dir
+        if fx is not None:
+            heading = np.where(fx, f(math.pi) - heading, heading)
+        if fy is not None:
+            heading = np.where(fy, -heading, heading)
+        a = c.gmm_alpha
+        q = math.sqrt(max(0.0, 1.0 - a * a))
+        mean = self._mean_heading(nx, ny)
+        diff = mean - heading
+        pull = diff - f(TWO_PI) * np.floor((diff + f(math.pi)) * f(1.0 / TWO_PI))
+        pull *= f(1.0 - a)
+        new_dir = heading + pull
+        if q > 0.0:
+            z0, z1 = _normals(rng.bits(episode, self.stream, step, nx.shape[1]))
+            z0 *= f(q * c.gmm_sigma_speed)
+            z0 += f(a) * self.speed
+            z0 += f((1.0 - a) * c.gmm_speed_mean)
+            self.speed = np.clip(z0, f(0.0), f(c.speed_max), out=z0)
+            z1 *= f(q * c.gmm_sigma_dir)
+            new_dir += z1
+        else:
+            self.speed = np.clip(self.speed, f(0.0), f(c.speed_max))
+        new_dir -= f(TWO_PI) * np.floor(new_dir * f(1.0 / TWO_PI))
+        # a float32 rounding can land exactly on 2 pi: that heading is 0
+        self.dir = np.where(new_dir >= f(TWO_PI), f(0.0), new_dir)
+        self.cos, self.sin = np.cos(self.dir), np.sin(self.dir)
+
+
+def _normals(bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two float32 standard normals per 64-bit hash (Box-Muller); the radius's uniform keeps
+    24 bits, so |z| <= 5.8: tails beyond that matter nothing to a walking speed."""
+    hi = (bits >> np.uint64(40)).astype(_F32)
+    u = (hi + _F32(0.5)) * _F32(1.0 / 16777216.0)
+    lo = (bits & np.uint64(0xFFFFFF)).astype(_F32)
+    ang = (lo + _F32(0.5)) * _F32(TWO_PI / 16777216.0)
+    r = np.sqrt(_F32(-2.0) * np.log(u))
+    c, s = np.cos(ang), np.sin(ang)
+    return r * c, r * s
+
+
+MODELS: dict[str, type[Mobility]] = {
+    "static": Static,
+    "rw": RandomWalk,
+    "rwp": RandomWaypoint,
+    "gmm": GaussMarkov,
+}

@@ -1,0 +1,285 @@
+"""The simulated world for R independent runs at once (SPEC 1, 2).
+
+One step, in this order:
+1. kinematics: desired displacements are executed or rejected (hub/kinematics.py: box, step
+   norm, d_col against other alive UAVs, resolved in id order); dead UAVs stay put.
+2. energy: e = dt * P(V), V = |executed displacement| / dt (hub/energy.py); dead UAVs spend 0.
+3. battery: a UAV whose cumulative energy reaches battery_j dies in this step; it neither
+   serves nor interferes in this step's channel, and stays dead for the rest of the episode.
+4. users move (hub/mobility.py).
+5. channel: SINR, association, rates, and the interference-free connectivity
+   (hub/channel.py); connectivity scores C_j and per-UAV rates.
+6. neighbours: ANR lists (hub/neighbours.py) and the neighbourhood score.
+7. metrics: episode sums (hub/metrics.py).
+
+reset() starts an episode: batteries full, UAVs uniform in the area at the initial altitude,
+at least d_col apart (sequential rejection sampling, in id order), users placed, channel
+computed. Its `energy` is dt * P(0), as if the UAV had hovered the step before, so the first
+reward's energy term is defined; that virtual step is not added to energy_used or the metrics.
+
+Every random number is a pure function of (run seed, episode, stream, step, index)
+(hub/rng.py), so a batch of R runs equals R single-run worlds with the same seeds, bit for bit.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from skycell.hub import channel as ch
+from skycell.hub.config import WorldConfig
+from skycell.hub.energy import propulsion_power
+from skycell.hub.kinematics import resolve_moves
+from skycell.hub.metrics import EpisodeMetrics, jain, jain_counts
+from skycell.hub.mobility import MODELS, Mobility
+from skycell.hub.neighbours import neighbour_lists, neighbourhood_score
+from skycell.hub.placement import place_group
+from skycell.hub.rng import RunRNG
+
+# Stream ids: one per purpose (x 1024 for user groups), so draws never share a counter.
+STREAM_UAV_START = 1
+STREAM_PLACE = 1 << 10
+STREAM_MOVE = 2 << 10
+UAV_START_TRIES = 64
+
+PHASES = ("kinematics", "energy", "mobility", "channel", "neighbours", "metrics")
+
+
+@dataclass
+class StepInfo:
+    """What the world says after a reset or a step; every array has a leading axis of R runs."""
+
+    step: int
+    pos: np.ndarray  # (R, U, 3) m
+    alive: np.ndarray  # (R, U) bool
+    executed: np.ndarray  # (R, U) bool
+    score: np.ndarray  # (R, U) users connected to j (C_j)
+    score_free: np.ndarray  # (R, U) the same, interference-free
+    energy: np.ndarray  # (R, U) J this step
+    energy_used: np.ndarray  # (R, U) J this episode
+    energy_left: np.ndarray  # (R, U) J
+    rate: np.ndarray  # (R, U) bit/s served by j
+    serving: np.ndarray  # (R, N) serving UAV or -1
+    user_pos: np.ndarray  # (R, N, 2) m
+    neighbours: np.ndarray  # (R, U, K) ids, -1 padded, nearest first
+    neighbour_dist: np.ndarray  # (R, U, K) m, inf padded
+    neighbourhood_score: np.ndarray  # (R, U) own + neighbours' scores
+    died: np.ndarray  # (R, U) bool, died in this step
+    coverage: np.ndarray  # (R,) fraction of users connected in this step
+    fairness_free: np.ndarray  # (R,) Jain over users of interference-free coverage so far
+    sinr: np.ndarray = field(repr=False, default=None)  # (R, N) linear SINR of the serving link
+
+
+class World:
+    """R independent runs of the world; run r is driven only by seeds[r]."""
+
+    def __init__(
+        self,
+        cfg: WorldConfig,
+        seeds: Sequence[int],
+        device: str = "cpu",
+        base_dir: str | Path | None = None,
+    ):
+        # The world is numpy on the CPU whatever `device` says (numpy measured faster than
+        # torch here, see hub/channel.py); a GPU learner converts the arrays it needs.
+        del device
+        cfg.validate()
+        for g in cfg.users:
+            g.validate()
+        self.cfg = cfg
+        self.seeds = [int(s) for s in seeds]
+        if not self.seeds:
+            raise ValueError("seeds must name at least one run")
+        self.R, self.U, self.N = len(self.seeds), cfg.uavs.count, cfg.n_users
+        self.K = cfg.comms.max_neighbours
+        self.device = "cpu"
+        self.base_dir = Path(base_dir) if base_dir is not None else None
+        self.rng = RunRNG(self.seeds)
+        self.consts = ch.ChannelConstants.from_config(cfg.channel)
+        self.hover_energy = cfg.dt * float(propulsion_power(0.0, cfg.energy))
+        self.battery_j = cfg.uavs.battery_j
+        self.metrics = EpisodeMetrics(self.R, self.U, self.N)
+        self.episode = -1
+        self.t = 0
+        self.timings = dict.fromkeys(PHASES, 0.0)
+        self._slices: list[tuple[slice, Mobility]] = []
+        a = 0
+        for gi, g in enumerate(cfg.users):
+            model = MODELS[g.mobility](cfg.area, cfg.mobility, cfg.dt, STREAM_MOVE + gi)
+            self._slices.append((slice(a, a + g.count), model))
+            a += g.count
+        self._any_mobile = any(m.moves for _, m in self._slices)
+        self.info: StepInfo | None = None
+
+    # ------------------------------------------------------------------ actions
+    @staticmethod
+    def discrete_moves(index: np.ndarray, cfg: WorldConfig) -> np.ndarray:
+        """(R, U, 3) displacements of the 7 actions (SPEC 1.4): 0 +x, 1 -x, 2 +y, 3 -y, 4 +z,
+        5 -z, 6 hover."""
+        xs, zs = cfg.uavs.xy_step, cfg.uavs.z_step
+        table = np.array(
+            [[xs, 0, 0], [-xs, 0, 0], [0, xs, 0], [0, -xs, 0], [0, 0, zs], [0, 0, -zs], [0, 0, 0]],
+            dtype=np.float64,
+        )
+        idx = np.asarray(index)
+        if np.any((idx < 0) | (idx > 6)):
+            raise ValueError("discrete action indices must be 0..6")
+        return table[idx]
+
+    # ------------------------------------------------------------------ episode
+    def reset(self) -> StepInfo:
+        self.episode += 1
+        self.t = 0
+        cfg, R, U, N = self.cfg, self.R, self.U, self.N
+        self.pos = self._start_positions()
+        self.alive = np.ones((R, U), dtype=bool)
+        self.energy_used = np.zeros((R, U))
+        self.user_xy = np.zeros((R, N, 2))
+        for gi, ((sl, model), g) in enumerate(zip(self._slices, cfg.users, strict=True)):
+            xy = place_group(g, cfg.area, self.rng, self.episode, STREAM_PLACE + gi, self.base_dir)
+            self.user_xy[:, sl] = xy
+            model.reset(xy[..., 0], xy[..., 1], self.rng, self.episode)
+        self.metrics.reset()
+        self.free_steps = np.zeros((R, N), dtype=np.int32)
+        energy = np.full((R, U), self.hover_energy)
+        executed = np.ones((R, U), dtype=bool)
+        died = np.zeros((R, U), dtype=bool)
+        info = self._observe(energy, executed, died, accumulate=False)
+        return info
+
+    def _start_positions(self) -> np.ndarray:
+        """Uniform at the initial altitude, each >= d_col (horizontally, same altitude) from
+        those placed before it: the first of UAV_START_TRIES candidates that fits."""
+        cfg, R, U = self.cfg, self.R, self.U
+        a, d2col = cfg.area, cfg.uavs.d_col**2
+        xy = np.zeros((R, U, 2))
+        for j in range(U):
+            placed = np.zeros(R, dtype=bool)
+            for attempt in range(1000):
+                u = self.rng.uniform(
+                    self.episode, STREAM_UAV_START, j * 1000 + attempt, 2 * UAV_START_TRIES
+                ).reshape(R, UAV_START_TRIES, 2)
+                cand = u * np.array([a.width, a.height])
+                if j:
+                    diff = cand[:, :, None, :] - xy[:, None, :j, :]
+                    fits = (np.einsum("rcjk,rcjk->rcj", diff, diff) >= d2col).all(axis=2)
+                else:
+                    fits = np.ones((R, UAV_START_TRIES), dtype=bool)
+                first = fits.argmax(axis=1)
+                ok = fits.any(axis=1) & ~placed
+                xy[ok, j] = cand[ok, first[ok]]
+                placed |= ok
+                if placed.all():
+                    break
+            else:
+                raise ValueError(
+                    f"cannot place {U} UAVs {cfg.uavs.d_col} m apart in the area (uavs.count)"
+                )
+        z = np.full((R, U, 1), cfg.uavs.initial_altitude)
+        return np.concatenate([xy, z], axis=2)
+
+    def set_positions(
+        self, uav_pos: np.ndarray | None = None, user_pos: np.ndarray | None = None
+    ) -> StepInfo:
+        """Put UAVs (R, U, 3) and/or users (R, N, 2) somewhere and re-observe without a step:
+        for scripted scenarios and hand-checked tests. UAV spacing is the caller's business;
+        mobility state (waypoints, headings) is kept."""
+        if self.info is None:
+            self.reset()
+        if uav_pos is not None:
+            self.pos = np.array(np.broadcast_to(uav_pos, (self.R, self.U, 3)), dtype=np.float64)
+        if user_pos is not None:
+            xy = np.broadcast_to(np.asarray(user_pos, dtype=np.float64), (self.R, self.N, 2))
+            self.user_xy = xy.copy()
+            for sl, model in self._slices:
+                model.x = xy[:, sl, 0].copy()
+                model.y = xy[:, sl, 1].copy()
+        info = self.info
+        return self._observe(info.energy, info.executed, info.died, accumulate=False)
+
+    # ------------------------------------------------------------------ step
+    def step(self, moves: np.ndarray) -> StepInfo:
+        if self.info is None:
+            raise RuntimeError("call reset() before step()")
+        cfg, tm = self.cfg, self.timings
+        t0 = time.perf_counter()
+        moves = np.asarray(moves, dtype=np.float64)
+        new_pos, executed = resolve_moves(self.pos, moves, self.alive, cfg)
+        disp = new_pos - self.pos
+        self.pos = new_pos
+        t1 = time.perf_counter()
+        speed = np.sqrt(np.einsum("ruk,ruk->ru", disp, disp)) / cfg.dt
+        energy = np.where(self.alive, cfg.dt * propulsion_power(speed, cfg.energy), 0.0)
+        self.energy_used = self.energy_used + energy
+        died = self.alive & (self.energy_used >= self.battery_j)
+        self.alive = self.alive & ~died
+        t2 = time.perf_counter()
+        self.t += 1
+        if self._any_mobile:
+            # A fresh array each step, so a StepInfo can keep it without a copy.
+            xy = np.empty_like(self.user_xy)
+            for sl, model in self._slices:
+                if model.moves:
+                    model.step(self.rng, self.episode, self.t)
+                xy[:, sl, 0] = model.x
+                xy[:, sl, 1] = model.y
+            self.user_xy = xy
+        t3 = time.perf_counter()
+        tm["kinematics"] += t1 - t0
+        tm["energy"] += t2 - t1
+        tm["mobility"] += t3 - t2
+        return self._observe(energy, executed, died, accumulate=True)
+
+    def _observe(
+        self, energy: np.ndarray, executed: np.ndarray, died: np.ndarray, accumulate: bool
+    ) -> StepInfo:
+        cfg, tm = self.cfg, self.timings
+        t0 = time.perf_counter()
+        res = ch.compute_channel(self.user_xy, self.pos, self.alive, self.consts)
+        score, score_free, rate = res.score, res.score_free, res.uav_rate
+        t1 = time.perf_counter()
+        nb, nd = neighbour_lists(self.pos, self.alive, cfg.comms.range_m, self.K)
+        nscore = neighbourhood_score(score, nb)
+        t2 = time.perf_counter()
+        connected = res.serving >= 0
+        if accumulate:
+            coverage = self.metrics.update(rate, energy, connected, score, self.alive, died, cfg.dt)
+            self.free_steps += res.free_connected
+            fairness_free = jain_counts(self.free_steps)  # Jain is scale-free: / t changes nothing
+        else:
+            coverage = connected.mean(axis=1)
+            fairness_free = jain(res.free_connected.astype(np.float64))
+        t3 = time.perf_counter()
+        tm["channel"] += t1 - t0
+        tm["neighbours"] += t2 - t1
+        tm["metrics"] += t3 - t2
+        self.info = StepInfo(
+            step=self.t,
+            pos=self.pos.copy(),
+            alive=self.alive.copy(),
+            executed=executed,
+            score=score,
+            score_free=score_free,
+            energy=energy,
+            energy_used=self.energy_used.copy(),
+            energy_left=np.maximum(self.battery_j - self.energy_used, 0.0),
+            rate=rate,
+            serving=res.serving,
+            user_pos=self.user_xy,
+            neighbours=nb,
+            neighbour_dist=nd,
+            neighbourhood_score=nscore,
+            died=died,
+            coverage=coverage,
+            fairness_free=fairness_free,
+            sinr=res.sinr,
+        )
+        return self.info
+
+    def episode_summary(self) -> dict[str, np.ndarray]:
+        """Per-run figures of the episode so far (SPEC 5), each an (R,) array."""
+        return self.metrics.summary()

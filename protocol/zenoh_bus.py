@@ -1,0 +1,231 @@
+"""The Zenoh transport: the same `Transport` interface as the in-process bus, over real sessions.
+
+Zenoh runs subscriber callbacks on its own threads. Hub and agent state machines are not thread
+safe, so a callback here does nothing but put ``(handler, key, payload, attachment)`` on one
+queue; the process's single main thread drains that queue with :meth:`ZenohBus.pump`, which is
+where the handlers run. That is the same contract as `LocalBus.pump`: callbacks run only inside
+``pump``, on the caller's thread, in arrival order.
+
+Sessions are configured explicitly (DESIGN.md "Facts"): multicast scouting off, explicit
+listen/connect endpoints, the lease (``transport/link/tx/lease``) taken from
+`SwarmConfig.lease_s`, so a frozen process is dropped within one lease and a killed one at once
+(its TCP connection resets). Peer mode on loopback by default: every agent listens on its own
+ephemeral port, connects to the hub, and learns the other agents' locators by gossip, so each
+agent-to-agent link is its own TCP connection (which is what lets a test hold the overhead
+accounting against the kernel's counters). Client mode against a router-mode hub is the compose
+topology.
+
+Publishers are declared once per key with ``express=True`` (no batching: one put, one frame, as
+the wire-byte model assumes) and the default encoding (a custom encoding string would cost its
+length on every put).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import time
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import zenoh
+
+log = logging.getLogger("skycell.protocol.zenoh")
+
+Callback = Callable[[str, bytes], None]
+SampleCallback = Callable[[str, bytes, bytes | None], None]
+LiveCallback = Callable[[str, bool], None]
+
+_WAKE = object()
+
+
+def zenoh_config(
+    mode: str = "peer",
+    listen: Iterable[str] | None = None,
+    connect: Iterable[str] | None = None,
+    lease_s: float = 1.0,
+    *,
+    connect_timeout_ms: int | None = None,
+    gossip: bool = True,
+) -> zenoh.Config:
+    """An explicit session configuration: no multicast scouting, the endpoints given, the
+    transport lease from the swarm's `lease_s` (Zenoh's keep-alive is a quarter of it)."""
+    if mode not in ("peer", "client", "router"):
+        raise ValueError(f"zenoh mode must be peer, client or router, got {mode!r}")
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("scouting/gossip/enabled", "true" if gossip else "false")
+    if listen is not None:
+        cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect is not None:
+        cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if connect_timeout_ms is not None:
+        cfg.insert_json5("connect/timeout_ms", str(int(connect_timeout_ms)))
+    cfg.insert_json5("transport/link/tx/lease", str(max(100, int(round(lease_s * 1000)))))
+    return cfg
+
+
+class ZenohBus:
+    """One Zenoh session behind the `Transport` interface, plus what the processes need around
+    it: publish with an attachment, subscribe with the attachment, liveliness tokens and
+    watches, publisher matching (to know a subscriber is reachable before step 0)."""
+
+    def __init__(self, session: zenoh.Session):
+        self.session = session
+        self.zid = str(session.info.zid())
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._pubs: dict[str, Any] = {}
+        self._subs: list[Any] = []
+        self._tokens: dict[str, Any] = {}
+        self.closed = False
+        self.published = 0
+        self.received = 0
+
+    @classmethod
+    def open(cls, cfg: zenoh.Config, retry_s: float = 0.0) -> ZenohBus:
+        """Open a session; with `retry_s`, keep trying that long (a client whose router is not
+        up yet fails at once)."""
+        t_end = time.monotonic() + retry_s
+        while True:
+            try:
+                return cls(zenoh.open(cfg))
+            except Exception as exc:  # noqa: BLE001 - zenoh raises ZError
+                if time.monotonic() >= t_end:
+                    raise
+                log.info("zenoh open failed (%s); retrying", exc)
+                time.sleep(0.25)
+
+    # ---- Transport ----------------------------------------------------------------------
+    def publisher(self, key: str) -> Any:
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = self.session.declare_publisher(key, express=True)
+        return pub
+
+    def publish(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
+        if self.closed:
+            return
+        pub = self._pubs.get(key) or self.publisher(key)
+        if attachment is None:
+            pub.put(payload)
+        else:
+            pub.put(payload, attachment=attachment)
+        self.published += 1
+
+    def subscribe(self, key: str, callback: Callback) -> None:
+        """`callback(key, payload)` runs on the thread that calls `pump`."""
+        self.subscribe_sample(key, lambda k, p, _a: callback(k, p))
+
+    def subscribe_sample(self, key: str, callback: SampleCallback) -> None:
+        """`callback(key, payload, attachment or None)`, run inside `pump`."""
+        put = self.queue.put
+
+        def on_sample(s: zenoh.Sample) -> None:
+            att = s.attachment
+            put((callback, str(s.key_expr), s.payload.to_bytes(),
+                 att.to_bytes() if att is not None else None))
+
+        self._subs.append(self.session.declare_subscriber(key, on_sample))
+
+    # ---- liveliness ---------------------------------------------------------------------
+    def declare_token(self, key: str) -> None:
+        if key not in self._tokens:
+            self._tokens[key] = self.session.liveliness().declare_token(key)
+
+    def undeclare_token(self, key: str) -> None:
+        tok = self._tokens.pop(key, None)
+        if tok is not None:
+            try:
+                tok.undeclare()
+            except Exception:  # noqa: BLE001 - closing anyway
+                pass
+
+    def watch_liveliness(self, key: str, callback: LiveCallback, history: bool = True) -> None:
+        """`callback(key, alive)` inside `pump` whenever a token under `key` appears or goes
+        (with `history`, the tokens already alive are reported first)."""
+        put = self.queue.put
+
+        def on_sample(s: zenoh.Sample) -> None:
+            put((_live, str(s.key_expr), s.kind == zenoh.SampleKind.PUT, callback))
+
+        self._subs.append(
+            self.session.liveliness().declare_subscriber(key, on_sample, history=history)
+        )
+
+    def alive_tokens(self, key: str, timeout_s: float = 1.0) -> list[str]:
+        """The keys of the liveliness tokens alive under `key` now (a blocking query)."""
+        out = []
+        for reply in self.session.liveliness().get(key, timeout=timeout_s):
+            if reply.ok is not None:
+                out.append(str(reply.ok.key_expr))
+        return out
+
+    def matching(self, key: str) -> bool:
+        """Whether a subscriber for `key` is known to this session (reachable)."""
+        return bool(self.publisher(key).matching_status.matching)
+
+    def peers(self) -> list[str]:
+        return [str(z) for z in self.session.info.peers_zid()]
+
+    def routers(self) -> list[str]:
+        return [str(z) for z in self.session.info.routers_zid()]
+
+    # ---- the main thread's side ---------------------------------------------------------
+    def post(self, fn: Callable[..., None], *args: Any) -> None:
+        """Run `fn(*args)` on the pumping thread (thread- and signal-safe)."""
+        self.queue.put((_call, fn, args, None))
+
+    def wake(self) -> None:
+        self.queue.put(_WAKE)
+
+    def pump(self, timeout: float | None = 0.0) -> int:
+        """Run the handlers of everything queued; wait up to `timeout` seconds for the first
+        item (0: do not wait, None: wait for ever). Returns the number of items handled."""
+        q = self.queue
+        try:
+            if timeout is None:
+                item = q.get()
+            elif timeout <= 0:
+                item = q.get_nowait()
+            else:
+                item = q.get(timeout=timeout)
+        except queue.Empty:
+            return 0
+        n = 0
+        while True:
+            if item is not _WAKE:
+                n += 1
+                self.received += 1
+                fn, a, b, c = item
+                if fn is _live:
+                    c(a, b)
+                elif fn is _call:
+                    a(*b)
+                else:
+                    fn(a, b, c)
+            try:
+                item = q.get_nowait()
+            except queue.Empty:
+                return n
+
+    def close(self) -> None:
+        """Undeclare everything and close the session; closing twice is harmless."""
+        if self.closed:
+            return
+        self.closed = True
+        for key in list(self._tokens):
+            self.undeclare_token(key)
+        try:
+            self.session.close()
+        except Exception:  # noqa: BLE001 - a session closing on exit may already be gone
+            log.debug("zenoh session close failed", exc_info=True)
+
+
+def _live(*_a: Any) -> None:  # marker: liveliness item
+    raise AssertionError
+
+
+def _call(*_a: Any) -> None:  # marker: posted call
+    raise AssertionError

@@ -1,0 +1,189 @@
+"""MCAP recording by the hub (hub/recorder.py) read back by the project's reader and by the
+rerun CLI: real runs of the in-process swarm, real files, a real hub process killed mid-run."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+from skycell.protocol.bus import LocalEndpoint
+from skycell.protocol.codec import decode
+from skycell.protocol.messages import Action, Observation
+from skycell.tools import scenario as sc
+from skycell.tools.mcap_read import episode_figures, open_recording
+from skycell.tools.up import run_up
+
+RERUN = Path(sys.executable).with_name("rerun")
+ENV = {**os.environ, "RERUN_ANALYTICS": "0", "TQDM_DISABLE": "1"}
+
+
+def _scenario(method: str, agents: int = 6, steps: int = 40, episodes: int = 2):
+    return sc.load(
+        "paper-gmm",
+        [f"steps={steps}", f"method={method}", f"uavs.count={agents}", f"episodes={episodes}"],
+    )
+
+
+@pytest.fixture(scope="module")
+def cmad_run(tmp_path_factory):
+    """A 2-episode CMAD run, recorded, with every bus publish counted by key."""
+    sent: Counter[str] = Counter()
+    original = LocalEndpoint.publish
+
+    def counting(self, key, payload):
+        sent[key] += 1
+        return original(self, key, payload)
+
+    LocalEndpoint.publish = counting
+    try:
+        path = tmp_path_factory.mktemp("rec") / "cmad.mcap"
+        scenario = _scenario("cmad")
+        summary = run_up(scenario, transport="local", progress=False, log=str(path))
+    finally:
+        LocalEndpoint.publish = original
+    return scenario, summary, path, sent
+
+
+def test_metrics_read_back_equal_the_summary(cmad_run):
+    scenario, summary, path, _ = cmad_run
+    rec = open_recording(path)
+    per_episode = summary["per_episode"]
+    assert len(per_episode) == scenario.episodes
+    episodes = rec.episodes()
+    assert [e["episode"] for e in episodes] == list(range(scenario.episodes))
+    for ep, expected in enumerate(per_episode):
+        metrics = rec.metrics(ep)
+        assert [m["step"] for m in metrics] == list(range(1, scenario.world.steps + 1))
+        rebuilt = episode_figures(metrics)
+        for key, value in expected.items():
+            assert rebuilt[key] == pytest.approx(value, rel=1e-9, abs=1e-12), key
+            assert episodes[ep][key] == pytest.approx(value, rel=1e-12), key
+    assert rec.summary()["energy_efficiency_bits_per_joule"] == pytest.approx(
+        summary["energy_efficiency_bits_per_joule"]
+    )
+    assert not rec.truncated
+
+
+def test_every_message_sent_is_in_the_file(cmad_run):
+    scenario, summary, path, sent = cmad_run
+    rec = open_recording(path)
+    counts = rec.counts()
+    hub_seen = {k: n for k, n in sent.items() if "/o/" in k or "/a/" in k or k.endswith("/e")}
+    assert hub_seen, "nothing was counted"
+    for key, n in hub_seen.items():
+        assert counts.get(key) == n, key
+    per_agent = scenario.episodes * (scenario.world.steps + 1)
+    for j in range(scenario.world.uavs.count):
+        assert counts[f"sc/o/{j}"] == per_agent
+        assert counts[f"sc/a/{j}"] == per_agent
+    assert counts["/world"] == per_agent
+    # the telemetry accounting: one row per telemetry message actually published
+    tel_sent = sum(n for k, n in sent.items() if "/t/" in k)
+    rows = [row for _, m in rec.decoded(["/telemetry"]) for row in m["links"]]
+    assert len(rows) == tel_sent == summary["overhead_messages"] > 0
+    assert 8 * sum(r[2] for r in rows) == summary["overhead_payload_bits"]
+    assert 8 * sum(r[3] for r in rows) == summary["overhead_wire_bits"]
+
+
+def test_raw_bytes_identity_and_scenario(cmad_run):
+    scenario, _, path, _ = cmad_run
+    rec = open_recording(path)
+    ident = rec.identity
+    assert ident["method"] == "cmad" and ident["seed"] == str(scenario.seed)
+    assert ident["git_commit"] and ident["mcap"] == "1.6.0"
+    assert rec.scenario["world"]["uavs"]["count"] == scenario.world.uavs.count
+    worlds = {(w["episode"], w["step"]): w for _, w in rec.decoded(["/world"])}
+    n_obs = 0
+    for m in rec.messages(["sc/o/2", "sc/a/2"]):
+        msg = decode(m.data)  # the codec's own bytes: they decode as sent
+        if m.topic == "sc/o/2":
+            assert isinstance(msg, Observation) and msg.agent == 2
+            w = worlds[(msg.episode, msg.step)]
+            assert msg.pos == pytest.approx(tuple(w["pos"][2]), rel=1e-6)
+            assert msg.alive == w["alive"][2]
+            n_obs += 1
+        else:
+            assert isinstance(msg, Action) and msg.agent == 2
+    assert n_obs == len(worlds)
+    topics = rec.topics()
+    assert topics["sc/o/2"] == "skycell.protocol.Observation"
+    assert topics["/world"] == "skycell.World"
+
+
+def test_rerun_cli_accepts_the_file(cmad_run):
+    path = cmad_run[2]
+    out = subprocess.run([str(RERUN), "mcap", "check", str(path)], capture_output=True,
+                         text=True, env=ENV, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "/world" in out.stdout and "Error" not in out.stdout + out.stderr
+    info = subprocess.run([str(RERUN), "mcap", "info", str(path)], capture_output=True,
+                          text=True, env=ENV, timeout=60)
+    assert info.returncode == 0 and "zstd" in info.stdout
+
+
+def _start_hub(path: Path) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "skycell.tools.cli", "up", "--transport", "local", "--method",
+           "random", "--agents", "8", "--steps", "100000", "--log", str(path), "--quiet"]
+    return subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+def _wait_for_steps(proc: subprocess.Popen, path: Path, steps: int, timeout: float = 40.0):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        assert proc.poll() is None, proc.stderr.read().decode()
+        if path.exists() and path.stat().st_size > 0:
+            last = open_recording(path).last_step()
+            if last is not None and last[1] >= steps:
+                return last
+        time.sleep(0.2)
+    raise AssertionError(f"no {steps} steps recorded in {timeout} s")
+
+
+def test_sigkill_leaves_a_readable_file(tmp_path):
+    path = tmp_path / "killed.mcap"
+    proc = _start_hub(path)
+    try:
+        _wait_for_steps(proc, path, 120)
+        time.sleep(0.5)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    assert proc.returncode == -signal.SIGKILL
+    rec = open_recording(path)
+    steps = [w["step"] for _, w in rec.decoded(["/world"])]
+    assert rec.truncated  # no footer: the writer never finished
+    assert steps == list(range(len(steps))) and len(steps) > 120
+    metrics = rec.metrics(0)
+    assert [m["step"] for m in metrics] == list(range(1, len(metrics) + 1))
+    assert rec.identity["method"] == "random" and rec.scenario
+    obs = rec.counts()["sc/o/0"]
+    assert obs >= len(steps)  # each recorded step's observations came before it
+    check = subprocess.run([str(RERUN), "mcap", "check", "--recover", str(path)],
+                           capture_output=True, text=True, env=ENV, timeout=60)
+    assert check.returncode == 0 and "/world" in check.stdout, check.stderr
+
+
+def test_sigterm_finishes_the_file(tmp_path):
+    path = tmp_path / "terminated.mcap"
+    proc = _start_hub(path)
+    try:
+        _wait_for_steps(proc, path, 60)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=20)
+    assert proc.returncode == 128 + signal.SIGTERM
+    rec = open_recording(path)
+    events = [e for _, e in rec.decoded(["/events"])]
+    assert not rec.truncated
+    assert events[-1]["kind"] == "run_end" and events[-1]["reason"] == "signal"
+    assert any(e["kind"] == "signal" and e["signal"] == "SIGTERM" for e in events)
+    check = subprocess.run([str(RERUN), "mcap", "check", str(path)], capture_output=True,
+                           text=True, env=ENV, timeout=60)
+    assert check.returncode == 0 and "Error" not in check.stdout + check.stderr

@@ -1,0 +1,74 @@
+"""A batch equals its single runs, bit for bit; same seed same run; seeds differ."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from _world_helpers import mixed_cfg
+
+from skycell.hub import channel
+from skycell.hub.world import StepInfo, World
+
+FIELDS = [f.name for f in dataclasses.fields(StepInfo)]
+
+
+def trajectory(seeds, rows=None, steps=25, episodes=2):
+    """Run `seeds` with random actions; run r takes row rows[r] of a fixed action table, so a
+    single run can be given exactly the actions its twin had in a batch."""
+    cfg = mixed_cfg()
+    rows = list(range(len(seeds))) if rows is None else rows
+    w = World(cfg, seeds)
+    rng = np.random.default_rng(123)
+    out = []
+    for _ in range(episodes):
+        out.append(w.reset())
+        for _ in range(steps):
+            a = rng.integers(0, 7, (8, cfg.uavs.count))
+            out.append(w.step(World.discrete_moves(a[rows], cfg)))
+    return out, w.episode_summary()
+
+
+def test_batch_equals_single_runs():
+    seeds = [3, 1, 4, 7, 5]
+    batch, bsum = trajectory(seeds)
+    for r, s in enumerate(seeds):
+        single, ssum = trajectory([s], rows=[r])
+        for b, o in zip(batch, single, strict=True):
+            assert b.step == o.step
+            for f in FIELDS:
+                x, y = getattr(b, f), getattr(o, f)
+                if isinstance(x, np.ndarray):
+                    np.testing.assert_array_equal(x[r], y[0], err_msg=f)
+        for k in bsum:
+            assert bsum[k][r] == ssum[k][0], k
+
+
+def test_channel_tiling_does_not_change_results(monkeypatch):
+    seeds = [9, 8, 7]
+    ref, _ = trajectory(seeds, steps=5, episodes=1)
+    monkeypatch.setattr(channel, "TILE_ELEMENTS", 16)  # forces user-axis tiles and threads
+    tiled, _ = trajectory(seeds, steps=5, episodes=1)
+    for a, b in zip(ref, tiled, strict=True):
+        for f in ("serving", "sinr", "score", "score_free"):
+            np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+        # per-UAV rates are sums over user tiles: the same up to rounding
+        np.testing.assert_allclose(a.rate, b.rate, rtol=1e-12)
+
+
+def test_same_seed_same_run_different_seed_differs():
+    a, _ = trajectory([42, 42, 43], steps=10, episodes=1)
+    b, _ = trajectory([42, 42, 43], rows=[0, 0, 0], steps=10, episodes=1)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x.user_pos, y.user_pos)  # users ignore the UAVs
+    for x in a:
+        np.testing.assert_array_equal(x.user_pos[0], x.user_pos[1])
+    assert not np.array_equal(a[-1].user_pos[1], a[-1].user_pos[2])
+    assert not np.array_equal(a[0].pos[1], a[0].pos[2])
+
+
+def test_episodes_differ():
+    w = World(mixed_cfg(), [1])
+    p0 = w.reset().user_pos
+    p1 = w.reset().user_pos
+    assert not np.array_equal(p0, p1)

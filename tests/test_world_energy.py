@@ -1,0 +1,93 @@
+"""Propulsion power (SPEC 1.3) and battery death."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from _world_helpers import small_cfg
+
+from skycell.hub.config import EnergyConfig
+from skycell.hub.energy import propulsion_power, step_energy
+from skycell.hub.world import World
+
+
+@pytest.mark.parametrize(
+    ("model", "speed", "watts"),
+    [
+        ("zeng2019", 0.0, 168.48),
+        ("paper-eq5", 0.0, 168.48),
+        ("zeng2019", 10.0, 125.78),
+        ("zeng2019", 20.0, 176.35),
+        ("paper-eq5", 10.0, 313.25),
+        ("paper-eq5", 20.0, 598.72),
+    ],
+)
+def test_power_values(model, speed, watts):
+    assert float(propulsion_power(speed, EnergyConfig(model=model))) == pytest.approx(
+        watts, abs=0.01
+    )
+
+
+def test_step_energy_uses_3d_speed():
+    e = step_energy(np.array([[6.0, 8.0, 0.0], [0.0, 0.0, 10.0]]), 1.0, EnergyConfig())
+    np.testing.assert_allclose(e, [125.78, 125.78], atol=0.01)
+    # dt = 2: same displacement is 5 m/s, energy = 2 * P(5)
+    e2 = step_energy(np.array([6.0, 8.0, 0.0]), 2.0, EnergyConfig())
+    assert e2 == pytest.approx(2 * float(propulsion_power(5.0, EnergyConfig())))
+
+
+def test_world_energy_per_step_and_reset_value():
+    cfg = small_cfg(uavs=2, users=5)
+    w = World(cfg, [3])
+    info = w.reset()
+    np.testing.assert_allclose(info.energy, 168.48, atol=0.01)
+    assert info.executed.all()
+    np.testing.assert_array_equal(info.energy_used, 0.0)
+    moves = np.zeros((1, 2, 3))
+    moves[0, 0] = (0.0, 0.0, 10.0) if info.pos[0, 0, 2] < 290 else (0.0, 0.0, -10.0)
+    info = w.step(moves)
+    assert info.executed.all()
+    np.testing.assert_allclose(info.energy[0], [125.78, 168.48], atol=0.01)
+    np.testing.assert_allclose(info.energy_used, info.energy)
+    np.testing.assert_allclose(info.energy_left, cfg.uavs.battery_j - info.energy)
+
+
+def test_small_battery_dies_then_serves_and_interferes_with_no_one():
+    cfg = small_cfg(uavs=2, users=2)
+    # 20 m/s costs 176.35 W, hovering 168.48 W. Budget 3450 J: the mover dies at step 20
+    # (20 x 176.35 = 3527 >= 3450 > 19 x 176.35), the hoverer at step 21.
+    cfg.uavs.battery_mah = 3450.0 / (cfg.uavs.battery_voltage * 3.6)
+    assert cfg.uavs.battery_j == pytest.approx(3450.0)
+    w = World(cfg, [0])
+    w.reset()
+    uavs = np.array([[[300.0, 500.0, 100.0], [600.0, 500.0, 100.0]]])
+    users = np.array([[[300.0, 500.0], [600.0, 520.0]]])
+    info = w.set_positions(uavs, users)
+    sinr_before = []
+    for t in range(1, 22):
+        mv = np.zeros((1, 2, 3))
+        mv[0, 0, 0] = 20.0 if t % 2 else -20.0
+        prev = info
+        info = w.step(mv)
+        if t < 20:
+            assert info.alive.all() and not info.died.any()
+            sinr_before.append(info.sinr[0, 1])
+        if t == 20:
+            np.testing.assert_array_equal(info.died[0], [True, False])
+            np.testing.assert_array_equal(info.alive[0], [False, True])
+            assert info.score[0, 0] == 0 and info.rate[0, 0] == 0
+            assert info.score_free[0, 0] == 0
+            # the other UAV's user no longer sees UAV 0's interference: SINR is now SNR
+            assert info.sinr[0, 1] > 1000 * max(sinr_before)
+            assert (info.serving[0] != 0).all()
+            assert (info.neighbours[0] == -1).all()
+            assert info.energy[0, 0] == pytest.approx(176.35, abs=0.01)
+        if t == 21:
+            assert info.energy[0, 0] == 0.0  # dead: no energy, no move
+            np.testing.assert_array_equal(info.pos[0, 0], prev.pos[0, 0])
+            assert not info.executed[0, 0]
+            np.testing.assert_array_equal(info.died[0], [False, True])
+            assert not info.alive.any()
+            assert (info.serving[0] == -1).all()
+    s = w.episode_summary()
+    assert s["deaths"][0] == 2

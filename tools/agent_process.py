@@ -1,0 +1,312 @@
+"""`skycell agent`: one UAV's agent as its own OS process on Zenoh (docs/ZENOH.md).
+
+It joins the hub (Join until Welcome), builds its policy from the Welcome (method, the run
+seed through `protocol.swarm.agent_seed`, the scenario through `tools.scenario.load(data=...)`)
+or from a checkpoint, subscribes to its observation and telemetry keys, makes sure the
+agents it will send telemetry to are reachable, then declares its liveliness token: that is
+"ready" for the hub. From then on it talks to the hub (observations in, actions out) and to its
+neighbours (telemetry, directly) only, driven by `AgentMachine` on the main thread.
+
+It leaves when the hub says End (after sending the hub its ledger of what it sent), on
+SIGTERM/SIGINT (ledger and Leave first), or when the hub's liveliness token has been gone for
+`HUB_GRACE_S` (the hub died: nothing left to do).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import msgpack
+
+from skycell.protocol import keys as K
+from skycell.protocol.codec import encode
+from skycell.protocol.errors import RejectLog
+from skycell.protocol.messages import End, Join, Leave, Welcome
+from skycell.protocol.zenoh_bus import ZenohBus, zenoh_config
+from skycell.tools.hub_process import add_zenoh_args, fast_exit, hub_key, report_key
+
+log = logging.getLogger("skycell.agent")
+
+JOIN_EVERY_S = 0.5
+HUB_GRACE_S = 2.0  # the hub's token gone this long: the hub is dead, leave
+MESH_WAIT_S = 2.0  # after this, wait only for the telemetry peers that are alive
+
+
+class AgentProcess:
+    def __init__(self, bus: ZenohBus, args: argparse.Namespace):
+        self.bus = bus
+        self.args = args
+        self.prefix = args.prefix
+        self.keys = K.Keys(self.prefix)
+        self.zid = bus.zid
+        self.att = self.zid.encode("ascii")
+        self.rejects = RejectLog()
+        self.welcome: Welcome | None = None
+        self.machine: Any = None
+        self.stop_reason: str | None = None
+        self.hub_seen = False
+        self.hub_gone_at: float | None = None
+        self.live_peers: set[int] = set()
+        self.ended = False
+        self.deadline = 0.0
+        self.t_obs = 0.0
+        self.timing = {"compute_s": 0.0, "telemetry_wait_s": 0.0, "steps": 0}
+
+    # ---- membership ---------------------------------------------------------------------
+    def on_hub_live(self, key: str, alive: bool) -> None:
+        if alive:
+            self.hub_seen = True
+            self.hub_gone_at = None
+        elif self.hub_gone_at is None:
+            self.hub_gone_at = time.monotonic()
+            log.warning("hub token gone")
+
+    def on_peer_live(self, key: str, alive: bool) -> None:
+        j = self.keys.agent_of(key, "l")
+        if j is None:
+            return
+        (self.live_peers.add if alive else self.live_peers.discard)(j)
+
+    def on_welcome(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        w = self.rejects.safe_decode(payload, expect=Welcome, source=key)
+        if w is None or w.session != self.zid or self.welcome is not None:
+            return
+        self.welcome = w
+
+    def join(self) -> Welcome:
+        b, k = self.bus, self.keys
+        b.watch_liveliness(hub_key(self.prefix), self.on_hub_live)
+        b.watch_liveliness(k.all_live(), self.on_peer_live)
+        b.subscribe_sample(k.welcome(self.zid), self.on_welcome)
+        wanted = self.args.want_id
+        id_file = Path(self.args.id_file) if self.args.id_file else None
+        if wanted < 0 and id_file is not None and id_file.is_file():
+            try:
+                wanted = int(id_file.read_text().strip())
+            except ValueError:
+                wanted = -1
+        msg = encode(Join(session=self.zid, method=self.args.method or "any", wanted=wanted))
+        t_end = time.monotonic() + self.args.join_timeout
+        next_join = 0.0
+        while self.welcome is None:
+            self._check_stop()
+            now = time.monotonic()
+            if now > t_end:
+                raise TimeoutError(f"no Welcome from the hub within {self.args.join_timeout} s")
+            if now >= next_join:
+                b.publish(k.join(), msg, attachment=self.att)
+                next_join = now + JOIN_EVERY_S
+            b.pump(0.05)
+        if id_file is not None:
+            id_file.parent.mkdir(parents=True, exist_ok=True)
+            id_file.write_text(str(self.welcome.agent))
+        return self.welcome
+
+    def build(self, w: Welcome) -> None:
+        from skycell.agent.methods import make_policy
+        from skycell.agent.runtime import AgentMachine
+        from skycell.protocol.swarm import agent_seed
+        from skycell.tools.scenario import load
+
+        scenario = load(data=w.scenario)
+        self.scenario = scenario
+        j, n = w.agent, w.n_agents
+        if self.args.checkpoint:
+            from skycell.agent.checkpoint import load_checkpoint
+
+            ck = load_checkpoint(self.args.checkpoint, expect_method=w.method, n_agents=n,
+                                 agents=[j])
+            policy = ck.policy(j)
+        else:
+            policy = make_policy(w.method, j, n, agent_seed(w.seed, j), scenario.agent)
+        policy.learning = bool(self.args.learn)
+        self.machine = AgentMachine(policy, self._send, n, prefix=self.prefix,
+                                    rejects=self.rejects)
+        self.action_key = self.keys.action(j)
+        self.tel_deadline = scenario.swarm.telemetry_deadline_s
+        b, k = self.bus, self.keys
+        b.subscribe_sample(k.obs(j), self.on_obs)
+        b.subscribe_sample(k.telemetry(j), self.on_tel)
+        b.subscribe_sample(k.end(), self.on_end)
+        b.publisher(self.action_key)
+        if policy.sends != "none":
+            self._wait_mesh(j, n)
+        b.declare_token(k.live(j))
+        log.info("agent %d ready (session %s)", j, self.zid)
+
+    def _wait_mesh(self, j: int, n: int) -> None:
+        """Until every other agent's telemetry subscriber is known to this session (after
+        MESH_WAIT_S: every alive one's), so the first telemetry of step 0 is not lost."""
+        b, k = self.bus, self.keys
+        others = [i for i in range(n) if i != j]
+        for i in others:
+            b.publisher(k.telemetry(i))
+        t0 = time.monotonic()
+        t_end = t0 + self.args.join_timeout
+        while True:
+            self._check_stop()
+            b.pump(0.01)
+            missing = [i for i in others if not b.matching(k.telemetry(i))]
+            if not missing:
+                return
+            now = time.monotonic()
+            if now - t0 > MESH_WAIT_S and not (set(missing) & self.live_peers):
+                return
+            if now > t_end:
+                log.warning("telemetry peers %s unreachable; going on", missing)
+                return
+
+    # ---- the step -----------------------------------------------------------------------
+    def _send(self, key: str, payload: bytes) -> None:
+        if key == self.action_key:
+            self.bus.publish(key, payload, attachment=self.att)
+        else:
+            self.bus.publish(key, payload)
+
+    def on_obs(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        t = time.perf_counter()
+        m = self.machine
+        m.on_observation(payload)
+        if m.busy:
+            self.deadline = time.monotonic() + self.tel_deadline
+            self.t_obs = t
+        self.timing["compute_s"] += time.perf_counter() - t
+        self.timing["steps"] += 1
+
+    def on_tel(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        m = self.machine
+        was_busy = m.busy
+        t = time.perf_counter()
+        m.on_telemetry(payload)
+        if was_busy and not m.busy:
+            t2 = time.perf_counter()
+            self.timing["compute_s"] += t2 - t
+            self.timing["telemetry_wait_s"] += t - self.t_obs
+
+    def on_end(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        if self.rejects.safe_decode(payload, expect=End, source=key) is not None:
+            self.ended = True
+
+    def report(self) -> None:
+        m = self.machine
+        if m is None:
+            return
+        rep = {
+            "agent": m.agent_id,
+            "session": self.zid,
+            "ledger": m.ledger.to_dict(),
+            "counters": asdict(m.counters),
+            "rejected": self.rejects.total,
+            "timing": self.timing,
+        }
+        self.bus.publish(report_key(self.prefix, m.agent_id), msgpack.packb(rep),
+                         attachment=self.att)
+
+    def _check_stop(self) -> None:
+        if self.stop_reason is not None:
+            raise _Stop(self.stop_reason)
+        if self.hub_gone_at is not None and time.monotonic() - self.hub_gone_at > HUB_GRACE_S:
+            raise _Stop("hub gone")
+
+    def loop(self) -> None:
+        b, m = self.bus, self.machine
+        while not self.ended:
+            self._check_stop()
+            if m.busy:
+                b.pump(max(0.0, self.deadline - time.monotonic()))
+                if m.busy and time.monotonic() >= self.deadline:
+                    t = time.perf_counter()
+                    self.timing["telemetry_wait_s"] += t - self.t_obs
+                    m.on_deadline()
+                    self.timing["compute_s"] += time.perf_counter() - t
+            else:
+                b.pump(0.25)
+        self.report()
+        # Stay until the hub (which waits for every report) is gone, so the report is
+        # delivered; never longer than a few seconds.
+        t_end = time.monotonic() + 5.0
+        while time.monotonic() < t_end and self.hub_gone_at is None and self.stop_reason is None:
+            b.pump(0.05)
+
+
+class _Stop(Exception):
+    pass
+
+
+def run_agent(args: argparse.Namespace) -> int:
+    import torch
+
+    torch.set_num_threads(1)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s agent %(levelname)s %(message)s")
+    listen = args.listen
+    if listen is None:
+        listen = ["tcp/127.0.0.1:0"] if args.mode == "peer" else []
+    listen = [e for e in listen if e != "none"]
+    connect = args.connect if args.connect is not None else ["tcp/127.0.0.1:7447"]
+    cfg = zenoh_config(args.mode, listen=listen, connect=connect, lease_s=args.lease_s,
+                       connect_timeout_ms=-1 if args.mode == "client" else None)
+    bus = ZenohBus.open(cfg, retry_s=args.join_timeout if args.mode == "client" else 0.0)
+    agent = AgentProcess(bus, args)
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        agent.stop_reason = signal.Signals(signum).name
+        bus.wake()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    rc = 0
+    try:
+        w = agent.join()
+        agent.build(w)
+        if args.health_file:
+            Path(args.health_file).write_text(str(w.agent))
+        agent.loop()
+    except _Stop as exc:
+        rc = 0 if str(exc) in ("SIGTERM", "SIGINT") else 4
+        log.warning("agent stopping: %s", exc)
+        if agent.machine is not None and str(exc) != "hub gone":
+            agent.report()
+            bus.publish(agent.keys.join(),
+                        encode(Leave(agent=agent.machine.agent_id, session=agent.zid)),
+                        attachment=agent.att)
+            time.sleep(0.05)  # let the last puts leave before the session closes
+        if str(exc) == "hub gone":
+            print("skycell agent: the hub is gone; leaving", file=sys.stderr)
+    except TimeoutError as exc:
+        print(f"skycell agent: {exc}", file=sys.stderr)
+        rc = 3
+    finally:
+        bus.close()
+    fast_exit(rc)
+    return rc
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("agent", help="one UAV agent process (Zenoh)")
+    p.add_argument("--method", default=None,
+                   help="the method this agent runs; the hub refuses a mismatch (default: any)")
+    p.add_argument("--want-id", type=int, default=-1, metavar="J",
+                   help="ask for this id (a restarted agent asks for its old one)")
+    p.add_argument("--id-file", default=None, metavar="PATH",
+                   help="remember the id here and ask for it again after a restart")
+    p.add_argument("--checkpoint", default=None, metavar="DIR",
+                   help="load this agent's trained policy from a checkpoint folder")
+    p.add_argument("--learn", action=argparse.BooleanOptionalAction, default=False,
+                   help="keep learning while running (default: off)")
+    p.add_argument("--prefix", default="sc", help="key prefix of the swarm (default sc)")
+    p.add_argument("--lease-s", type=float, default=1.0,
+                   help="Zenoh transport lease in seconds (the swarm's lease_s)")
+    p.add_argument("--join-timeout", type=float, default=60.0,
+                   help="seconds to wait for the hub's Welcome")
+    p.add_argument("--health-file", default=None, metavar="PATH",
+                   help="written once the agent is ready (container health check)")
+    add_zenoh_args(p, "peer", None, None)
+    p.set_defaults(func=run_agent)

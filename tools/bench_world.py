@@ -1,0 +1,127 @@
+"""Benchmark of the hub's world: single-run step time, batched throughput, scaling.
+
+`run(quick)` returns a Markdown section (the project's bench report collects it);
+`python -m skycell.tools.bench_world [--quick]` prints it. Timings are wall-clock on whatever
+machine runs it; other load on the machine shows up in them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+import tracemalloc
+
+import numpy as np
+
+from skycell.hub.config import UserGroup, WorldConfig
+from skycell.hub.world import PHASES, World
+
+
+def _cfg(uavs: int = 8, users: int = 400) -> WorldConfig:
+    half = users // 2
+    cfg = WorldConfig(
+        users=[
+            UserGroup(count=users - half, placement="uniform", mobility="static"),
+            UserGroup(count=half, placement="blocks", mobility="gmm"),
+        ]
+    )
+    cfg.uavs.count = uavs
+    return cfg
+
+
+def _actions(R: int, U: int, cfg: WorldConfig, n: int = 16) -> list[np.ndarray]:
+    rng = np.random.default_rng(0)
+    return [World.discrete_moves(rng.integers(0, 7, (R, U)), cfg) for _ in range(n)]
+
+
+def _time_steps(world: World, acts: list[np.ndarray], steps: int) -> float:
+    """Seconds per step, after one warm-up step; phase timings reset at the start."""
+    world.step(acts[0])
+    for k in world.timings:
+        world.timings[k] = 0.0
+    t0 = time.perf_counter()
+    for t in range(steps):
+        world.step(acts[t % len(acts)])
+    return (time.perf_counter() - t0) / steps
+
+
+def single_run(steps: int) -> tuple[float, dict[str, float]]:
+    cfg = _cfg()
+    w = World(cfg, [1])
+    w.reset()
+    dt = _time_steps(w, _actions(1, cfg.uavs.count, cfg, 64), steps)
+    return dt, {k: v / steps for k, v in w.timings.items()}
+
+
+def batch(R: int, steps: int) -> tuple[float, dict[str, float]]:
+    cfg = _cfg()
+    w = World(cfg, list(range(R)))
+    w.reset()
+    dt = _time_steps(w, _actions(R, cfg.uavs.count, cfg, 4), steps)
+    return dt, {k: v / steps for k, v in w.timings.items()}
+
+
+def scale_point(uavs: int, users: int, steps: int) -> tuple[float, float]:
+    """(seconds per step, peak traced MiB over a reset and a step) for one run."""
+    cfg = _cfg(uavs, users)
+    w = World(cfg, [7])
+    w.reset()
+    dt = _time_steps(w, _actions(1, uavs, cfg, 8), steps)
+    tracemalloc.start()
+    w2 = World(cfg, [7])
+    w2.reset()
+    w2.step(_actions(1, uavs, cfg, 1)[0])
+    peak = tracemalloc.get_traced_memory()[1] / 2**20
+    tracemalloc.stop()
+    return dt, peak
+
+
+def run(quick: bool = False) -> str:
+    single_steps = 300 if quick else 3000
+    R = 2000
+    batch_steps = 4 if quick else 20
+    scale_steps = 3 if quick else 20
+    lines = ["## World step benchmark", ""]
+    lines.append(
+        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+        f"numpy {np.__version__}; default scenario (200 static uniform + 200 GMM block "
+        f"users), random discrete actions. {'Quick run: few steps, noisy.' if quick else ''}"
+    )
+    lines.append("")
+    s_dt, s_ph = single_run(single_steps)
+    b_dt, b_ph = batch(R, batch_steps)
+    lines += ["| case | per step | run-steps/s |", "| --- | ---: | ---: |"]
+    lines.append(f"| 1 run, 8 UAVs x 400 users | {s_dt * 1e6:.0f} us | {1 / s_dt:,.0f} |")
+    lines.append(f"| {R} runs, 8 UAVs x 400 users | {b_dt * 1e3:.1f} ms | {R / b_dt:,.0f} |")
+    lines += ["", "Phase breakdown (time per step):", ""]
+    lines += ["| phase | 1 run (us) | 2000 runs (ms) |", "| --- | ---: | ---: |"]
+    for p in PHASES:
+        lines.append(f"| {p} | {s_ph[p] * 1e6:.1f} | {b_ph[p] * 1e3:.2f} |")
+    lines.append(
+        f"| rest (arguments, StepInfo) | {(s_dt - sum(s_ph.values())) * 1e6:.1f} | "
+        f"{(b_dt - sum(b_ph.values())) * 1e3:.2f} |"
+    )
+    lines += ["", "Scaling, one run (time per step; peak traced memory of a reset + step):", ""]
+    users_list, uav_list = (400, 2000, 10000), (8, 25, 100)
+    lines.append("| users \\ UAVs | " + " | ".join(str(u) for u in uav_list) + " |")
+    lines.append("| --- |" + " ---: |" * len(uav_list))
+    for n in users_list:
+        cells = []
+        for u in uav_list:
+            dt, peak = scale_point(u, n, scale_steps)
+            cells.append(f"{dt * 1e3:.2f} ms, {peak:.1f} MiB")
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="few steps (< 20 s)")
+    print(run(quick=ap.parse_args().quick))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,530 @@
+"""`skycell hub`: the hub as its own OS process on Zenoh (docs/ZENOH.md).
+
+It owns the clock and the world (the same `Coordinator` as the in-process swarm), waits for
+N agents to join, binds each id to the joining session's Zenoh id, runs the lockstep steps
+with the deadlines of `SwarmConfig`, and never relays telemetry. At the end it tells the agents
+(End), collects their ledgers of what they sent, merges them and writes the run's summary
+(`tools/up.summarise_run`, the same keys as the in-process swarm).
+
+Everything happens on the main thread: Zenoh callbacks only queue what arrived
+(`protocol/zenoh_bus.py`), `ZenohBus.pump` hands it to the handlers here.
+
+Extra keys besides protocol/keys.py (all short, all under the prefix):
+    {prefix}/h        the hub's liveliness token (agents exit when it goes)
+    {prefix}/x/{j}    agent j's end-of-run report (msgpack map: ledger, counters, rejects)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from skycell.protocol import keys as K
+from skycell.protocol.accounting import Ledger
+from skycell.protocol.codec import encode
+from skycell.protocol.errors import ProtocolError, RejectLog
+from skycell.protocol.messages import End, Join, Leave, Welcome
+from skycell.protocol.zenoh_bus import ZenohBus, zenoh_config
+
+log = logging.getLogger("skycell.hub")
+
+SETTLE_S = 0.2  # after the last agent is ready, before step 0: declarations settle
+REPORT_TIMEOUT_S = 5.0
+PROGRESS_EVERY_S = 0.2
+
+
+def hub_key(prefix: str) -> str:
+    return f"{prefix}/h"
+
+
+def report_key(prefix: str, j: int | None = None) -> str:
+    return f"{prefix}/x/{'**' if j is None else j}"
+
+
+def method_sends(method: str) -> str:
+    from skycell.agent.methods import ALIASES, METHODS
+
+    return METHODS[ALIASES.get(method, method)].sends
+
+
+class Stop(Exception):
+    """SIGTERM/SIGINT, or the parent that started this hub is gone."""
+
+
+class HubProcess:
+    """The hub's main loop around a `Coordinator`; `bus` is an open `ZenohBus`."""
+
+    def __init__(
+        self,
+        scenario: Any,
+        bus: ZenohBus,
+        *,
+        trajectory: bool = False,
+        barrier: str | None = None,
+        recorder: Any = None,
+        progress: bool = False,
+        parent_pid: int | None = None,
+    ):
+        from skycell.hub.coordinator import Coordinator
+        from skycell.hub.world import World
+
+        self.scenario = scenario
+        self.bus = bus
+        self.n = scenario.world.uavs.count
+        self.swarm = scenario.swarm
+        self.prefix = scenario.swarm.key_prefix
+        self.keys = K.Keys(self.prefix)
+        self.sends = method_sends(scenario.method)
+        self.rejects = RejectLog()
+        self.barrier = Path(barrier) if barrier else None
+        self.recorder = recorder
+        self.progress = progress
+        self.parent_pid = parent_pid
+        self.want_trajectory = trajectory
+        self.trajectory: list[tuple[int, int, list]] = []
+        self.bound: dict[int, str] = {}  # agent id -> Zenoh session id that joined with it
+        self.live: set[int] = set()  # ids whose liveliness token is alive
+        self.reports: dict[str, dict] = {}  # session -> its end-of-run report
+        self.events: list[dict] = []
+        self.joins = 0
+        self.refused_joins = 0
+        self.impostors = 0
+        self.stop_reason: str | None = None
+        self._scenario_dict = scenario.to_dict()
+        self._welcomed: dict[str, Welcome] = {}
+        self._last_progress = 0.0
+        self._steps_done = 0
+        self.total_steps = scenario.episodes * (scenario.world.steps + 1)
+        self.t_start = 0.0
+        self.wall_s = 0.0
+        self.timing = {"world_s": 0.0, "fanout_s": 0.0, "wait_s": 0.0}
+        world = World(scenario.world, seeds=[scenario.seed])
+        self.coord = Coordinator(
+            world, scenario.episodes, self._send,
+            "global" if self.sends == "all" else "anr",
+            prefix=self.prefix, rejects=self.rejects, on_step=self._on_step,
+        )  # fmt: skip
+        if recorder is not None:
+            self.coord.on_step = self._on_step_rec
+
+    # ---- transport glue -----------------------------------------------------------------
+    def _send(self, key: str, payload: bytes) -> None:
+        self.bus.publish(key, payload)
+        if self.recorder is not None:
+            self.recorder.message(key, payload)
+
+    def _event(self, kind: str, **fields: Any) -> None:
+        ev = {"t": time.time(), "event": kind, **fields}
+        self.events.append(ev)
+        log.info("%s %s", kind, fields)
+        if self.recorder is not None:
+            self.recorder.event(kind, **fields)
+
+    def _on_step(self, coord: Any, info: Any) -> None:
+        self._steps_done += 1
+        if self.want_trajectory:
+            self.trajectory.append((coord.episode, int(info.step), info.pos[0].tolist()))
+        if self.progress:
+            now = time.monotonic()
+            if now - self._last_progress >= PROGRESS_EVERY_S:
+                self._last_progress = now
+                self._print_progress()
+
+    def _on_step_rec(self, coord: Any, info: Any) -> None:
+        self._on_step(coord, info)
+        self.recorder.on_step(coord, info)
+
+    def _print_progress(self) -> None:
+        print(f"@progress {self.coord.episode} {self._steps_done} {self.total_steps}",
+              flush=True)
+
+    def setup(self) -> None:
+        b, k = self.bus, self.keys
+        b.subscribe_sample(k.join(), self.on_join)
+        b.subscribe_sample(k.all_actions(), self.on_action)
+        b.subscribe_sample(report_key(self.prefix), self.on_report)
+        b.watch_liveliness(k.all_live(), self.on_live)
+        for j in range(self.n):
+            b.publisher(k.obs(j))
+        b.publisher(k.end())
+        b.declare_token(hub_key(self.prefix))
+
+    # ---- membership ---------------------------------------------------------------------
+    def on_join(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        msg = self.rejects.safe_decode(payload, expect=(Join, Leave), source=key)
+        if msg is None:
+            return
+        sender = attachment.decode("ascii", "replace") if attachment else None
+        if isinstance(msg, Leave):
+            if self.bound.get(msg.agent) != sender or msg.session != sender:
+                self._impostor("Leave", msg.agent, sender)
+                return
+            self._event("leave", agent=msg.agent, session=sender)
+            self.coord.mark_absent(msg.agent)
+            return
+        if msg.session != sender:
+            self._impostor("Join", msg.wanted, sender)
+            return
+        if msg.method != "any" and ALIASES_OK(msg.method) != ALIASES_OK(self.scenario.method):
+            self.refused_joins += 1
+            log.warning("join from %s runs %s, this swarm runs %s", sender, msg.method,
+                        self.scenario.method)
+            return
+        old = self._welcomed.get(msg.session)
+        if old is not None:  # a repeated Join: the same answer again
+            self.bus.publish(self.keys.welcome(msg.session), encode(old))
+            return
+        j = self._assign(msg)
+        if j is None:
+            self.refused_joins += 1
+            log.warning("join from %s refused: no free id (all %d taken)", sender, self.n)
+            return
+        previous = self.bound.get(j)
+        if previous is not None:
+            self._welcomed.pop(previous, None)
+        self.bound[j] = msg.session
+        self.joins += 1
+        w = Welcome(session=msg.session, agent=j, n_agents=self.n, seed=self.scenario.seed,
+                    method=self.scenario.method, scenario=self._scenario_dict)
+        self._welcomed[msg.session] = w
+        self._event("join", agent=j, session=msg.session, rejoin=previous is not None)
+        self.bus.publish(self.keys.welcome(msg.session), encode(w))
+
+    def _assign(self, msg: Join) -> int | None:
+        """The wanted id if it is free or its holder is gone, else the lowest free id."""
+        w = msg.wanted
+        if 0 <= w < self.n and (w not in self.bound or w not in self.live):
+            return w
+        for j in range(self.n):
+            if j not in self.bound:
+                return j
+        return None
+
+    def on_live(self, key: str, alive: bool) -> None:
+        j = self.keys.agent_of(key, "l")
+        if j is None or j >= self.n:
+            return
+        if alive:
+            if j not in self.live:
+                self.live.add(j)
+                self.coord.mark_present(j)
+                self._event("ready", agent=j)
+        elif j in self.live:
+            self.live.discard(j)
+            self.coord.mark_absent(j)
+            self._event("gone", agent=j)
+
+    def _impostor(self, kind: str, agent: int, sender: str | None) -> None:
+        self.impostors += 1
+        self.rejects.reject(
+            ProtocolError(kind, "session", f"agent {agent} claimed by session {sender!r}, "
+                          f"bound to {self.bound.get(agent)!r}", reason="impostor",
+                          value=sender)
+        )
+
+    def on_action(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        j = self.keys.agent_of(key, "a")
+        sender = attachment.decode("ascii", "replace") if attachment else None
+        if j is None or self.bound.get(j) != sender:
+            self.coord.counters.impostor_actions += 1
+            self._impostor("Action", -1 if j is None else j, sender)
+            return
+        if self.recorder is not None:
+            self.recorder.message(key, payload)
+        self.coord.on_action(key, payload)
+
+    def on_report(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        j = self.keys.agent_of(key, "x")
+        sender = attachment.decode("ascii", "replace") if attachment else None
+        try:
+            rep = msgpack.unpackb(payload, raw=False)
+            if not isinstance(rep, dict) or rep.get("agent") != j:
+                raise ValueError("report for another agent")
+            Ledger.from_dict(rep["ledger"])
+        except Exception as exc:  # noqa: BLE001 - any bad report is one rejection
+            self.rejects.reject(ProtocolError("Report", "bytes", str(exc), reason="malformed"))
+            return
+        if j is None or sender is None or sender not in self._sessions_of(j):
+            self._impostor("Report", -1 if j is None else j, sender)
+            return
+        self.reports[sender] = rep
+
+    def _sessions_of(self, j: int) -> set[str]:
+        return {s for s, w in self._welcomed.items() if w.agent == j}
+
+    # ---- the run ------------------------------------------------------------------------
+    def _check_stop(self) -> None:
+        if self.stop_reason is not None:
+            raise Stop(self.stop_reason)
+        if self.parent_pid is not None and os.getppid() != self.parent_pid:
+            raise Stop("parent gone")
+
+    def wait_for_agents(self) -> None:
+        t_end = time.monotonic() + self.swarm.join_timeout_s
+        last_log = 0.0
+        while not (len(self.live) >= self.n and all(j in self.bound for j in self.live)):
+            self._check_stop()
+            if time.monotonic() > t_end:
+                raise TimeoutError(f"only {len(self.live)} of {self.n} agents joined within "
+                                   f"{self.swarm.join_timeout_s} s")
+            self.bus.pump(0.05)
+            if time.monotonic() - last_log > 5:
+                last_log = time.monotonic()
+                log.info("waiting for agents: %d of %d ready", len(self.live), self.n)
+        t_settle = time.monotonic() + SETTLE_S
+        while time.monotonic() < t_settle:
+            self.bus.pump(0.02)
+        if self.barrier is not None:
+            self._barrier("ready", "go")
+
+    def _barrier(self, mine: str, theirs: str) -> None:
+        """Test hook: write `mine`, then wait (pumping) until `theirs` exists."""
+        (self.barrier / mine).write_text(json.dumps({"pid": os.getpid()}))
+        while not (self.barrier / theirs).exists():
+            self._check_stop()
+            self.bus.pump(0.01)
+
+    def run_steps(self) -> None:
+        coord, bus = self.coord, self.bus
+        deadline_s = self.swarm.action_deadline_s
+        mono = time.monotonic
+        perf = time.perf_counter
+        tm = self.timing
+        self.t_start = perf()
+        t = perf()
+        coord.start_episode()
+        tm["fanout_s"] += perf() - t
+        while not coord.finished:
+            self._check_stop()
+            t = perf()
+            deadline = mono() + deadline_s
+            while not coord.ready:
+                remaining = deadline - mono()
+                if remaining <= 0:
+                    break
+                bus.pump(remaining)
+            if not coord.ready:
+                coord.on_deadline()
+            t2 = perf()
+            tm["wait_s"] += t2 - t
+            if coord.info is not None and coord.info.step >= coord.steps:
+                coord.advance()  # end of episode: reset + publish (or End)
+                tm["fanout_s"] += perf() - t2
+                continue
+            # advance = world step + fan-out; split the two for the benchmark
+            send = coord.send
+            fan = [0.0]
+
+            def timed_send(key: str, payload: bytes, _s=send, _f=fan) -> None:
+                t0 = perf()
+                _s(key, payload)
+                _f[0] += perf() - t0
+
+            coord.send = timed_send
+            coord.advance()
+            coord.send = send
+            dt = perf() - t2
+            tm["fanout_s"] += fan[0]
+            tm["world_s"] += dt - fan[0]
+        self.wall_s = perf() - self.t_start
+        if self.progress:
+            self._print_progress()
+
+    def collect_reports(self) -> None:
+        t_end = time.monotonic() + REPORT_TIMEOUT_S
+        while time.monotonic() < t_end:
+            want = {self.bound[j] for j in self.live if j in self.bound}
+            if want <= set(self.reports):
+                return
+            self.bus.pump(0.05)
+        log.warning("reports missing from agents %s",
+                    sorted(j for j in self.live if self.bound.get(j) not in self.reports))
+
+    def summary(self) -> dict[str, Any]:
+        from skycell.tools.up import summarise_run
+
+        ledger = Ledger.merged(Ledger.from_dict(r["ledger"]) for r in self.reports.values())
+        missed_tel = sum(int(r["counters"].get("missed_telemetry", 0))
+                         for r in self.reports.values())
+        agent_rejects = sum(int(r.get("rejected", 0)) for r in self.reports.values())
+        out = summarise_run(self.scenario, self.coord.counters, ledger, self.wall_s, self.sends,
+                            missed_telemetry=missed_tel,
+                            rejected=self.rejects.total + agent_rejects, transport="zenoh")
+        c = self.coord.counters
+        agent_timing: dict[str, float] = {}
+        for r in self.reports.values():
+            for k, v in (r.get("timing") or {}).items():
+                agent_timing[k] = agent_timing.get(k, 0.0) + float(v)
+        out.update(
+            absent_actions=c.absent_actions,
+            stale_actions=c.stale_actions,
+            duplicate_actions=c.duplicate_actions,
+            impostor_messages=self.impostors,
+            impostor_actions=c.impostor_actions,
+            hub_rejected=self.rejects.total,
+            agent_rejected=agent_rejects,
+            rejected_by_cause={f"{k}/{r}": n for (k, r), n in self.rejects.counts().items()},
+            joins=self.joins,
+            refused_joins=self.refused_joins,
+            agent_reports=len(self.reports),
+            late_telemetry=sum(int(r["counters"].get("late_telemetry", 0))
+                               for r in self.reports.values()),
+            events=self.events,
+            hub_timing_s=dict(self.timing),
+            agent_timing_s=agent_timing,
+            hub_pid=os.getpid(),
+        )
+        return out
+
+    def finish(self, reason: str = "done") -> None:
+        self._send(self.keys.end(), encode(End(reason=reason)))
+
+
+def ALIASES_OK(method: str) -> str:  # noqa: N802 - reads as a normaliser
+    from skycell.agent.methods import ALIASES
+
+    return ALIASES.get(method, method)
+
+
+# ---- the command --------------------------------------------------------------------------
+def _scenario_from_args(args: argparse.Namespace):
+    from skycell.tools import scenario as sc
+    from skycell.tools.cli import _load
+
+    if args.scenario_json:
+        data = json.loads(Path(args.scenario_json).read_text())
+        return sc.load(data=data, overrides=args.overrides)
+    extra = [f"uavs.count={args.agents}", f"method={args.method}"]
+    if args.episodes is not None:
+        extra.append(f"episodes={args.episodes}")
+    return _load(args, extra)
+
+
+def _make_recorder(path: str | None, scenario: Any) -> Any:
+    """The MCAP hook: hub/recorder.Recorder when --log is given (None otherwise)."""
+    if not path:
+        return None
+    from skycell.hub.recorder import Recorder
+
+    return Recorder(path, scenario.to_dict(), {"method": scenario.method, "transport": "zenoh"})
+
+
+def run_hub(args: argparse.Namespace) -> int:
+    import torch
+
+    torch.set_num_threads(1)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s hub %(levelname)s %(message)s")
+    scenario = _scenario_from_args(args)
+    listen = args.listen if args.listen is not None else ["tcp/127.0.0.1:7447"]
+    cfg = zenoh_config(args.mode, listen=listen, connect=args.connect or [],
+                       lease_s=scenario.swarm.lease_s)
+    bus = ZenohBus.open(cfg)
+    recorder = None
+    hub: HubProcess | None = None
+    rc = 0
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        if hub is not None:
+            hub.stop_reason = signal.Signals(signum).name
+        bus.wake()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        recorder = _make_recorder(args.log, scenario)
+        hub = HubProcess(scenario, bus, trajectory=bool(args.trajectory), barrier=args.barrier,
+                         recorder=recorder, progress=args.progress,
+                         parent_pid=os.getppid() if args.exit_with_parent else None)
+        hub.setup()
+        if args.ready_file:
+            Path(args.ready_file).write_text(bus.zid)
+        hub.wait_for_agents()
+        hub.run_steps()
+        if hub.barrier is not None:
+            hub._barrier("done", "end")
+        hub.collect_reports()
+        out = hub.summary()
+        if args.trajectory:
+            np.save(args.trajectory, np.asarray([p for _e, _s, p in hub.trajectory]))
+        from skycell.tools.summary import write_json
+
+        write_json(args.summary_json, out)
+        if recorder is not None:
+            recorder.close(out)
+        if not args.progress and not args.quiet:
+            print(json.dumps({k: out[k] for k in ("steps", "steps_per_second", "agents",
+                                                  "missed_actions", "missed_telemetry")}))
+    except Stop as exc:
+        log.warning("hub stopping: %s", exc)
+        rc = 143 if str(exc) == "SIGTERM" else 130 if str(exc) == "SIGINT" else 1
+    except TimeoutError as exc:
+        print(f"skycell hub: {exc}", file=sys.stderr)
+        rc = 3
+    finally:
+        if hub is not None and not hub.coord.finished:
+            try:
+                hub.finish("stopped")  # agents leave now, not only once the token goes
+            except Exception:  # noqa: BLE001
+                pass
+        if recorder is not None and not recorder.closed:
+            recorder.close()
+        bus.close()
+    fast_exit(rc)
+    return rc
+
+
+def fast_exit(rc: int) -> None:
+    """End the process now: everything is written and the session closed, and the
+    interpreter's own teardown (torch, the Zenoh runtime) costs about a second per process."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    logging.shutdown()
+    os._exit(rc)
+
+
+def add_zenoh_args(p: argparse.ArgumentParser, mode: str, listen: list[str] | None,
+                   connect: list[str] | None) -> None:
+    p.add_argument("--mode", choices=["peer", "client", "router"], default=mode,
+                   help=f"Zenoh session mode (default {mode})")
+    p.add_argument("--listen", action="append", default=listen, metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument("--connect", action="append", default=connect, metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to (repeatable)")
+    p.add_argument("--verbose", action="store_true", help="log membership and timing")
+
+
+def register(sub: Any) -> None:
+    from skycell.tools.cli import _scenario_args
+
+    p = sub.add_parser("hub", help="the hub process: world, clock, membership (Zenoh)")
+    _scenario_args(p)
+    p.add_argument("--agents", type=int, default=8, help="agents to wait for (UAV count)")
+    p.add_argument("--method", choices=["cmad", "mad", "maddpg", "random", "hover"],
+                   default="random")
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--log", default=None, metavar="PATH.mcap", help="record the run to MCAP")
+    p.add_argument("--scenario-json", default=None, metavar="PATH",
+                   help="a scenario already resolved (what `skycell up` hands its hub)")
+    p.add_argument("--trajectory", default=None, metavar="PATH.npy",
+                   help="write the UAV positions of every step (tests)")
+    p.add_argument("--barrier", default=None, metavar="DIR",
+                   help="test hook: hold before step 0 and after the last step")
+    p.add_argument("--ready-file", default=None, metavar="PATH",
+                   help="write the hub's Zenoh id here once it listens")
+    p.add_argument("--progress", action="store_true",
+                   help="print '@progress episode step total' lines (for `skycell up`)")
+    p.add_argument("--exit-with-parent", action="store_true",
+                   help="stop when the process that started the hub is gone")
+    add_zenoh_args(p, "peer", None, None)
+    p.set_defaults(func=run_hub)

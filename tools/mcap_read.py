@@ -1,0 +1,237 @@
+"""The project's reader of skycell MCAP recordings (hub/recorder.py writes them).
+
+It streams: records are read one by one in file order, each zstd chunk is decompressed when
+reached, so a recording of any length costs the memory of one chunk. It also reads a file whose
+writer was killed (SIGKILL, power loss): it yields everything up to the last complete chunk and
+sets `truncated`, where the mcap library's seeking reader would refuse the file for want of a
+footer.
+
+    rec = Recording("runs/x/run.mcap")
+    rec.identity            # the metadata record skycell.run (seed, method, versions, commit)
+    rec.scenario            # the scenario attachment, as a dict
+    for topic, obj in rec.decoded(["/world", "/metrics"]): ...
+    rec.counts()            # messages per channel
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from io import BytesIO
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
+from mcap.records import Attachment, Channel, Chunk, Footer, Metadata, Schema
+from mcap.stream_reader import StreamReader
+
+_MAGIC = b"\x89MCAP0\r\n"
+_MSG = struct.Struct("<HIQQ")
+
+
+@dataclass(frozen=True, slots=True)
+class RawMessage:
+    topic: str
+    schema: str
+    log_time: int
+    publish_time: int
+    sequence: int
+    data: bytes
+
+
+def _unpack(data: bytes) -> Any:
+    return msgpack.unpackb(data, raw=False, strict_map_key=False)
+
+
+class Recording:
+    """One MCAP file; each iteration re-reads it from the start (streaming)."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.truncated = False
+        self.error: str | None = None
+        self._identity: dict[str, str] | None = None
+        self._attachments: dict[str, bytes] | None = None
+        self.channels: dict[int, Channel] = {}
+        self.schemas: dict[int, Schema] = {}
+
+    # -- low level --------------------------------------------------------------------------
+    def records(self) -> Iterator[Any]:
+        """Top-level records in file order (chunks not opened). Stops quietly at a torn
+        record and sets `truncated`."""
+        self.truncated = False
+        self.error = None
+        with open(self.path, "rb") as f:
+            reader = StreamReader(f, emit_chunks=True, record_size_limit=1 << 30)
+            it = reader.records
+            while True:
+                try:
+                    rec = next(it)
+                except StopIteration:
+                    return
+                except (McapError, EOFError, struct.error, ValueError, UnicodeDecodeError,
+                        MemoryError) as exc:
+                    self.truncated = True
+                    self.error = f"{type(exc).__name__}: {exc}"
+                    return
+                yield rec
+                if isinstance(rec, Footer):
+                    return
+
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[RawMessage]:
+        """Every message (optionally of `topics` only), in file order."""
+        wanted = set(topics) if topics is not None else None
+        dctx = zstandard.ZstdDecompressor()
+        for rec in self.records():
+            if isinstance(rec, Schema):
+                self.schemas[rec.id] = rec
+            elif isinstance(rec, Channel):
+                self.channels[rec.id] = rec
+            elif isinstance(rec, Metadata):
+                if rec.name == "skycell.run":
+                    self._identity = dict(rec.metadata)
+            elif isinstance(rec, Attachment):
+                if self._attachments is None:
+                    self._attachments = {}
+                self._attachments[rec.name] = rec.data
+            elif isinstance(rec, Chunk):
+                try:
+                    if rec.compression == "zstd":
+                        data = dctx.decompress(rec.data, max_output_size=rec.uncompressed_size)
+                    elif rec.compression == "":
+                        data = rec.data
+                    else:
+                        raise McapError(f"unsupported chunk compression {rec.compression!r}")
+                except zstandard.ZstdError as exc:
+                    self.truncated = True
+                    self.error = f"bad chunk: {exc}"
+                    return
+                yield from self._chunk_messages(data, wanted)
+
+    def _chunk_messages(self, data: bytes, wanted: set[str] | None) -> Iterator[RawMessage]:
+        view = memoryview(data)
+        pos, end = 0, len(data)
+        while pos + 9 <= end:
+            op = data[pos]
+            (length,) = struct.unpack_from("<Q", data, pos + 1)
+            body = pos + 9
+            pos = body + length
+            if op == Opcode.MESSAGE:
+                cid, seq, log_time, pub = _MSG.unpack_from(data, body)
+                ch = self.channels.get(cid)
+                if ch is None or (wanted is not None and ch.topic not in wanted):
+                    continue
+                sch = self.schemas.get(ch.schema_id)
+                yield RawMessage(ch.topic, sch.name if sch else "", log_time, pub, seq,
+                                 bytes(view[body + 22 : pos]))
+            elif op == Opcode.CHANNEL:
+                ch = Channel.read(ReadDataStream(BytesIO(data[body:pos])))
+                self.channels[ch.id] = ch
+            elif op == Opcode.SCHEMA:
+                sch = Schema.read(ReadDataStream(BytesIO(data[body:pos])))
+                self.schemas[sch.id] = sch
+
+    def decoded(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, Any]]:
+        """(topic, msgpack-decoded object) for every message of `topics`."""
+        for m in self.messages(topics):
+            yield m.topic, _unpack(m.data)
+
+    # -- conveniences -----------------------------------------------------------------------
+    def _head(self) -> None:
+        """Reads the records before the first chunk: identity, scenario, channels."""
+        if self._identity is not None and self._attachments is not None:
+            return
+        self._attachments = self._attachments or {}
+        for rec in self.records():
+            if isinstance(rec, Metadata) and rec.name == "skycell.run":
+                self._identity = dict(rec.metadata)
+            elif isinstance(rec, Attachment):
+                self._attachments[rec.name] = rec.data
+            elif isinstance(rec, Schema):
+                self.schemas[rec.id] = rec
+            elif isinstance(rec, Channel):
+                self.channels[rec.id] = rec
+            elif isinstance(rec, Chunk) and self._identity is not None:
+                break
+
+    @property
+    def identity(self) -> dict[str, str]:
+        self._head()
+        return dict(self._identity or {})
+
+    @property
+    def attachments(self) -> dict[str, bytes]:
+        self._head()
+        return dict(self._attachments or {})
+
+    @property
+    def scenario(self) -> dict[str, Any]:
+        data = self.attachments.get("scenario.json")
+        return json.loads(data) if data else {}
+
+    def counts(self) -> dict[str, int]:
+        """Messages per topic (reads the whole file)."""
+        out: dict[str, int] = {}
+        for m in self.messages():
+            out[m.topic] = out.get(m.topic, 0) + 1
+        return out
+
+    def topics(self) -> dict[str, str]:
+        """topic -> schema name of every channel seen so far (after an iteration)."""
+        return {c.topic: (self.schemas[c.schema_id].name if c.schema_id in self.schemas else "")
+                for c in self.channels.values()}
+
+    def metrics(self, episode: int | None = None) -> list[dict[str, Any]]:
+        """The /metrics records (of one episode or all), in order."""
+        return [m for _, m in self.decoded(["/metrics"])
+                if episode is None or m["episode"] == episode]
+
+    def episodes(self) -> list[dict[str, Any]]:
+        return [m for _, m in self.decoded(["/episode"])]
+
+    def summary(self) -> dict[str, Any] | None:
+        last = None
+        for _, m in self.decoded(["/summary"]):
+            last = m
+        return last
+
+    def last_step(self) -> tuple[int, int] | None:
+        """(episode, step) of the last /world record."""
+        last = None
+        for _, w in self.decoded(["/world"]):
+            last = (w["episode"], w["step"])
+        return last
+
+
+def open_recording(path: str | Path) -> Recording:
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"no recording at {p}")
+    with open(p, "rb") as f:
+        if f.read(8) != _MAGIC:
+            raise McapError(f"{p} is not an MCAP file (bad magic)")
+    return Recording(p)
+
+
+def episode_figures(metrics: list[dict[str, Any]]) -> dict[str, float]:
+    """An episode's summary figures rebuilt from its per-step /metrics records (the same
+    keys as hub/metrics.py EpisodeMetrics.summary)."""
+    if not metrics:
+        return {}
+    last = metrics[-1]
+    return {
+        "energy_efficiency_bits_per_joule": last["ee_total"],
+        "coverage_pct": last["coverage_pct_mean"],
+        "total_energy_j": last["energy_total_j"],
+        "total_bits": last["bits_total"],
+        "fairness_users": last["fairness_users"],
+        "fairness_load": last["fairness_load_mean"],
+        "deaths": float(last["deaths"]),
+        "steps": float(len(metrics)),
+    }

@@ -1,0 +1,231 @@
+"""`skycell train`: train a method through the in-process swarm, episode by episode.
+
+The agents are the very objects (and exchange the very messages) that later run as OS
+processes over Zenoh; only the transport is in-process, because training is the one place
+where a run of hours wants no scheduling noise. After every episode the agents are saved to
+`OUT/checkpoint/` (weights, optimiser state, the method, the scenario, the command) and the
+learning curves of the paper's Fig. 4 are appended to `OUT/curves.csv` and redrawn in
+`OUT/curves.png`. Running the same command again resumes after the last saved episode; the
+world's random streams are keyed by episode number, so the episodes seen are the same as in
+an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as dt
+import json
+import shlex
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from skycell.agent.checkpoint import load_checkpoint, save_checkpoint
+from skycell.agent.policy import Policy
+from skycell.hub.coordinator import Coordinator
+from skycell.hub.world import StepInfo
+from skycell.tools.local_swarm import build_policies, run_local
+from skycell.tools.scenario import Scenario
+
+CURVE_FIELDS = (
+    "episode",
+    "epsilon",
+    "energy_efficiency_bits_per_joule",
+    "coverage_pct",
+    "connected_users_mean",
+    "total_energy_j",
+    "fairness_users",
+    "fairness_load",
+    "deaths",
+    "reward_mean",
+    "wall_s",
+)
+
+
+@dataclass
+class EpisodeTracker:
+    """Per-agent sums over one episode, fed by the hub's step hook.
+
+    A policy scores a transition when it reads the next observation, after the hook for that
+    step ran, so the tracker counts each `last_reward` object once, by identity, and
+    `finish()` picks up the episode's last one."""
+
+    n: int
+    rewards: np.ndarray = field(init=False)
+    scores: np.ndarray = field(init=False)
+    steps: int = 0
+    energy_used: np.ndarray | None = None
+    _seen: list[int] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.rewards = np.zeros(self.n)
+        self.scores = np.zeros(self.n)
+        self._seen = [0] * self.n
+
+    def _collect(self, policies: list[Policy]) -> None:
+        for j, p in enumerate(policies):
+            r = getattr(p, "last_reward", None)
+            if r is not None and id(r) != self._seen[j]:
+                self._seen[j] = id(r)
+                self.rewards[j] += float(getattr(r, "total", r))
+
+    def on_step(self, policies: list[Policy], info: StepInfo) -> None:
+        if info.step == 0:  # the previous episode's last reward is not ours
+            self._seen = [id(getattr(p, "last_reward", None)) for p in policies]
+        else:
+            self._collect(policies)
+            self.scores += info.score[0]
+            self.steps += 1
+        self.energy_used = info.energy_used[0].copy()
+
+    def finish(self, policies: list[Policy]) -> None:
+        self._collect(policies)
+
+
+def _epsilon(policy: Policy) -> float:
+    learner = getattr(policy, "learner", None)
+    for name in ("epsilon", "noise_std"):
+        value = getattr(learner, name, None)
+        if value is not None:
+            return float(value() if callable(value) else value)
+    return float("nan")
+
+
+def train(
+    scenario: Scenario,
+    out: str | Path,
+    progress: bool = True,
+    command: str | None = None,
+) -> dict[str, Any]:
+    """Train `scenario.method` for `scenario.episodes` episodes; returns the last row."""
+    out = Path(out)
+    ckpt_dir = out / "checkpoint"
+    out.mkdir(parents=True, exist_ok=True)
+    n = scenario.world.uavs.count
+    command = command or " ".join(shlex.quote(a) for a in sys.argv)
+    state_path = out / "progress.json"
+    first = 0
+    if state_path.is_file() and ckpt_dir.is_dir():
+        done = json.loads(state_path.read_text())
+        first = int(done["episodes_done"])
+        policies = load_checkpoint(ckpt_dir, expect_method=scenario.method, n_agents=n).policies(
+            scenario.agent
+        )
+        if progress:
+            print(f"train: resuming {out} after episode {first - 1}", file=sys.stderr)
+    else:
+        policies = build_policies(scenario, n, learn=True)
+    for p in policies:
+        p.learning = True
+    rows = _read_rows(out / "curves.csv") if first else []
+    steps = scenario.world.steps
+    total = (scenario.episodes - first) * steps
+    bar = tqdm(total=total, unit="step", disable=not progress, desc=f"train {scenario.method}")
+    last: dict[str, Any] = {}
+    for episode in range(first, scenario.episodes):
+        tracker = EpisodeTracker(n)
+
+        def hook(hub: Coordinator, info: StepInfo, tracker=tracker) -> None:
+            tracker.on_step(policies, info)
+            if info.step:
+                bar.update(1)
+
+        t0 = time.perf_counter()
+        run = run_local(
+            scenario, policies=policies, on_step=hook, first_episode=episode, n_episodes=1
+        )
+        tracker.finish(policies)
+        summary = run.hub.counters.episode_summaries[-1]
+        row = {
+            "episode": episode,
+            "epsilon": _epsilon(policies[0]),
+            "energy_efficiency_bits_per_joule": summary["energy_efficiency_bits_per_joule"],
+            "coverage_pct": summary["coverage_pct"],
+            "connected_users_mean": float(tracker.scores.sum() / max(tracker.steps, 1)),
+            "total_energy_j": summary["total_energy_j"],
+            "fairness_users": summary["fairness_users"],
+            "fairness_load": summary["fairness_load"],
+            "deaths": summary["deaths"],
+            "reward_mean": float(tracker.rewards.mean()),
+            "wall_s": time.perf_counter() - t0,
+        }
+        for j in range(n):
+            row[f"reward_{j}"] = float(tracker.rewards[j])
+            row[f"energy_{j}"] = float(tracker.energy_used[j])
+            row[f"users_{j}"] = float(tracker.scores[j] / max(tracker.steps, 1))
+        rows.append(row)
+        save_checkpoint(ckpt_dir, policies, scenario.to_dict(), command)
+        _write_rows(out / "curves.csv", rows)
+        state_path.write_text(
+            json.dumps({"episodes_done": episode + 1, "updated": dt.datetime.now().isoformat()})
+            + "\n"
+        )
+        plot_curves(rows, n, out / "curves.png", title=f"{scenario.method} on {scenario.name}")
+        bar.set_postfix(
+            episode=f"{episode + 1}/{scenario.episodes}",
+            reward=f"{row['reward_mean']:.1f}",
+            ee=f"{row['energy_efficiency_bits_per_joule']:.0f}",
+        )
+        last = row
+    bar.close()
+    return last
+
+
+def _write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
+    if not rows:
+        return
+    fields = list(CURVE_FIELDS) + [k for k in rows[-1] if k not in CURVE_FIELDS]
+    tmp = path.with_suffix(".tmp")
+    with tmp.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(rows)
+    tmp.replace(path)  # a killed run never leaves a half-written file
+
+
+def _read_rows(path: Path) -> list[dict[str, Any]]:
+    if not path.is_file():
+        return []
+    with path.open() as f:
+        return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def plot_curves(rows: list[dict[str, Any]], n: int, path: Path, title: str = "") -> None:
+    """The paper's Fig. 4 panels: reward, energy and users per agent, EE, fairness, total
+    connected users, against training episode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [r["episode"] for r in rows]
+    fig, axes = plt.subplots(2, 3, figsize=(14, 7.5), constrained_layout=True)
+    panels = [
+        (axes[0, 0], "reward", "episode reward"),
+        (axes[0, 1], "energy", "energy used (J)"),
+        (axes[0, 2], "users", "users connected (mean per step)"),
+    ]
+    for ax, prefix, label in panels:
+        for j in range(n):
+            ax.plot(ep, [r[f"{prefix}_{j}"] for r in rows], lw=1, label=f"UAV {j}")
+        ax.set_ylabel(label)
+    axes[0, 0].legend(fontsize=7, ncol=2)
+    axes[1, 0].plot(ep, [r["energy_efficiency_bits_per_joule"] for r in rows], color="k")
+    axes[1, 0].set_ylabel("energy efficiency (bit/J)")
+    axes[1, 1].plot(ep, [r["fairness_users"] for r in rows], label="users (Jain over users)")
+    axes[1, 1].plot(ep, [r["fairness_load"] for r in rows], label="load (Jain over UAVs)")
+    axes[1, 1].set_ylabel("fairness")
+    axes[1, 1].legend(fontsize=8)
+    axes[1, 2].plot(ep, [r["connected_users_mean"] for r in rows], color="tab:green")
+    axes[1, 2].set_ylabel("total connected users (mean per step)")
+    for ax in axes.flat:
+        ax.set_xlabel("training episode")
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

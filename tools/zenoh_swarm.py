@@ -1,0 +1,289 @@
+"""`skycell up` over Zenoh: one hub process and N agent processes on loopback.
+
+No external service: the hub is a Python Zenoh session listening on a free loopback port, each
+agent a peer that connects to it and listens on its own ephemeral port (so agent-to-agent
+telemetry takes direct links). `Swarm` starts and stops the processes; `run_zenoh` is what
+`skycell up --transport zenoh` calls.
+
+No process is left behind: the hub leads a new process group and every agent joins it; on the
+way out (normal end, Ctrl-C, SIGTERM, an exception, interpreter exit via atexit) the group gets
+SIGTERM, then SIGKILL after a grace period. The hub also stops when its parent is gone, and the
+agents when the hub's liveliness token is gone, so even a SIGKILLed `skycell up` leaves nothing
+running for more than a few seconds.
+"""
+
+from __future__ import annotations
+
+import atexit
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+GRACE_S = 3.0
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now (the OS picks it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def skycell_cmd() -> list[str]:
+    return [sys.executable, "-m", "skycell.tools.cli"]
+
+
+class Swarm:
+    """A hub and N agents as OS processes (tests drive faults through it)."""
+
+    def __init__(
+        self,
+        scenario: Any,
+        *,
+        workdir: str | Path | None = None,
+        mode: str = "peer",
+        learn: bool = False,
+        checkpoint: str | None = None,
+        log: str | None = None,
+        hub_args: Sequence[str] = (),
+        agent_args: Sequence[str] = (),
+        progress: bool = False,
+        verbose: bool = False,
+    ):
+        self.scenario = scenario
+        self.n = scenario.world.uavs.count
+        self._own_dir = workdir is None
+        self.dir = Path(workdir or tempfile.mkdtemp(prefix="skycell-up-"))
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.mode = mode
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.learn = learn
+        self.checkpoint = checkpoint
+        self.log = log
+        self.hub_args = list(hub_args)
+        self.agent_args = list(agent_args)
+        self.progress = progress
+        self.verbose = verbose
+        self.hub: subprocess.Popen | None = None
+        self.agents: list[subprocess.Popen] = []
+        self.pgid: int | None = None
+        self.summary_path = self.dir / "summary.json"
+        self._closed = False
+        atexit.register(self.close)
+
+    # ---- starting -----------------------------------------------------------------------
+    def start_hub(self) -> subprocess.Popen:
+        scen = self.dir / "scenario.json"
+        scen.write_text(json.dumps(self.scenario.to_dict()))
+        hub_mode = "router" if self.mode == "client" else "peer"
+        cmd = skycell_cmd() + [
+            "hub", "--scenario-json", str(scen), "--mode", hub_mode,
+            "--listen", self.endpoint, "--summary-json", str(self.summary_path),
+            "--exit-with-parent",
+        ]  # fmt: skip
+        if self.progress:
+            cmd.append("--progress")
+        if self.verbose:
+            cmd.append("--verbose")
+        if self.log:
+            cmd += ["--log", str(self.log)]
+        cmd += self.hub_args
+        self.hub = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE if self.progress else subprocess.DEVNULL,
+            stderr=open(self.dir / "hub.log", "wb"),  # noqa: SIM115 - the child owns it
+            stdin=subprocess.DEVNULL, start_new_session=True, text=self.progress,
+        )  # fmt: skip
+        self.pgid = self.hub.pid
+        return self.hub
+
+    def agent_cmd(self, extra: Sequence[str] = ()) -> list[str]:
+        sw = self.scenario.swarm
+        cmd = skycell_cmd() + [
+            "agent", "--mode", self.mode, "--connect", self.endpoint,
+            "--prefix", sw.key_prefix, "--lease-s", str(sw.lease_s),
+            "--method", self.scenario.method, "--join-timeout", str(sw.join_timeout_s),
+        ]  # fmt: skip
+        if self.mode == "client":
+            cmd += ["--listen", "none"]
+        if self.learn:
+            cmd.append("--learn")
+        if self.checkpoint:
+            cmd += ["--checkpoint", str(self.checkpoint)]
+        if self.verbose:
+            cmd.append("--verbose")
+        return cmd + self.agent_args + list(extra)
+
+    def spawn_agent(self, extra: Sequence[str] = (), name: str | None = None) -> subprocess.Popen:
+        i = len(self.agents)
+        logf = open(self.dir / f"{name or f'agent-{i}'}.log", "wb")  # noqa: SIM115
+        kw: dict[str, Any] = {}
+        if self.pgid is not None and self._group_alive():
+            kw["process_group"] = self.pgid
+        else:
+            kw["start_new_session"] = True
+        try:
+            p = subprocess.Popen(self.agent_cmd(extra), stdout=logf, stderr=subprocess.STDOUT,
+                                 stdin=subprocess.DEVNULL, **kw)
+        except PermissionError:  # the group vanished between the check and the spawn
+            kw.pop("process_group", None)
+            p = subprocess.Popen(self.agent_cmd(extra), stdout=logf, stderr=subprocess.STDOUT,
+                                 stdin=subprocess.DEVNULL, start_new_session=True)
+        self.agents.append(p)
+        return p
+
+    def _group_alive(self) -> bool:
+        try:
+            os.killpg(self.pgid, 0)
+            return True
+        except (ProcessLookupError, PermissionError, TypeError):
+            return False
+
+    def start(self) -> Swarm:
+        self.start_hub()
+        for _ in range(self.n):
+            self.spawn_agent()
+        return self
+
+    # ---- waiting ------------------------------------------------------------------------
+    def wait(self, timeout: float | None = None, on_progress: Any = None) -> dict[str, Any]:
+        """Until the hub exits; returns its summary (raises if it wrote none)."""
+        hub = self.hub
+        assert hub is not None
+        if on_progress is not None and hub.stdout is not None:
+            for line in hub.stdout:
+                if line.startswith("@progress "):
+                    _, ep, done, total = line.split()
+                    on_progress(int(ep), int(done), int(total))
+        rc = hub.wait(timeout=timeout)
+        self.hub_rc = rc
+        if not self.summary_path.is_file():
+            tail = (self.dir / "hub.log").read_text(errors="replace")[-3000:]
+            raise RuntimeError(f"the hub exited with status {rc} and wrote no summary:\n{tail}")
+        return json.loads(self.summary_path.read_text())
+
+    def wait_agents(self, timeout: float = 10.0) -> list[int | None]:
+        t_end = time.monotonic() + timeout
+        for p in self.agents:
+            try:
+                p.wait(timeout=max(0.01, t_end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        return [p.poll() for p in self.agents]
+
+    def logs(self) -> str:
+        return "\n".join(f"--- {f.name}\n{f.read_text(errors='replace')[-2000:]}"
+                         for f in sorted(self.dir.glob("*.log")))
+
+    # ---- stopping -----------------------------------------------------------------------
+    def procs(self) -> list[subprocess.Popen]:
+        return [p for p in [self.hub, *self.agents] if p is not None]
+
+    def terminate(self, grace: float = GRACE_S) -> None:
+        """SIGTERM to every process (the group and each one), SIGKILL after `grace`."""
+        live = [p for p in self.procs() if p.poll() is None]
+        if self.pgid is not None:
+            try:
+                os.killpg(self.pgid, signal.SIGTERM)
+            except (ProcessLookupError, PermissionError):
+                pass
+        for p in live:
+            if p.poll() is None:
+                try:
+                    p.send_signal(signal.SIGCONT)  # a stopped process cannot act on SIGTERM
+                    p.terminate()
+                except ProcessLookupError:
+                    pass
+        t_end = time.monotonic() + grace
+        for p in live:
+            try:
+                p.wait(timeout=max(0.01, t_end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        for p in live:
+            if p.poll() is None:
+                p.kill()
+        if self.pgid is not None:
+            try:
+                os.killpg(self.pgid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+        for p in live:
+            try:
+                p.wait(timeout=2)
+            except subprocess.TimeoutExpired:
+                pass
+
+    def close(self, keep_dir: bool = False) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self.terminate()
+        if self.hub is not None and self.hub.stdout is not None:
+            self.hub.stdout.close()
+        atexit.unregister(self.close)
+        if self._own_dir and not keep_dir:
+            shutil.rmtree(self.dir, ignore_errors=True)
+
+    def __enter__(self) -> Swarm:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def run_zenoh(
+    scenario: Any,
+    checkpoint: str | None = None,
+    learn: bool = False,
+    progress: bool = True,
+    log: str | None = None,
+    mode: str = "peer",
+    timeout: float | None = None,
+) -> dict[str, Any]:
+    """`skycell up`: start the swarm, stream progress, return the hub's summary."""
+    from tqdm import tqdm
+
+    swarm = Swarm(scenario, learn=learn, checkpoint=checkpoint, log=log, mode=mode,
+                  progress=True)
+    old_term = signal.getsignal(signal.SIGTERM)
+
+    def on_term(signum: int, _frame: Any) -> None:
+        raise KeyboardInterrupt  # run the same clean-up as Ctrl-C
+
+    if hasattr(signal, "SIGTERM"):
+        try:
+            signal.signal(signal.SIGTERM, on_term)
+        except ValueError:  # not the main thread
+            old_term = None
+    bar = tqdm(total=scenario.episodes * (scenario.world.steps + 1),
+               desc=f"up zenoh {scenario.method} x{swarm.n}", unit="step",
+               disable=not progress, leave=False)
+    try:
+        swarm.start()
+
+        def on_progress(ep: int, done: int, total: int) -> None:
+            bar.set_postfix(episode=ep, refresh=False)
+            bar.update(done - bar.n)
+
+        try:
+            out = swarm.wait(timeout=timeout, on_progress=on_progress)
+        except RuntimeError:
+            print(swarm.logs(), file=sys.stderr)
+            raise
+        swarm.wait_agents(timeout=5.0)
+        return out
+    finally:
+        bar.close()
+        swarm.close()
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
