@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 ARGS   ?=
 
-.PHONY: install run test bench lint format clean
+.PHONY: install run test bench lint format clean viewer-deps
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -21,7 +21,7 @@ install: $(STAMP)
 run: $(STAMP)
 	$(VENV)/bin/skycell up --agents 8 $(ARGS)
 
-test: $(STAMP)
+test: $(STAMP) viewer-deps
 	$(PY) -m pytest -n 2 -q $(ARGS)
 
 bench: $(STAMP)
@@ -34,6 +34,10 @@ lint: $(STAMP)
 format: $(STAMP)
 	$(VENV)/bin/ruff format .
 	$(VENV)/bin/ruff check --fix .
+
+# Mesa's Vulkan drivers for the headless Rerun viewer (replay --screenshot); no-op when present.
+viewer-deps:
+	sh tools/viewer-deps.sh
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

@@ -263,6 +263,17 @@ class MaddpgPolicy(Policy):
         self._reset()
 
 
+def random_moves(u: np.ndarray, max_distance: float) -> np.ndarray:
+    """SPEC 4.4 from uniforms u (..., 3) in [0, 1): heading 2 pi u0, climb angle
+    pi (u1 - 1/2), distance max_distance u2 -> 3D moves (..., 3). The one formula for the
+    random policy, whether one agent draws its 3 numbers or the evaluator draws a batch."""
+    heading = (2 * math.pi) * u[..., 0]
+    climb = -math.pi / 2 + math.pi * u[..., 1]
+    d = max_distance * u[..., 2]
+    c = np.cos(climb)
+    return np.stack([d * c * np.cos(heading), d * c * np.sin(heading), d * np.sin(climb)], -1)
+
+
 class RandomPolicy(Policy):
     """SPEC 4.4: uniform heading in [0, 2 pi), climb angle uniform in [-pi/2, pi/2], distance
     U[0, 20] m, as a 3D move; no learning, no messages."""
@@ -281,15 +292,10 @@ class RandomPolicy(Policy):
     def act(self, obs: Observation, inbox: Mapping[int, Telemetry]) -> Action:
         if not obs.alive:
             return hover(obs)
-        heading = self.rng.uniform(0.0, 2 * math.pi)
-        climb = self.rng.uniform(-math.pi / 2, math.pi / 2)
-        d = self.rng.uniform(0.0, self.max_distance)
-        move = (
-            d * math.cos(climb) * math.cos(heading),
-            d * math.cos(climb) * math.sin(heading),
-            d * math.sin(climb),
+        move = random_moves(self.rng.random(3), self.max_distance)
+        return Action(
+            agent=obs.agent, episode=obs.episode, step=obs.step, move=tuple(map(float, move))
         )
-        return Action(agent=obs.agent, episode=obs.episode, step=obs.step, move=move)
 
 
 class HoverPolicy(Policy):

@@ -44,3 +44,22 @@ class ReplayBuffer:
     def sample(self, batch_size: int) -> dict[str, np.ndarray]:
         idx = self.sample_indices(batch_size)
         return {name: arr[idx] for name, arr in self.data.items()}
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The filled part of the buffer and its write position, for resuming training
+        exactly (checkpoints leave the replay out; `skycell train` keeps it beside them)."""
+        out = {f"field_{k}": v[: self.size] for k, v in self.data.items()}
+        out["pos"] = np.array(self.pos)
+        out["capacity"] = np.array(self.capacity)
+        return out
+
+    def load_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        if int(arrays["capacity"]) != self.capacity:
+            raise ValueError(
+                f"replay capacity {int(arrays['capacity'])} saved, {self.capacity} configured"
+            )
+        for k, v in self.data.items():
+            saved = arrays[f"field_{k}"]
+            v[: len(saved)] = saved
+            self.size = len(saved)
+        self.pos = int(arrays["pos"])

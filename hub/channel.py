@@ -176,6 +176,8 @@ def compute_channel(
         return r0, r1, sc, ur, sf
 
     per_run = U * N
+    if per_run < TILE_ELEMENTS and R <= TILE_ELEMENTS // per_run and k.model == "sinr":
+        return _channel_one_tile(user_xy, pos, alive, k)
     if per_run >= TILE_ELEMENTS:
         nb = max(1, TILE_ELEMENTS // U)
         tiles = [(r, r + 1, n, min(n + nb, N)) for r in range(R) for n in range(0, N, nb)]
@@ -195,6 +197,74 @@ def compute_channel(
     return ChannelResult(
         serving, sinr_out, rate_out, nearest, free_out, score, score_free, uav_rate
     )
+
+
+def _channel_one_tile(
+    user_xy: np.ndarray, pos: np.ndarray, alive: np.ndarray, k: ChannelConstants
+) -> ChannelResult:
+    """compute_channel's "sinr" model when all runs and users fit in one tile (one run or a
+    few small ones): the same operations on the same float32 values, in fewer numpy calls
+    (about 30 instead of 75; a single small run is dominated by per-call overhead).
+
+    Equal bit for bit to the tiled path (tests/test_world_channel.py): every array is the
+    tile the general path would compute; the joint x/y subtraction is elementwise the same;
+    max(gsum - gmax, 0) is dropped because a float sum of non-negative terms is never below
+    any of its terms (monotone rounding), so the clamp never acts (NaN passes either way)."""
+    R, N, _ = user_xy.shape
+    U = pos.shape[1]
+    f = CHANNEL_DTYPE
+    p = pos.astype(f)
+    z = p[..., 2]
+    h = z if alive.all() else np.where(alive, z, f(np.inf))
+    h2 = (h * h)[:, :, None]
+    d = user_xy.astype(f)[:, None, :, :] - p[:, :, None, :2]  # (R, U, N, 2)
+    d *= d
+    d2 = d[..., 0] + d[..., 1]  # dx^2 + dy^2
+    d2 += h2
+    g = np.reciprocal(d2, out=d2) if k.alpha == 2.0 else np.power(d2, f(-k.alpha / 2.0), out=d2)
+    gsum = g.sum(axis=1)
+    gmax = g.max(axis=1)
+    # first maximum over UAVs (lowest id wins ties), as compute_channel's first_max
+    itype, weight, lut = _first_max_tables(U)
+    eq = np.equal(g, gmax[:, None, :]).view(np.uint8)
+    near = lut.take(np.multiply(eq, weight, dtype=itype).max(axis=1))
+    noise = f(k.noise_over_signal)
+    free = gmax / noise > f(k.threshold)
+    gsum -= gmax
+    gsum += noise
+    sinr = np.divide(gmax, gsum, out=gsum)
+    conn = sinr > f(k.threshold)
+    rate = np.log2(sinr + f(1.0))
+    rate *= f(k.bandwidth)
+    rate *= conn
+    serving = np.where(conn, near, -1)
+    idx = np.where(conn, near, U)
+    fidx = np.where(free, near, U)
+    m = R * (U + 1)
+    if R > 1:
+        base = (np.arange(R) * (U + 1))[:, None]
+        idx += base
+        fidx += base
+    idx = idx.ravel()
+    sc = np.bincount(idx, minlength=m).reshape(R, U + 1)[:, :U]
+    ur = np.bincount(idx, weights=rate.ravel(), minlength=m).reshape(R, U + 1)[:, :U]
+    sf = np.bincount(fidx.ravel(), minlength=m).reshape(R, U + 1)[:, :U]
+    if R > 1:
+        sc, ur, sf = sc.copy(), ur.copy(), sf.copy()
+    return ChannelResult(serving, sinr, rate, near, free, sc, sf, ur)
+
+
+_TABLES: dict[int, tuple[type, np.ndarray, np.ndarray]] = {}
+
+
+def _first_max_tables(U: int) -> tuple[type, np.ndarray, np.ndarray]:
+    """(integer type, weights U - j, table weight w -> id U - w) for first_max."""
+    t = _TABLES.get(U)
+    if t is None:
+        itype = np.uint8 if U < 255 else np.uint16
+        weight = (U - np.arange(U)).astype(itype)[None, :, None]
+        t = _TABLES[U] = (itype, weight, U - np.arange(U + 1, dtype=np.int64))
+    return t
 
 
 def per_uav_sums(serving: np.ndarray, U: int, weights: np.ndarray | None = None) -> np.ndarray:

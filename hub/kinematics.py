@@ -21,15 +21,31 @@ import numpy as np
 from skycell.hub.config import WorldConfig
 
 
+def _box(cfg: WorldConfig) -> tuple[np.ndarray, np.ndarray]:
+    a = cfg.area
+    return np.array([0.0, 0.0, a.h_min]), np.array([a.width, a.height, a.h_max])
+
+
 def box_ok(target: np.ndarray, cfg: WorldConfig) -> np.ndarray:
     """(R, U) bool: targets inside the area and the altitude band."""
-    a = cfg.area
-    x, y, z = target[..., 0], target[..., 1], target[..., 2]
-    return (x >= 0) & (x <= a.width) & (y >= 0) & (y <= a.height) & (z >= a.h_min) & (z <= a.h_max)
+    lo, hi = _box(cfg)
+    return np.logical_and.reduce((target >= lo) & (target <= hi), axis=-1)
 
 
 def max_step(cfg: WorldConfig) -> float:
     return max(cfg.uavs.xy_step, cfg.uavs.z_step) + 1e-9
+
+
+_OTHERS: dict[int, np.ndarray] = {}
+
+
+def _others2(U: int) -> np.ndarray:
+    """(1, U, 2U) bool: k != j, for the [current | target] halves of the contest check."""
+    m = _OTHERS.get(U)
+    if m is None:
+        ne = ~np.eye(U, dtype=bool)
+        m = _OTHERS[U] = np.concatenate((ne, ne), axis=1)[None]
+    return m
 
 
 def resolve_moves(
@@ -42,23 +58,32 @@ def resolve_moves(
     target = pos + moves
     norm2 = np.einsum("ruk,ruk->ru", moves, moves)
     ms = max_step(cfg)
-    ok = alive & box_ok(target, cfg) & (norm2 <= ms * ms) & np.isfinite(norm2)
+    all_alive = bool(alive.all())
+    # norm2 <= ms^2 also rules out NaN and inf
+    ok = box_ok(target, cfg)
+    ok &= norm2 <= ms * ms
+    if not all_alive:
+        ok &= alive
     d2col = cfg.uavs.d_col * cfg.uavs.d_col
     R, U, _ = pos.shape
     if U == 1 or d2col == 0.0:
         return np.where(ok[..., None], target, pos), ok
-    # Contested: j's target within d_col of another alive k's current or target position.
-    eye = np.eye(U, dtype=bool)[None]
-    other = alive[:, None, :] & ~eye
-    dc = target[:, :, None, :] - pos[:, None, :, :]
-    near_cur = np.einsum("rjkc,rjkc->rjk", dc, dc) < d2col
-    dt_ = target[:, :, None, :] - target[:, None, :, :]
-    near_tgt = np.einsum("rjkc,rjkc->rjk", dt_, dt_) < d2col
-    contested = ((near_cur | near_tgt) & other).any(axis=2) & ok
+    # Contested: j's target within d_col of another alive k's current or target position;
+    # both checks in one (R, U, 2U) pass over [current | target] positions.
+    both = np.concatenate((pos, target), axis=1)
+    dd = target[:, :, None, :] - both[:, None, :, :]
+    near = np.einsum("rjkc,rjkc->rjk", dd, dd) < d2col
+    if all_alive:
+        near &= _others2(U)
+    else:
+        other = alive[:, None, :] & ~np.eye(U, dtype=bool)[None]
+        near &= np.concatenate((other, other), axis=2)
+    contested = np.logical_or.reduce(near, axis=2)
+    contested &= ok
     new = np.where(ok[..., None], target, pos)
-    executed = ok.copy()
-    runs = np.flatnonzero(contested.any(axis=1))
-    if runs.size:
+    executed = ok
+    if contested.any():
+        runs = np.flatnonzero(contested.any(axis=1))
         p_new, ex = _sequential(pos[runs], target[runs], ok[runs], alive[runs], d2col)
         new[runs] = p_new
         executed[runs] = ex

@@ -60,15 +60,27 @@ def reflect_into(v: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray | N
 
 
 class Mobility:
-    """One group's mobility model; it owns the group's (R, n) positions x, y."""
+    """One group's mobility model; it owns the group's (R, n, 2) positions `xy` (x and y are
+    views of it)."""
 
     def __init__(self, area: AreaConfig, cfg: MobilityConfig, dt: float, stream: int):
         self.area, self.cfg, self.dt, self.stream = area, cfg, dt, stream
         self.moves = True
 
+    @property
+    def x(self) -> np.ndarray:
+        return self.xy[..., 0]
+
+    @property
+    def y(self) -> np.ndarray:
+        return self.xy[..., 1]
+
+    def set_xy(self, xy: np.ndarray) -> None:
+        """Put the group at (R, n, 2) positions (copied); model state is kept."""
+        self.xy = np.array(xy, dtype=np.float64, order="C")
+
     def reset(self, x: np.ndarray, y: np.ndarray, rng: RunRNG, episode: int) -> None:
-        self.x = np.ascontiguousarray(x, dtype=np.float64)
-        self.y = np.ascontiguousarray(y, dtype=np.float64)
+        self.set_xy(np.stack((x, y), axis=-1))
 
     def step(self, rng: RunRNG, episode: int, step: int) -> None:
         pass
@@ -82,18 +94,19 @@ class Static(Mobility):
 
 class RandomWalk(Mobility):
     def step(self, rng, episode, step):
-        n = self.x.shape[1]
+        n = self.xy.shape[1]
         u1, u2 = rng.uniform_pair(episode, self.stream, step, n)
         dist = (self.cfg.speed_max * self.dt) * u1
         c, s = cos_sin(TWO_PI * u2)
-        self.x = reflect_into(self.x + dist * c, self.area.width)[0]
-        self.y = reflect_into(self.y + dist * s, self.area.height)[0]
+        x = reflect_into(self.x + dist * c, self.area.width)[0]
+        y = reflect_into(self.y + dist * s, self.area.height)[0]
+        self.xy = np.stack((x, y), axis=-1)
 
 
 class RandomWaypoint(Mobility):
     def reset(self, x, y, rng, episode):
         super().reset(x, y, rng, episode)
-        n = x.shape[1]
+        n = self.xy.shape[1]
         u1, u2 = rng.uniform_pair(episode, self.stream, 0, 2 * n)
         self.dest_x = u1[:, :n] * self.area.width
         self.dest_y = u2[:, :n] * self.area.height
@@ -115,8 +128,10 @@ class RandomWaypoint(Mobility):
         arrive = moving & (dist <= travel)
         go = moving & ~arrive
         frac = np.where(go, travel / np.where(dist > 0, dist, 1.0), 0.0)
-        self.x = np.where(arrive, self.dest_x, x + frac * ex)
-        self.y = np.where(arrive, self.dest_y, y + frac * ey)
+        self.xy = np.stack(
+            (np.where(arrive, self.dest_x, x + frac * ex), np.where(arrive, self.dest_y, y + frac * ey)),
+            axis=-1,
+        )
         runs, items = np.nonzero(arrive)
         if runs.size:
             b0 = rng.bits_at(episode, self.stream, step, runs, 2 * items)
@@ -138,63 +153,123 @@ for _vx in (-1, 0, 1):
 
 
 class GaussMarkov(Mobility):
+    """Positions in the (R, n, 2) layout, speed and heading in float32, and the heading's
+    (cos, sin) kept as one (R, n, 2) float32 array: x and y move in one numpy call each way.
+    Every value is the same elementwise operation on the same inputs as a per-axis
+    formulation, so the layout changes no result."""
+
+    _key: tuple | None = None
+
+    def _constants(self) -> None:
+        """Per-model constants from the configuration (rebuilt if it was edited)."""
+        a, c = self.area, self.cfg
+        key = (a.width, a.height, c.gmm_edge_fraction, c.gmm_alpha, c.gmm_sigma_speed, c.gmm_sigma_dir)
+        if key == self._key:
+            return
+        self._key = key
+        f = c.gmm_edge_fraction
+        self._size = np.array([a.width, a.height])
+        self._edge_lo = np.array([f * a.width, f * a.height])
+        self._edge_hi = np.array([(1.0 - f) * a.width, (1.0 - f) * a.height])
+        alpha = c.gmm_alpha
+        self._q = math.sqrt(max(0.0, 1.0 - alpha * alpha))
+        # float32 scales of the (speed, heading) noise rows
+        self._noise_scale = np.array(
+            [self._q * c.gmm_sigma_speed, self._q * c.gmm_sigma_dir], dtype=_F32
+        )[:, None, None]
+
     def reset(self, x, y, rng, episode):
         super().reset(x, y, rng, episode)
-        n = x.shape[1]
+        n = self.xy.shape[1]
         u1, u2 = rng.uniform_pair(episode, self.stream, 0, n)
         # speed and heading state in float32: half the memory traffic, ample precision
         self.speed = (u1 * self.cfg.speed_max).astype(_F32)
         self.dir = (TWO_PI * u2).astype(_F32)
         self.dir_mean = self.dir.copy()
-        self.cos, self.sin = np.cos(self.dir), np.sin(self.dir)
+        self._set_cos_sin()
 
-    def _mean_heading(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        W, H, f = self.area.width, self.area.height, self.cfg.gmm_edge_fraction
-        code = (x >= f * W).view(np.int8) + (x > (1.0 - f) * W).view(np.int8)
-        code *= 3
-        code += (y >= f * H).view(np.int8) + (y > (1.0 - f) * H).view(np.int8)
-        # code = 3 cx + cy with cx 0 left, 1 middle, 2 right (cy: bottom, middle, top); the
-        # inward direction (vx, vy) = (1 - cx, 1 - cy) sits at table index 8 - code.
-        edge = code != 4
-        if not edge.any():
-            return self.dir_mean
-        mean = self.dir_mean.copy()
-        mean[edge] = _EDGE_TABLE[8 - code[edge]]
-        return mean
+    def _set_cos_sin(self) -> None:
+        cs = np.empty(self.dir.shape + (2,), dtype=_F32)
+        np.cos(self.dir, out=cs[..., 0])
+        np.sin(self.dir, out=cs[..., 1])
+        self.cs = cs
+
+    @property
+    def cos(self) -> np.ndarray:
+        return self.cs[..., 0]
+
+    @property
+    def sin(self) -> np.ndarray:
+        return self.cs[..., 1]
+
+    def _mean_heading(self, xy: np.ndarray) -> np.ndarray:
+        """d_mean of every user: its own, or Camp's edge heading near a side (SPEC 1.5)."""
+        # zone per axis: 0 low edge, 1 middle, 2 high edge; the int8 pair (cx, cy) read as
+        # one int16 indexes the table of inward headings (NaN-free: middle -> own mean)
+        zone = (xy >= self._edge_lo).view(np.int8) + (xy > self._edge_hi).view(np.int8)
+        code = zone.view(np.int16)[..., 0]
+        edge = _EDGE_NEAR.take(code)
+        return np.where(edge, _EDGE_HEADING.take(code), self.dir_mean)
 
     def step(self, rng, episode, step):
+        self._constants()
         c = self.cfg
-        d = self.speed * self.dt
-        nx, fx = reflect_into(self.x + d * self.cos, self.area.width)
-        ny, fy = reflect_into(self.y + d * self.sin, self.area.height)
-        self.x, self.y = nx, ny
         f = _F32
+        d = self.speed if self.dt == 1.0 else self.speed * self.dt
+        nxy = self.xy + self.cs * d[..., None]
         heading = self.dir
-        if fx is not None:
-            heading = np.where(fx, f(math.pi) - heading, heading)
-        if fy is not None:
-            heading = np.where(fy, -heading, heading)
+        if ((nxy < 0.0) | (nxy > self._size)).any():
+            nx, fx = reflect_into(nxy[..., 0], self.area.width)
+            ny, fy = reflect_into(nxy[..., 1], self.area.height)
+            nxy = np.stack((nx, ny), axis=-1)
+            if fx is not None:
+                heading = np.where(fx, f(math.pi) - heading, heading)
+            if fy is not None:
+                heading = np.where(fy, -heading, heading)
+        self.xy = nxy
         a = c.gmm_alpha
-        q = math.sqrt(max(0.0, 1.0 - a * a))
-        mean = self._mean_heading(nx, ny)
-        diff = mean - heading
-        pull = diff - f(TWO_PI) * np.floor((diff + f(math.pi)) * f(1.0 / TWO_PI))
-        pull *= f(1.0 - a)
-        new_dir = heading + pull
-        if q > 0.0:
-            z0, z1 = _normals(rng.bits(episode, self.stream, step, nx.shape[1]))
-            z0 *= f(q * c.gmm_sigma_speed)
+        diff = self._mean_heading(nxy)
+        diff -= heading
+        # the mean's representative nearest to the heading: diff wrapped into [-pi, pi)
+        t = diff + f(math.pi)
+        t *= f(1.0 / TWO_PI)
+        np.floor(t, out=t)
+        t *= f(TWO_PI)
+        diff -= t
+        diff *= f(1.0 - a)
+        new_dir = np.add(heading, diff, out=diff)
+        if self._q > 0.0:
+            z = _normals2(rng.bits(episode, self.stream, step, nxy.shape[1]))  # (2, R, n)
+            z *= self._noise_scale
+            z0 = z[0]
             z0 += f(a) * self.speed
             z0 += f((1.0 - a) * c.gmm_speed_mean)
-            self.speed = np.clip(z0, f(0.0), f(c.speed_max), out=z0)
-            z1 *= f(q * c.gmm_sigma_dir)
-            new_dir += z1
+            np.maximum(z0, f(0.0), out=z0)
+            self.speed = np.minimum(z0, f(c.speed_max), out=z0)
+            new_dir += z[1]
         else:
             self.speed = np.clip(self.speed, f(0.0), f(c.speed_max))
-        new_dir -= f(TWO_PI) * np.floor(new_dir * f(1.0 / TWO_PI))
+        t = np.multiply(new_dir, f(1.0 / TWO_PI), out=t)
+        np.floor(t, out=t)
+        t *= f(TWO_PI)
+        new_dir -= t
         # a float32 rounding can land exactly on 2 pi: that heading is 0
         self.dir = np.where(new_dir >= f(TWO_PI), f(0.0), new_dir)
-        self.cos, self.sin = np.cos(self.dir), np.sin(self.dir)
+        self._set_cos_sin()
+
+
+def _edge_tables() -> tuple[np.ndarray, np.ndarray]:
+    """Camp's inward heading (float32) and 'near an edge' by the int16 code of a zone pair."""
+    near = np.zeros(3 * 257, dtype=bool)  # codes are cx + 256 cy (or 256 cx + cy) <= 514
+    heading = np.zeros(3 * 257, dtype=_F32)
+    for cx in (0, 1, 2):
+        for cy in (0, 1, 2):
+            code = int(np.array([cx, cy], dtype=np.int8).view(np.int16)[0])
+            mean = _EDGE_TABLE[8 - (3 * cx + cy)]
+            if not math.isnan(mean):
+                near[code] = True
+                heading[code] = mean
+    return near, heading
 
 
 def _normals(bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -207,6 +282,30 @@ def _normals(bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     r = np.sqrt(_F32(-2.0) * np.log(u))
     c, s = np.cos(ang), np.sin(ang)
     return r * c, r * s
+
+
+def _normals2(bits: np.ndarray) -> np.ndarray:
+    """_normals as one (2, R, n) array [z0, z1]: the same float32 operations, fewer calls."""
+    buf = np.empty((2,) + bits.shape, dtype=_F32)
+    buf[0] = bits >> _SHIFT40
+    buf[1] = bits & _MASK24
+    buf += _F32(0.5)
+    buf *= _UNIFORM_SCALE
+    r = np.log(buf[0])
+    r *= _F32(-2.0)
+    np.sqrt(r, out=r)
+    ang = buf[1]
+    z = np.empty_like(buf)
+    np.cos(ang, out=z[0])
+    np.sin(ang, out=z[1])
+    z *= r
+    return z
+
+
+_SHIFT40 = np.uint64(40)
+_MASK24 = np.uint64(0xFFFFFF)
+_UNIFORM_SCALE = np.array([1.0 / 16777216.0, TWO_PI / 16777216.0], dtype=_F32)[:, None, None]
+_EDGE_NEAR, _EDGE_HEADING = _edge_tables()
 
 
 MODELS: dict[str, type[Mobility]] = {

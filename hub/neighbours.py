@@ -9,6 +9,16 @@ from __future__ import annotations
 import numpy as np
 
 
+_NOT_SELF: dict[int, np.ndarray] = {}
+
+
+def _not_self(U: int) -> np.ndarray:
+    m = _NOT_SELF.get(U)
+    if m is None:
+        m = _NOT_SELF[U] = ~np.eye(U, dtype=bool)[None]
+    return m
+
+
 def neighbour_lists(
     pos: np.ndarray, alive: np.ndarray, range_m: float, k: int
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -18,23 +28,28 @@ def neighbour_lists(
         return np.full((R, U, k), -1, dtype=np.int64), np.full((R, U, k), np.inf)
     d = pos[:, :, None, :] - pos[:, None, :, :]
     d2 = np.einsum("rjkc,rjkc->rjk", d, d)
-    ok = alive[:, :, None] & alive[:, None, :] & ~np.eye(U, dtype=bool)[None]
-    ok &= d2 <= range_m * range_m
+    ok = d2 <= range_m * range_m
+    ok &= _not_self(U)
+    if not alive.all():
+        ok &= alive[:, :, None]
+        ok &= alive[:, None, :]
     key = np.where(ok, d2, np.inf)
     order = np.argsort(key, axis=2, kind="stable")[:, :, :k]
-    dist = np.sqrt(np.take_along_axis(key, order, axis=2))
+    # the k smallest keys are the keys in `order` (sorting values is unique)
+    dist = np.sqrt(np.sort(key, axis=2)[:, :, :k])
     ids = np.where(np.isfinite(dist), order, -1)
     if ids.shape[2] < k:
         pad = k - ids.shape[2]
         ids = np.concatenate([ids, np.full((R, U, pad), -1, dtype=ids.dtype)], axis=2)
         dist = np.concatenate([dist, np.full((R, U, pad), np.inf)], axis=2)
-    return ids.astype(np.int64), dist
+    return ids.astype(np.int64, copy=False), dist
 
 
 def neighbourhood_score(score: np.ndarray, neighbours: np.ndarray) -> np.ndarray:
     """(R, U): own score plus the neighbours' scores (C_o of SPEC 3)."""
-    valid = neighbours >= 0
-    s = np.take_along_axis(
-        score[:, None, :].repeat(neighbours.shape[1], 1), np.where(valid, neighbours, 0), axis=2
-    )
-    return score + np.where(valid, s, 0).sum(axis=2)
+    R, U = score.shape
+    # each run's scores and a 0 for "no neighbour": id -1 of run r lands on the 0 that ends
+    # run r - 1 (run 0's on the last), so padding adds nothing without a mask
+    padded = np.concatenate((score, np.zeros((R, 1), dtype=score.dtype)), axis=1).ravel()
+    idx = neighbours if R == 1 else neighbours + (np.arange(R) * (U + 1))[:, None, None]
+    return score + padded[idx].sum(axis=2)

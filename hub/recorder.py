@@ -113,8 +113,10 @@ SCHEMAS: dict[str, dict] = {
             "user_pos": _BIN
             | {"description": "user x, y (m): msgpack bin, little-endian float32, shape (N, 2)"},
             "serving": _BIN
-            | {"description": "serving UAV of each user, -1 unserved: msgpack bin, "
-               "little-endian int16, shape (N,)"},
+            | {
+                "description": "serving UAV of each user, -1 unserved: msgpack bin, "
+                "little-endian int16, shape (N,)"
+            },
         },
     ),
     "skycell.Metrics": _obj(
@@ -173,7 +175,9 @@ SCHEMAS: dict[str, dict] = {
         extra=True,
     ),
     "skycell.Summary": _obj(
-        "skycell.Summary", "The run's summary (tools/summary.py keys), written at close.", {},
+        "skycell.Summary",
+        "The run's summary (tools/summary.py keys), written at close.",
+        {},
         extra=True,
     ),
 }
@@ -190,8 +194,13 @@ CHANNELS = {  # topic -> schema name
 
 def _field_schema(annotation: str) -> dict:
     a = annotation.replace(" ", "")
-    simple = {"int": _INT, "float": _NUM, "bool": _BOOL, "str": {"type": "string"},
-              "dict": {"type": "object"}}
+    simple = {
+        "int": _INT,
+        "float": _NUM,
+        "bool": _BOOL,
+        "str": {"type": "string"},
+        "dict": {"type": "object"},
+    }
     if a in simple:
         return dict(simple[a])
     if a.endswith("|None"):
@@ -200,16 +209,17 @@ def _field_schema(annotation: str) -> dict:
         parts = a[len("tuple[") : -1].split(",")
         if len(parts) == 2 and parts[1] == "...":
             return _arr(_field_schema(parts[0]))
-        return {"type": "array", "prefixItems": [_field_schema(p) for p in parts],
-                "items": False}
+        return {"type": "array", "prefixItems": [_field_schema(p) for p in parts], "items": False}
     return {}
 
 
 def message_schema(cls: type) -> dict:
     """The JSON Schema of one protocol message as the codec writes it: the msgpack array
     ``[tag, schema_version, field1, ...]`` in dataclass field order."""
-    items = [{"const": TAGS[cls], "description": "message tag"},
-             {"const": SCHEMA_VERSION, "description": "schema version"}]
+    items = [
+        {"const": TAGS[cls], "description": "message tag"},
+        {"const": SCHEMA_VERSION, "description": "schema version"},
+    ]
     for f in dataclasses.fields(cls):
         items.append(_field_schema(str(f.type)) | {"title": f.name})
     return {
@@ -241,12 +251,16 @@ RAW_KINDS: dict[str, tuple[type, str]] = {
 def _git_commit() -> str:
     root = Path(__file__).resolve().parents[1]
     try:
-        out = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
-                             text=True, timeout=5)
+        out = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5
+        )
         commit = out.stdout.strip() if out.returncode == 0 else "unknown"
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain",
-                                "--untracked-files=no"], capture_output=True, text=True,
-                               timeout=5)
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+        )
         if commit != "unknown" and dirty.returncode == 0 and dirty.stdout.strip():
             commit += "-dirty"
         return commit
@@ -340,8 +354,7 @@ class Recorder:
         self.closed = False
         self.counts: dict[str, int] = {}
         self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        self._writer = Writer(self._file, chunk_size=chunk_size,
-                              compression=CompressionType.ZSTD)
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library=f"skycell-recorder/{RECORDING_VERSION}")
         self._chunk_size = chunk_size
         self._fast = self._fast_path()
@@ -356,15 +369,22 @@ class Recorder:
             )
         for topic, schema_name in CHANNELS.items():
             self._channel_ids[topic] = self._writer.register_channel(
-                topic, MessageEncoding.MessagePack, self._schema_ids[schema_name],
+                topic,
+                MessageEncoding.MessagePack,
+                self._schema_ids[schema_name],
                 {"kind": "hub"},
             )
         ident = run_identity(self.scenario, **dict(metadata or {}))
         self.identity = ident
         self._writer.add_metadata("skycell.run", ident)
         now = time.time_ns()
-        self._writer.add_attachment(now, now, "scenario.json", "application/json",
-                                    json.dumps(self.scenario, indent=1, default=_plain).encode())
+        self._writer.add_attachment(
+            now,
+            now,
+            "scenario.json",
+            "application/json",
+            json.dumps(self.scenario, indent=1, default=_plain).encode(),
+        )
         self._last_ns = now
         # step state
         self._hub: Any = None
@@ -600,8 +620,14 @@ class Recorder:
 
         def record(episode, step, sender, receiver, payload_bytes, key, attachment_len=0):
             original(episode, step, sender, receiver, payload_bytes, key, attachment_len)
-            rec.telemetry(episode, step, sender, receiver, payload_bytes,
-                          wire_bytes(payload_bytes, key, attachment_len))
+            rec.telemetry(
+                episode,
+                step,
+                sender,
+                receiver,
+                payload_bytes,
+                wire_bytes(payload_bytes, key, attachment_len),
+            )
 
         ledger.record = record  # type: ignore[method-assign]
         return ledger
@@ -640,8 +666,7 @@ class Recorder:
 
     # -- the step ---------------------------------------------------------------------------
     def _event_nolock(self, kind: str, **fields: Any) -> None:
-        rec = {"kind": kind, "episode": self._episode, "step": self._step,
-               "wall_time": time.time()}
+        rec = {"kind": kind, "episode": self._episode, "step": self._step, "wall_time": time.time()}
         rec.update(fields)
         self._write("/events", self._pack64(rec))
 
@@ -660,9 +685,12 @@ class Recorder:
         if hub is None:
             return
         c = hub.counters
-        for name, kind in (("missed_actions", "missed_action"), ("stale_actions", "stale_action"),
-                           ("impostor_actions", "impostor_action"),
-                           ("duplicate_actions", "duplicate_action")):
+        for name, kind in (
+            ("missed_actions", "missed_action"),
+            ("stale_actions", "stale_action"),
+            ("impostor_actions", "impostor_action"),
+            ("duplicate_actions", "duplicate_action"),
+        ):
             now = int(getattr(c, name, 0))
             seen = self._counters_seen.get(name, 0)
             if now > seen:
@@ -672,17 +700,22 @@ class Recorder:
         if rejects is not None:
             counts = rejects.counts()
             if counts != self._rejects_seen:
-                new = {f"{k}.{r}": n - self._rejects_seen.get((k, r), 0)
-                       for (k, r), n in counts.items() if n > self._rejects_seen.get((k, r), 0)}
+                new = {
+                    f"{k}.{r}": n - self._rejects_seen.get((k, r), 0)
+                    for (k, r), n in counts.items()
+                    if n > self._rejects_seen.get((k, r), 0)
+                }
                 if new:
-                    self._event_nolock("rejected", count=sum(new.values()), by_reason=new,
-                                       total=int(rejects.total))
+                    self._event_nolock(
+                        "rejected", count=sum(new.values()), by_reason=new, total=int(rejects.total)
+                    )
                 self._rejects_seen = dict(counts)
         summaries = getattr(c, "episode_summaries", [])
         while self._episodes_seen < len(summaries):
             ep = self._episodes_seen
-            figs = {k: _plain(v) if not isinstance(v, float) else v
-                    for k, v in summaries[ep].items()}
+            figs = {
+                k: _plain(v) if not isinstance(v, float) else v for k, v in summaries[ep].items()
+            }
             self._write("/episode", self._pack64({"episode": ep, **figs}))
             self._event_nolock("episode_end", ended=ep, **figs)
             self._episodes_seen += 1
@@ -695,8 +728,14 @@ class Recorder:
             links = self._tel.pop((ep, st))
             payload = sum(r[2] for r in links)
             wire = sum(r[3] for r in links)
-            rec = {"episode": ep, "step": st, "links": links, "messages": len(links),
-                   "payload_bits": 8 * payload, "wire_bits": 8 * wire}
+            rec = {
+                "episode": ep,
+                "step": st,
+                "links": links,
+                "messages": len(links),
+                "payload_bits": 8 * payload,
+                "wire_bits": 8 * wire,
+            }
             sim = self._sim_ns() - int(round(max(0, self._step - st) * self.dt * 1e9))
             self._write("/telemetry", self._pack(rec), max(sim, 0))
 
@@ -711,8 +750,9 @@ class Recorder:
             self._episode, self._step = episode, step
             self._reset_metrics(int(info.serving.shape[-1]))
             self._prev_alive = None
-            self._event_nolock("episode_start", uavs=int(info.pos.shape[1]),
-                               users=int(info.serving.shape[-1]))
+            self._event_nolock(
+                "episode_start", uavs=int(info.pos.shape[1]), users=int(info.serving.shape[-1])
+            )
         self._episode, self._step = episode, step
         pos = info.pos[0]
         alive = info.alive[0]
@@ -741,14 +781,15 @@ class Recorder:
             died = self._prev_alive & ~alive
         if died is not None and died.any():
             for j in np.flatnonzero(died):
-                self._event_nolock("death", agent=int(j),
-                                   energy_used=float(info.energy_used[0, j]))
+                self._event_nolock("death", agent=int(j), energy_used=float(info.energy_used[0, j]))
         self._prev_alive = alive.copy()
         if step >= 1:
             self._metrics(info, episode, step, t, alive, serving, died)
         self._since_flush += 1
-        if (self._since_flush >= self.flush_steps
-                or time.monotonic() - self._last_flush >= self.flush_s):
+        if (
+            self._since_flush >= self.flush_steps
+            or time.monotonic() - self._last_flush >= self.flush_s
+        ):
             self._flush_nolock()
 
     def _metrics(self, info, episode, step, t, alive, serving, died) -> None:

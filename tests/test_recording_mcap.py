@@ -119,18 +119,39 @@ def test_raw_bytes_identity_and_scenario(cmad_run):
 
 def test_rerun_cli_accepts_the_file(cmad_run):
     path = cmad_run[2]
-    out = subprocess.run([str(RERUN), "mcap", "check", str(path)], capture_output=True,
-                         text=True, env=ENV, timeout=60)
+    out = subprocess.run(
+        [str(RERUN), "mcap", "check", str(path)],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=60,
+    )
     assert out.returncode == 0, out.stderr
     assert "/world" in out.stdout and "Error" not in out.stdout + out.stderr
-    info = subprocess.run([str(RERUN), "mcap", "info", str(path)], capture_output=True,
-                          text=True, env=ENV, timeout=60)
+    info = subprocess.run(
+        [str(RERUN), "mcap", "info", str(path)], capture_output=True, text=True, env=ENV, timeout=60
+    )
     assert info.returncode == 0 and "zstd" in info.stdout
 
 
 def _start_hub(path: Path) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "skycell.tools.cli", "up", "--transport", "local", "--method",
-           "random", "--agents", "8", "--steps", "100000", "--log", str(path), "--quiet"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "skycell.tools.cli",
+        "up",
+        "--transport",
+        "local",
+        "--method",
+        "random",
+        "--agents",
+        "8",
+        "--steps",
+        "100000",
+        "--log",
+        str(path),
+        "--quiet",
+    ]
     return subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
 
@@ -165,8 +186,13 @@ def test_sigkill_leaves_a_readable_file(tmp_path):
     assert rec.identity["method"] == "random" and rec.scenario
     obs = rec.counts()["sc/o/0"]
     assert obs >= len(steps)  # each recorded step's observations came before it
-    check = subprocess.run([str(RERUN), "mcap", "check", "--recover", str(path)],
-                           capture_output=True, text=True, env=ENV, timeout=60)
+    check = subprocess.run(
+        [str(RERUN), "mcap", "check", "--recover", str(path)],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=60,
+    )
     assert check.returncode == 0 and "/world" in check.stdout, check.stderr
 
 
@@ -184,6 +210,11 @@ def test_sigterm_finishes_the_file(tmp_path):
     assert not rec.truncated
     assert events[-1]["kind"] == "run_end" and events[-1]["reason"] == "signal"
     assert any(e["kind"] == "signal" and e["signal"] == "SIGTERM" for e in events)
-    check = subprocess.run([str(RERUN), "mcap", "check", str(path)], capture_output=True,
-                           text=True, env=ENV, timeout=60)
+    check = subprocess.run(
+        [str(RERUN), "mcap", "check", str(path)],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=60,
+    )
     assert check.returncode == 0 and "Error" not in check.stdout + check.stderr

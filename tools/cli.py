@@ -81,9 +81,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from skycell.tools.summary import format_table, write_json
 
     scenario = _load(args)
-    out = simulate(
-        scenario, runs=args.runs, policy=args.policy, progress=not args.quiet, device=args.device
-    )
+    out = simulate(scenario, runs=args.runs, policy=args.policy, progress=not args.quiet)
     print(format_table(out, f"simulate {scenario.name}: {args.runs} run(s), {args.policy}"))
     write_json(args.summary_json, out)
     return 0
@@ -125,7 +123,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         extra.append(f"episodes={args.episodes}")
     scenario = _load(args, extra)
     out = args.out or f"runs/train-{args.method}-{time.strftime('%Y%m%d-%H%M%S')}"
-    last = train(scenario, out, progress=not args.quiet)
+    last = train(scenario, out, progress=not args.quiet, stop_after=args.stop_after)
     print(
         f"train: {scenario.episodes} episode(s) of {scenario.method} on {scenario.name}; "
         f"checkpoint in {out}/checkpoint, curves in {out}/curves.csv and curves.png"
@@ -193,7 +191,6 @@ def build_parser() -> argparse.ArgumentParser:
     _scenario_args(p)
     p.add_argument("--runs", type=int, default=1)
     p.add_argument("--policy", choices=["random", "hover"], default="random")
-    p.add_argument("--device", default="cpu", help="torch device for the world (cpu, cuda)")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("up", help="run a swarm: one hub and N agents")
@@ -218,7 +215,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=False,
         help="keep learning while running (default: off)",
     )
-    p.add_argument("--log", default=None, metavar="PATH.mcap", help="record the run to MCAP")
+    p.add_argument(
+        "--log",
+        default="auto",
+        metavar="PATH.mcap",
+        help="record the run to this MCAP file (default: runs/<time>/run.mcap)",
+    )
+    p.add_argument(
+        "--no-log", dest="log", action="store_const", const=None, help="do not record the run"
+    )
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("train", help="train a method through the in-process swarm")
@@ -230,6 +235,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="DIR",
         help="checkpoint and curves folder; an existing one resumes",
+    )
+    p.add_argument(
+        "--stop-after",
+        type=int,
+        default=None,
+        metavar="N",
+        help="stop once N episodes are done (run the same command again to go on)",
     )
     p.set_defaults(func=cmd_train)
 

@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from skycell.agent.batched import BatchedActor, StackedMLP
 from skycell.agent.ddqn import seed_streams
+from skycell.agent.methods import random_moves
 from skycell.agent.policy import Policy
 from skycell.agent.state import cmad_state_batch, maddpg_obs_batch, own_state_batch
 from skycell.hub.world import StepInfo, World
@@ -39,17 +40,6 @@ from skycell.tools.summary import METRIC_KEYS, mean_ci95
 
 EVAL_SEED_OFFSET = 1_000_000
 RANDOM_CHUNK = 128  # steps of uniforms drawn per generator call (same stream as per step)
-
-
-def random_moves_from_uniforms(u: np.ndarray, max_distance: float) -> np.ndarray:
-    """SPEC 4.4 from uniforms u (..., 3) in [0, 1): heading 2 pi u0, climb pi (u1 - 1/2),
-    distance max_distance u2 -> 3D moves (..., 3). numpy's `uniform(lo, hi)` is
-    lo + (hi - lo) * next_double, so this is bit-identical to RandomPolicy's draws."""
-    heading = 0.0 + (2 * math.pi) * u[..., 0]
-    climb = -math.pi / 2 + math.pi * u[..., 1]
-    d = 0.0 + max_distance * u[..., 2]
-    c = np.cos(climb)
-    return np.stack([d * c * np.cos(heading), d * c * np.sin(heading), d * np.sin(climb)], -1)
 
 
 class BatchedRandom:
@@ -77,7 +67,7 @@ class BatchedRandom:
         u = self.buf[:, :, self.i]
         self.i += 1
         # a dead UAV's RandomPolicy hovers without drawing: keep its stream aligned
-        moves = random_moves_from_uniforms(u, self.max_distance)
+        moves = random_moves(u, self.max_distance)
         moves[~alive] = 0.0
         return moves
 

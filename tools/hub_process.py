@@ -74,6 +74,7 @@ class HubProcess:
         recorder: Any = None,
         progress: bool = False,
         parent_pid: int | None = None,
+        pace_s: float = 0.0,
     ):
         from skycell.hub.coordinator import Coordinator
         from skycell.hub.world import World
@@ -91,6 +92,8 @@ class HubProcess:
         self.progress = progress
         self.parent_pid = parent_pid
         self.want_trajectory = trajectory
+        self.episode_starts: list[float] = []
+        self.pace_s = pace_s
         self.trajectory: list[tuple[int, int, list]] = []
         self.bound: dict[int, str] = {}  # agent id -> Zenoh session id that joined with it
         self.live: set[int] = set()  # ids whose liveliness token is alive
@@ -132,6 +135,8 @@ class HubProcess:
 
     def _on_step(self, coord: Any, info: Any) -> None:
         self._steps_done += 1
+        if int(info.step) == 0:
+            self.episode_starts.append(time.perf_counter())
         if self.want_trajectory:
             self.trajectory.append((coord.episode, int(info.step), info.pos[0].tolist()))
         if self.progress:
@@ -304,8 +309,13 @@ class HubProcess:
         t = perf()
         coord.start_episode()
         tm["fanout_s"] += perf() - t
+        t_next = mono() + self.pace_s
         while not coord.finished:
             self._check_stop()
+            if self.pace_s > 0:  # at most one step per pace_s (demos, fault tests)
+                while mono() < t_next:
+                    bus.pump(max(0.0, t_next - mono()))
+                t_next = mono() + self.pace_s
             t = perf()
             deadline = mono() + deadline_s
             while not coord.ready:
@@ -381,8 +391,13 @@ class HubProcess:
                                for r in self.reports.values()),
             events=self.events,
             hub_timing_s=dict(self.timing),
+            episode_wall_s=[b - a for a, b in zip(self.episode_starts,
+                                                  [*self.episode_starts[1:],
+                                                   self.t_start + self.wall_s], strict=True)],
             agent_timing_s=agent_timing,
             hub_pid=os.getpid(),
+            overhead_links=[[s, r, c["messages"], c["payload_bits"], c["wire_bits"]]
+                            for (s, r), c in ledger.per_link().items()],
         )
         return out
 
@@ -445,7 +460,8 @@ def run_hub(args: argparse.Namespace) -> int:
         recorder = _make_recorder(args.log, scenario)
         hub = HubProcess(scenario, bus, trajectory=bool(args.trajectory), barrier=args.barrier,
                          recorder=recorder, progress=args.progress,
-                         parent_pid=os.getppid() if args.exit_with_parent else None)
+                         parent_pid=os.getppid() if args.exit_with_parent else None,
+                         pace_s=args.pace)
         hub.setup()
         if args.ready_file:
             Path(args.ready_file).write_text(bus.zid)
@@ -522,6 +538,8 @@ def register(sub: Any) -> None:
                    help="test hook: hold before step 0 and after the last step")
     p.add_argument("--ready-file", default=None, metavar="PATH",
                    help="write the hub's Zenoh id here once it listens")
+    p.add_argument("--pace", type=float, default=0.0, metavar="S",
+                   help="at most one step every S seconds (demos, fault tests; default 0)")
     p.add_argument("--progress", action="store_true",
                    help="print '@progress episode step total' lines (for `skycell up`)")
     p.add_argument("--exit-with-parent", action="store_true",

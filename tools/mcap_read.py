@@ -17,9 +17,9 @@ from __future__ import annotations
 
 import json
 import struct
-from io import BytesIO
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from io import BytesIO
 from pathlib import Path
 from typing import Any
 
@@ -75,8 +75,14 @@ class Recording:
                     rec = next(it)
                 except StopIteration:
                     return
-                except (McapError, EOFError, struct.error, ValueError, UnicodeDecodeError,
-                        MemoryError) as exc:
+                except (
+                    McapError,
+                    EOFError,
+                    struct.error,
+                    ValueError,
+                    UnicodeDecodeError,
+                    MemoryError,
+                ) as exc:
                     self.truncated = True
                     self.error = f"{type(exc).__name__}: {exc}"
                     return
@@ -128,8 +134,14 @@ class Recording:
                 if ch is None or (wanted is not None and ch.topic not in wanted):
                     continue
                 sch = self.schemas.get(ch.schema_id)
-                yield RawMessage(ch.topic, sch.name if sch else "", log_time, pub, seq,
-                                 bytes(view[body + 22 : pos]))
+                yield RawMessage(
+                    ch.topic,
+                    sch.name if sch else "",
+                    log_time,
+                    pub,
+                    seq,
+                    bytes(view[body + 22 : pos]),
+                )
             elif op == Opcode.CHANNEL:
                 ch = Channel.read(ReadDataStream(BytesIO(data[body:pos])))
                 self.channels[ch.id] = ch
@@ -184,13 +196,16 @@ class Recording:
 
     def topics(self) -> dict[str, str]:
         """topic -> schema name of every channel seen so far (after an iteration)."""
-        return {c.topic: (self.schemas[c.schema_id].name if c.schema_id in self.schemas else "")
-                for c in self.channels.values()}
+        return {
+            c.topic: (self.schemas[c.schema_id].name if c.schema_id in self.schemas else "")
+            for c in self.channels.values()
+        }
 
     def metrics(self, episode: int | None = None) -> list[dict[str, Any]]:
         """The /metrics records (of one episode or all), in order."""
-        return [m for _, m in self.decoded(["/metrics"])
-                if episode is None or m["episode"] == episode]
+        return [
+            m for _, m in self.decoded(["/metrics"]) if episode is None or m["episode"] == episode
+        ]
 
     def episodes(self) -> list[dict[str, Any]]:
         return [m for _, m in self.decoded(["/episode"])]

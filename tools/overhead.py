@@ -1,3 +1,186 @@
-"""placeholder, replaced below"""
-def register(sub):
-    pass
+"""`skycell overhead RUN.mcap`: control overhead of a recorded run, beside the paper's bound.
+
+From the recording's `/telemetry` channel (one row per telemetry message an agent sent:
+sender, receiver, payload bytes, wire bytes): bits sent and received per UAV per step, totals,
+payload vs wire, and the paper's analytic bound per UAV per step, (U - 1) E with E the mean
+measured message size and U = U_L = 1 + the most neighbours a UAV listens to (CMAD-DDQN) or
+U = U_G = the fleet (MADDPG); 0 for methods that send nothing (MAD-DDQN, random, hover).
+The figures are the same as the run summary's `overhead_*` keys (tools/up.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from skycell.protocol.accounting import paper_bound_bits
+from skycell.tools.mcap_read import open_recording
+
+GLOBAL_METHODS = {"maddpg"}
+
+
+def report(path: str | Path) -> dict[str, Any]:
+    """The overhead of the recording at `path`, streamed."""
+    rec = open_recording(path)
+    scenario = rec.scenario
+    world = scenario.get("world") or {}
+    n = int((world.get("uavs") or {}).get("count", 0))
+    k_max = int((world.get("comms") or {}).get("max_neighbours", 6))
+    method = str(scenario.get("method", rec.identity.get("method", "")))
+    world_steps = 0
+    per_step: dict[tuple[int, int], list[np.ndarray]] = {}
+    sent = np.zeros((n, 3), dtype=np.int64)  # messages, payload bytes, wire bytes
+    recv = np.zeros((n, 3), dtype=np.int64)
+    peak_payload = np.zeros(n, dtype=np.int64)
+    for topic, m in rec.decoded(["/world", "/telemetry"]):
+        if topic == "/world":
+            world_steps += 1  # an exchange: telemetry flows at the reset snapshot too
+            continue
+        key = (m["episode"], m["step"])
+        rows = np.asarray(m["links"], dtype=np.int64).reshape(-1, 4)
+        cell = per_step.setdefault(key, [np.zeros((n, 2), np.int64), np.zeros((n, 2), np.int64)])
+        for s, r, p, w in rows:
+            sent[s] += (1, p, w)
+            recv[r] += (1, p, w)
+            cell[0][s] += (p, w)
+            cell[1][r] += (p, w)
+    for cell in per_step.values():
+        peak_payload = np.maximum(peak_payload, cell[0][:, 0])
+    messages = int(sent[:, 0].sum())
+    payload_bits = int(8 * sent[:, 1].sum())
+    wire_bits = int(8 * sent[:, 2].sum())
+    e_bits = payload_bits / messages if messages else 0.0
+    if messages == 0:
+        peers, bound = 1, 0.0
+    else:
+        peers = n if method in GLOBAL_METHODS else min(k_max, n - 1) + 1
+        bound = paper_bound_bits(peers, e_bits)
+    steps = world_steps
+    rows_out = []
+    for (ep, st), (snd, rcv) in sorted(per_step.items()):
+        rows_out.append(
+            {
+                "episode": ep,
+                "step": st,
+                "sent_payload_bits": (8 * snd[:, 0]).tolist(),
+                "sent_wire_bits": (8 * snd[:, 1]).tolist(),
+                "received_payload_bits": (8 * rcv[:, 0]).tolist(),
+                "received_wire_bits": (8 * rcv[:, 1]).tolist(),
+            }
+        )
+    return {
+        "recording": str(path),
+        "method": method,
+        "agents": n,
+        "steps": steps,  # telemetry exchanges: world records, the reset snapshots included
+        "truncated": rec.truncated,
+        "overhead_messages": messages,
+        "overhead_payload_bits": payload_bits,
+        "overhead_wire_bits": wire_bits,
+        "overhead_bits_per_uav_step": payload_bits / (n * steps) if n and steps else 0.0,
+        "overhead_wire_bits_per_uav_step": wire_bits / (n * steps) if n and steps else 0.0,
+        "telemetry_message_bits": e_bits,
+        "bound_peers_U": peers,
+        "paper_bound_bits_per_uav_step": bound,
+        "peak_payload_bits_per_uav_step": int(8 * peak_payload.max()) if n else 0,
+        "per_uav": [
+            {
+                "uav": j,
+                "sent_messages": int(sent[j, 0]),
+                "sent_payload_bits": int(8 * sent[j, 1]),
+                "sent_wire_bits": int(8 * sent[j, 2]),
+                "received_messages": int(recv[j, 0]),
+                "received_payload_bits": int(8 * recv[j, 1]),
+                "received_wire_bits": int(8 * recv[j, 2]),
+            }
+            for j in range(n)
+        ],
+        "per_step": rows_out,
+    }
+
+
+def format_report(r: dict[str, Any]) -> str:
+    lines = [
+        f"overhead of {r['recording']} ({r['method']}, {r['agents']} UAVs, {r['steps']} steps"
+        + (", truncated" if r["truncated"] else "")
+        + ")",
+        f"  messages                   {r['overhead_messages']:,}",
+        f"  payload                    {r['overhead_payload_bits']:,} bit",
+        f"  on the wire                {r['overhead_wire_bits']:,} bit",
+        f"  payload / UAV / step       {r['overhead_bits_per_uav_step']:,.1f} bit",
+        f"  wire / UAV / step          {r['overhead_wire_bits_per_uav_step']:,.1f} bit",
+        f"  E (mean message)           {r['telemetry_message_bits']:,.1f} bit",
+        f"  paper bound (U-1)E, U={r['bound_peers_U']:<3}  "
+        f"{r['paper_bound_bits_per_uav_step']:,.1f} bit / UAV / step",
+        f"  peak payload / UAV / step  {r['peak_payload_bits_per_uav_step']:,} bit",
+        "  per UAV (sent / received payload bits):",
+    ]
+    for u in r["per_uav"]:
+        lines.append(
+            f"    UAV {u['uav']:<3} {u['sent_payload_bits']:>12,} / "
+            f"{u['received_payload_bits']:>12,}"
+        )
+    return "\n".join(lines)
+
+
+def plot(r: dict[str, Any], out: str | Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    rows = r["per_step"]
+    x = np.arange(len(rows))
+    if rows:
+        sent = np.asarray([row["sent_payload_bits"] for row in rows])
+        for j in range(sent.shape[1]):
+            ax.plot(x, sent[:, j], lw=0.8, label=f"UAV {j}")
+        wire = np.asarray([row["sent_wire_bits"] for row in rows]).mean(axis=1)
+        ax.plot(x, wire, "k--", lw=1.2, label="mean on the wire")
+    ax.axhline(
+        r["paper_bound_bits_per_uav_step"],
+        color="r",
+        lw=1.5,
+        label=f"paper bound (U-1)E, U={r['bound_peers_U']}",
+    )
+    ax.set_xlabel("step (with telemetry)")
+    ax.set_ylabel("bits sent per UAV per step")
+    ax.set_title(f"control overhead: {r['method']}, {r['agents']} UAVs")
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
+
+
+def cmd_overhead(args: argparse.Namespace) -> int:
+    path = Path(args.recording)
+    if not path.is_file():
+        print(f"skycell overhead: no such recording: {path}", file=sys.stderr)
+        return 2
+    r = report(path)
+    if args.json:
+        full = r if args.per_step else {k: v for k, v in r.items() if k != "per_step"}
+        print(json.dumps(full, indent=2))
+    else:
+        print(format_report(r))
+    if args.plot:
+        print(f"wrote {plot(r, args.plot)}", file=sys.stderr if args.json else sys.stdout)
+    return 0
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("overhead", help="control overhead of a recorded run vs the paper's bound")
+    p.add_argument("recording", metavar="RUN.mcap")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument("--per-step", action="store_true", help="with --json: every step's bits")
+    p.add_argument("--plot", metavar="OUT.png", help="plot bits per UAV per step")
+    p.set_defaults(func=cmd_overhead)

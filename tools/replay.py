@@ -35,9 +35,21 @@ from skycell.tools.mcap_read import open_recording
 
 PALETTE = np.array(
     [
-        (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
-        (140, 86, 75), (227, 119, 194), (188, 189, 34), (23, 190, 207), (174, 199, 232),
-        (255, 187, 120), (152, 223, 138), (255, 152, 150), (197, 176, 213), (196, 156, 148),
+        (31, 119, 180),
+        (255, 127, 14),
+        (44, 160, 44),
+        (214, 39, 40),
+        (148, 103, 189),
+        (140, 86, 75),
+        (227, 119, 194),
+        (188, 189, 34),
+        (23, 190, 207),
+        (174, 199, 232),
+        (255, 187, 120),
+        (152, 223, 138),
+        (255, 152, 150),
+        (197, 176, 213),
+        (196, 156, 148),
     ],
     dtype=np.uint8,
 )
@@ -109,8 +121,10 @@ class _Series:
             if steps:
                 rr.send_columns(
                     entity,
-                    indexes=[rr.TimeColumn("step", sequence=steps),
-                             rr.TimeColumn("sim_time", duration=ts)],
+                    indexes=[
+                        rr.TimeColumn("step", sequence=steps),
+                        rr.TimeColumn("sim_time", duration=ts),
+                    ],
                     columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)),
                     recording=self.rec,
                 )
@@ -124,24 +138,38 @@ def _static(rec: Any, scenario: dict[str, Any], n_uavs: int) -> None:
     area = (scenario.get("world") or {}).get("area") or {}
     w, h = float(area.get("width", 1000.0)), float(area.get("height", 1000.0))
     rr.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True, recording=rec)
-    rr.log("world/ground", rr.Boxes3D(centers=[[w / 2, h / 2, -1.0]],
-                                      half_sizes=[[w / 2, h / 2, 1.0]],
-                                      colors=[(70, 90, 70)], fill_mode="solid"),
-           static=True, recording=rec)
+    rr.log(
+        "world/ground",
+        rr.Boxes3D(
+            centers=[[w / 2, h / 2, -1.0]],
+            half_sizes=[[w / 2, h / 2, 1.0]],
+            colors=[(70, 90, 70)],
+            fill_mode="solid",
+        ),
+        static=True,
+        recording=rec,
+    )
     grid = []
     for x in np.linspace(0, w, 11):
         grid.append([[x, 0, 0.5], [x, h, 0.5]])
     for y in np.linspace(0, h, 11):
         grid.append([[0, y, 0.5], [w, y, 0.5]])
-    rr.log("world/grid", rr.LineStrips3D(grid, colors=[(110, 130, 110)], radii=0.8),
-           static=True, recording=rec)
+    rr.log(
+        "world/grid",
+        rr.LineStrips3D(grid, colors=[(110, 130, 110)], radii=0.8),
+        static=True,
+        recording=rec,
+    )
     names = [f"UAV {j}" for j in range(n_uavs)]
     colors = uav_colors(n_uavs)
     for j in range(n_uavs):
         for group in ("left", "step"):
-            rr.log(f"energy/{group}/uav{j}",
-                   rr.SeriesLines(colors=[colors[j]], names=[names[j]]), static=True,
-                   recording=rec)
+            rr.log(
+                f"energy/{group}/uav{j}",
+                rr.SeriesLines(colors=[colors[j]], names=[names[j]]),
+                static=True,
+                recording=rec,
+            )
     for entity, name, color in [
         ("metrics/ee/step", "EE of the step", (31, 119, 180)),
         ("metrics/ee/episode", "EE so far (Eq. 8)", (214, 39, 40)),
@@ -152,8 +180,7 @@ def _static(rec: Any, scenario: dict[str, Any], n_uavs: int) -> None:
         ("overhead/payload_bits", "payload", (140, 86, 75)),
         ("overhead/wire_bits", "on the wire", (227, 119, 194)),
     ]:
-        rr.log(entity, rr.SeriesLines(colors=[color], names=[name]), static=True,
-               recording=rec)
+        rr.log(entity, rr.SeriesLines(colors=[color], names=[name]), static=True, recording=rec)
 
 
 def convert(
@@ -218,12 +245,27 @@ def convert(
             if episode is not None and ep not in (episode, -1):
                 continue
             kind = m.get("kind", "?")
-            extra = {k: v for k, v in m.items()
-                     if k not in ("kind", "episode", "step", "wall_time", "counts")}
-            level = "WARN" if kind in ("death", "missed_action", "rejected", "signal",
-                                        "stale_action", "impostor_action") else "INFO"
+            extra = {
+                k: v
+                for k, v in m.items()
+                if k not in ("kind", "episode", "step", "wall_time", "counts")
+            }
+            level = (
+                "WARN"
+                if kind
+                in (
+                    "death",
+                    "missed_action",
+                    "rejected",
+                    "signal",
+                    "stale_action",
+                    "impostor_action",
+                )
+                else "INFO"
+            )
             text = f"[ep {ep} step {m.get('step')}] {kind} " + " ".join(
-                f"{k}={_short(v)}" for k, v in extra.items())
+                f"{k}={_short(v)}" for k, v in extra.items()
+            )
             rr.log("events", rr.TextLog(text, level=level), recording=rec)
             stats["events"] += 1
     series.flush()
@@ -239,8 +281,9 @@ def _short(v: Any) -> str:
     return s if len(s) <= 60 else s[:57] + "..."
 
 
-def _log_world(rec: Any, m: dict[str, Any], colors: np.ndarray, names: list[str],
-               coverage: bool) -> None:
+def _log_world(
+    rec: Any, m: dict[str, Any], colors: np.ndarray, names: list[str], coverage: bool
+) -> None:
     import rerun as rr
 
     pos = np.asarray(m["pos"], dtype=np.float32)
@@ -253,14 +296,15 @@ def _log_world(rec: Any, m: dict[str, Any], colors: np.ndarray, names: list[str]
     user_xyz = np.zeros((len(users), 3), dtype=np.float32)
     user_xyz[:, :2] = users
     user_xyz[:, 2] = 2.0
-    ucol = np.where((serving >= 0)[:, None], colors[np.clip(serving, 0, u - 1) % len(colors)],
-                    GREY)
+    ucol = np.where((serving >= 0)[:, None], colors[np.clip(serving, 0, u - 1) % len(colors)], GREY)
     rr.log("world/users", rr.Points3D(user_xyz, colors=ucol, radii=5.0), recording=rec)
     ccol = np.where(alive[:, None], colors[:u], DEAD)
-    labels = [f"{names[j]}  C={m['score'][j]}" + ("" if alive[j] else " (dead)")
-              for j in range(u)]
-    rr.log("world/uavs", rr.Points3D(pos, colors=ccol, radii=14.0, labels=labels,
-                                     show_labels=True), recording=rec)
+    labels = [f"{names[j]}  C={m['score'][j]}" + ("" if alive[j] else " (dead)") for j in range(u)]
+    rr.log(
+        "world/uavs",
+        rr.Points3D(pos, colors=ccol, radii=14.0, labels=labels, show_labels=True),
+        recording=rec,
+    )
     stems = [[p, [p[0], p[1], 0.0]] for p in pos]
     rr.log("world/uavs/stems", rr.LineStrips3D(stems, colors=ccol, radii=1.0), recording=rec)
     links = []
@@ -268,8 +312,11 @@ def _log_world(rec: Any, m: dict[str, Any], colors: np.ndarray, names: list[str]
         for k in row:
             if k > j or (k >= 0 and j not in m["neighbours"][k]):
                 links.append([pos[j], pos[k]])
-    rr.log("world/links", rr.LineStrips3D(links, colors=[(255, 255, 255, 140)], radii=1.5),
-           recording=rec)
+    rr.log(
+        "world/links",
+        rr.LineStrips3D(links, colors=[(255, 255, 255, 140)], radii=1.5),
+        recording=rec,
+    )
     if coverage:
         circles, ccols = [], []
         for j in range(u):
@@ -278,8 +325,11 @@ def _log_world(rec: Any, m: dict[str, Any], colors: np.ndarray, names: list[str]
                 r = float(np.sqrt(((mine - pos[j, :2]) ** 2).sum(axis=1)).max())
                 circles.append(_circle(float(pos[j, 0]), float(pos[j, 1]), r))
                 ccols.append(colors[j])
-        rr.log("world/coverage", rr.LineStrips3D(circles, colors=ccols or None, radii=2.0),
-               recording=rec)
+        rr.log(
+            "world/coverage",
+            rr.LineStrips3D(circles, colors=ccols or None, radii=2.0),
+            recording=rec,
+        )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -303,8 +353,9 @@ def make_stream(path: str | Path):
     return rr.RecordingStream("skycell", recording_id=f"skycell-{Path(path).stem}")
 
 
-def save_rrd(path: str | Path, out: str | Path, episode: int | None = None,
-             coverage: bool = True) -> dict[str, Any]:
+def save_rrd(
+    path: str | Path, out: str | Path, episode: int | None = None, coverage: bool = True
+) -> dict[str, Any]:
     """Converts the recording to an .rrd file with its blueprint; returns convert()'s stats."""
     import rerun as rr
 
@@ -325,8 +376,13 @@ def _n_uavs(path: str | Path) -> int:
     return int(((sc.get("world") or {}).get("uavs") or {}).get("count", 0))
 
 
-def screenshot(rrd: str | Path, png: str | Path, size: str = "1600x900",
-               timeout: float = 90.0, settle_s: float = 4.0) -> Path:
+def screenshot(
+    rrd: str | Path,
+    png: str | Path,
+    size: str = "1600x900",
+    timeout: float = 90.0,
+    settle_s: float = 4.0,
+) -> Path:
     """Opens `rrd` in a headless native viewer (Vulkan through Mesa's lavapipe; `make
     viewer-deps` installs it) and saves a screenshot of the whole window to `png`."""
     from rerun.experimental import ViewerClient
@@ -337,9 +393,20 @@ def screenshot(rrd: str | Path, png: str | Path, size: str = "1600x900",
     env = {**os.environ, "RERUN_ANALYTICS": "0"}
     log = tempfile.TemporaryFile()
     proc = subprocess.Popen(
-        [rerun_exe(), "--headless", "--bind", "127.0.0.1", "--port", str(port),
-         "--window-size", size, str(rrd)],
-        stdout=log, stderr=subprocess.STDOUT, env=env,
+        [
+            rerun_exe(),
+            "--headless",
+            "--bind",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--window-size",
+            size,
+            str(rrd),
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        env=env,
     )
     try:
         client = None
@@ -388,10 +455,15 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if args.save or args.screenshot:
         out = Path(args.save) if args.save else Path(tempfile.mkdtemp()) / "replay.rrd"
         stats = save_rrd(path, out, episode=args.episode, coverage=not args.no_coverage)
-        print(f"wrote {out}: {stats['steps']} steps, episodes {stats['episodes']}, "
-              f"{stats['events']} events in {time.perf_counter() - t0:.1f} s"
-              + (" (recording truncated: shown up to its last complete chunk)"
-                 if stats["truncated"] else ""))
+        print(
+            f"wrote {out}: {stats['steps']} steps, episodes {stats['episodes']}, "
+            f"{stats['events']} events in {time.perf_counter() - t0:.1f} s"
+            + (
+                " (recording truncated: shown up to its last complete chunk)"
+                if stats["truncated"]
+                else ""
+            )
+        )
         if args.screenshot:
             png = screenshot(out, args.screenshot)
             print(f"wrote {png}")
@@ -424,23 +496,12 @@ def register(sub: Any) -> None:
     p.add_argument("--save", metavar="OUT.rrd", help="write a Rerun .rrd file")
     p.add_argument("--web", action="store_true", help="serve the web viewer")
     p.add_argument("--web-port", type=int, default=9090)
-    p.add_argument("--screenshot", metavar="OUT.png",
-                   help="render the run in a headless viewer and save a PNG")
+    p.add_argument(
+        "--screenshot", metavar="OUT.png", help="render the run in a headless viewer and save a PNG"
+    )
     p.add_argument("--episode", type=int, default=None, help="only this episode")
     p.add_argument("--no-coverage", action="store_true", help="no coverage footprints")
     p.set_defaults(func=cmd_replay)
-    _recording_flags(sub)
-
-
-def _recording_flags(sub: Any) -> None:
-    """`up` records by default (runs/<time>/run.mcap); --no-log turns it off. Added here,
-    where recording lives, so tools/cli.py keeps only its plugin list."""
-    up = getattr(sub, "choices", {}).get("up")
-    if up is None or any("--no-log" in a.option_strings for a in up._actions):
-        return
-    up.set_defaults(log="auto")
-    up.add_argument("--no-log", dest="log", action="store_const", const=None,
-                    help="do not record the run (default: record to runs/<time>/run.mcap)")
 
 
 def iter_steps(path: str | Path) -> Iterator[dict[str, Any]]:

@@ -13,9 +13,8 @@ from typing import Literal
 import numpy as np
 from tqdm import tqdm
 
-from skycell.agent.methods import random_moves
 from skycell.hub.world import World
-from skycell.protocol.swarm import agent_seed
+from skycell.tools.evaluate import BatchedRandom
 from skycell.tools.scenario import Scenario
 from skycell.tools.summary import METRIC_KEYS, mean_ci95
 
@@ -25,25 +24,26 @@ def simulate(
     runs: int = 1,
     policy: Literal["random", "hover"] = "random",
     progress: bool = True,
-    device: str = "cpu",
 ) -> dict:
     seeds = [scenario.seed + r for r in range(runs)]
-    world = World(scenario.world, seeds=seeds, device=device)
+    world = World(scenario.world, seeds=seeds)
     U = world.U
-    max_move = scenario.world.uavs.xy_step
-    # one generator per (run, UAV), exactly as the agents' random policies seed theirs
-    rngs = [[np.random.default_rng(agent_seed(s, j)) for j in range(U)] for s in seeds]
-    world.reset()
+    # one generator per (run, UAV), exactly as the agents' random policies seed theirs, so
+    # run r here is `skycell up --method random --seed seeds[r]`
+    random = BatchedRandom(seeds, U, scenario.agent.maddpg.max_distance)
+    info = world.reset()
     steps = scenario.world.steps
     t0 = time.perf_counter()
     bar = tqdm(total=steps, desc="simulate", unit="step", disable=not progress, leave=False)
-    moves = np.zeros((runs, U, 3))
+    hover = np.zeros((runs, U, 3))
     for _ in range(steps):
-        if policy == "random":
-            for r in range(runs):
-                for j in range(U):
-                    moves[r, j] = random_moves(rngs[r][j], 1, max_move)[0]
-        world.step(moves)
+        # moves cross the wire as float32 in the swarm (Action.move): round the same way
+        moves = (
+            random(info.alive).astype(np.float32).astype(np.float64)
+            if policy == "random"
+            else hover
+        )
+        info = world.step(moves)
         bar.update(1)
         if bar.n % 50 == 0:
             bar.set_postfix(run_steps_per_s=f"{bar.n * runs / (time.perf_counter() - t0):,.0f}")

@@ -4,8 +4,9 @@ The agents are the very objects (and exchange the very messages) that later run 
 processes over Zenoh; only the transport is in-process, because training is the one place
 where a run of hours wants no scheduling noise. After every episode the agents are saved to
 `OUT/checkpoint/` (weights, optimiser state, the method, the scenario, the command) and the
-learning curves of the paper's Fig. 4 are appended to `OUT/curves.csv` and redrawn in
-`OUT/curves.png`. Running the same command again resumes after the last saved episode; the
+learning curves of the paper's Fig. 4 are appended to `OUT/curves.csv` (and redrawn in
+`OUT/curves.png` every PLOT_EVERY episodes and at the end). Running the same command again
+resumes after the last saved episode; the
 world's random streams are keyed by episode number, so the episodes seen are the same as in
 an uninterrupted run.
 """
@@ -32,6 +33,7 @@ from skycell.hub.world import StepInfo
 from skycell.tools.local_swarm import build_policies, run_local
 from skycell.tools.scenario import Scenario
 
+PLOT_EVERY = 10  # episodes between redraws of curves.png (a redraw costs about a second)
 CURVE_FIELDS = (
     "episode",
     "epsilon",
@@ -101,8 +103,11 @@ def train(
     out: str | Path,
     progress: bool = True,
     command: str | None = None,
+    stop_after: int | None = None,
 ) -> dict[str, Any]:
-    """Train `scenario.method` for `scenario.episodes` episodes; returns the last row."""
+    """Train `scenario.method` for `scenario.episodes` episodes (or stop once `stop_after`
+    of them are done, to go on later: the schedules still span all of them); returns the
+    last episode's row."""
     out = Path(out)
     ckpt_dir = out / "checkpoint"
     out.mkdir(parents=True, exist_ok=True)
@@ -113,9 +118,9 @@ def train(
     if state_path.is_file() and ckpt_dir.is_dir():
         done = json.loads(state_path.read_text())
         first = int(done["episodes_done"])
-        policies = load_checkpoint(ckpt_dir, expect_method=scenario.method, n_agents=n).policies(
-            scenario.agent
-        )
+        ckpt = load_checkpoint(ckpt_dir, expect_method=scenario.method, n_agents=n)
+        policies = ckpt.policies(scenario.agent)
+        load_replays(out / "replay", policies)
         if progress:
             print(f"train: resuming {out} after episode {first - 1}", file=sys.stderr)
     else:
@@ -123,11 +128,11 @@ def train(
     for p in policies:
         p.learning = True
     rows = _read_rows(out / "curves.csv") if first else []
-    steps = scenario.world.steps
-    total = (scenario.episodes - first) * steps
+    end = scenario.episodes if stop_after is None else min(stop_after, scenario.episodes)
+    total = max(0, end - first) * scenario.world.steps
     bar = tqdm(total=total, unit="step", disable=not progress, desc=f"train {scenario.method}")
     last: dict[str, Any] = {}
-    for episode in range(first, scenario.episodes):
+    for episode in range(first, end):
         tracker = EpisodeTracker(n)
 
         def hook(hub: Coordinator, info: StepInfo, tracker=tracker) -> None:
@@ -135,6 +140,7 @@ def train(
             if info.step:
                 bar.update(1)
 
+        epsilon = _epsilon(policies[0])  # the exploration this episode runs with
         t0 = time.perf_counter()
         run = run_local(
             scenario, policies=policies, on_step=hook, first_episode=episode, n_episodes=1
@@ -143,7 +149,7 @@ def train(
         summary = run.hub.counters.episode_summaries[-1]
         row = {
             "episode": episode,
-            "epsilon": _epsilon(policies[0]),
+            "epsilon": epsilon,
             "energy_efficiency_bits_per_joule": summary["energy_efficiency_bits_per_joule"],
             "coverage_pct": summary["coverage_pct"],
             "connected_users_mean": float(tracker.scores.sum() / max(tracker.steps, 1)),
@@ -160,12 +166,14 @@ def train(
             row[f"users_{j}"] = float(tracker.scores[j] / max(tracker.steps, 1))
         rows.append(row)
         save_checkpoint(ckpt_dir, policies, scenario.to_dict(), command)
+        save_replays(out / "replay", policies)
         _write_rows(out / "curves.csv", rows)
         state_path.write_text(
             json.dumps({"episodes_done": episode + 1, "updated": dt.datetime.now().isoformat()})
             + "\n"
         )
-        plot_curves(rows, n, out / "curves.png", title=f"{scenario.method} on {scenario.name}")
+        if (episode + 1) % PLOT_EVERY == 0 or episode + 1 == scenario.episodes:
+            plot_curves(rows, n, out / "curves.png", title=f"{scenario.method} on {scenario.name}")
         bar.set_postfix(
             episode=f"{episode + 1}/{scenario.episodes}",
             reward=f"{row['reward_mean']:.1f}",
@@ -174,6 +182,27 @@ def train(
         last = row
     bar.close()
     return last
+
+
+def save_replays(directory: Path, policies: list[Policy]) -> None:
+    """Each learner's replay buffer, so a resumed run continues exactly where it stopped."""
+    directory.mkdir(parents=True, exist_ok=True)
+    for p in policies:
+        replay = getattr(getattr(p, "learner", None), "replay", None)
+        if replay is None:
+            continue
+        tmp = directory / f"agent-{p.agent_id:03d}.tmp.npz"
+        np.savez(tmp, **replay.to_arrays())
+        tmp.replace(directory / f"agent-{p.agent_id:03d}.npz")
+
+
+def load_replays(directory: Path, policies: list[Policy]) -> None:
+    for p in policies:
+        path = directory / f"agent-{p.agent_id:03d}.npz"
+        replay = getattr(getattr(p, "learner", None), "replay", None)
+        if replay is not None and path.is_file():
+            with np.load(path) as z:
+                replay.load_arrays(dict(z))
 
 
 def _write_rows(path: Path, rows: list[dict[str, Any]]) -> None:

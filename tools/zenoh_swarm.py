@@ -42,6 +42,43 @@ def skycell_cmd() -> list[str]:
     return [sys.executable, "-m", "skycell.tools.cli"]
 
 
+class Child:
+    """An agent forked by the fork server: the part of `Popen` the swarm uses, by pid (the
+    fork server's kernel reaps it, so "gone" is "no such process")."""
+
+    def __init__(self, pid: int):
+        self.pid = pid
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            try:
+                os.kill(self.pid, 0)
+            except ProcessLookupError:
+                self.returncode = 0
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        t_end = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            if t_end is not None and time.monotonic() > t_end:
+                raise subprocess.TimeoutExpired(f"pid {self.pid}", timeout or 0)
+            time.sleep(0.02)
+        return 0
+
+    def send_signal(self, sig: int) -> None:
+        try:
+            os.kill(self.pid, sig)
+        except ProcessLookupError:
+            pass
+
+    def terminate(self) -> None:
+        self.send_signal(signal.SIGTERM)
+
+    def kill(self) -> None:
+        self.send_signal(signal.SIGKILL)
+
+
 class Swarm:
     """A hub and N agents as OS processes (tests drive faults through it)."""
 
@@ -58,6 +95,7 @@ class Swarm:
         agent_args: Sequence[str] = (),
         progress: bool = False,
         verbose: bool = False,
+        fork: bool = True,
     ):
         self.scenario = scenario
         self.n = scenario.world.uavs.count
@@ -74,8 +112,10 @@ class Swarm:
         self.agent_args = list(agent_args)
         self.progress = progress
         self.verbose = verbose
+        self.fork = fork
+        self.forkserver: subprocess.Popen | None = None
         self.hub: subprocess.Popen | None = None
-        self.agents: list[subprocess.Popen] = []
+        self.agents: list[Any] = []
         self.pgid: int | None = None
         self.summary_path = self.dir / "summary.json"
         self._closed = False
@@ -101,7 +141,7 @@ class Swarm:
         self.hub = subprocess.Popen(
             cmd, stdout=subprocess.PIPE if self.progress else subprocess.DEVNULL,
             stderr=open(self.dir / "hub.log", "wb"),  # noqa: SIM115 - the child owns it
-            stdin=subprocess.DEVNULL, start_new_session=True, text=self.progress,
+            stdin=subprocess.DEVNULL, process_group=0, text=self.progress,
         )  # fmt: skip
         self.pgid = self.hub.pid
         return self.hub
@@ -123,23 +163,56 @@ class Swarm:
             cmd.append("--verbose")
         return cmd + self.agent_args + list(extra)
 
-    def spawn_agent(self, extra: Sequence[str] = (), name: str | None = None) -> subprocess.Popen:
+    def start_forkserver(self) -> None:
+        kw: dict[str, Any] = {}
+        if self.pgid is not None and self._group_alive():
+            kw["process_group"] = self.pgid
+        self.forkserver = subprocess.Popen(
+            [sys.executable, "-m", "skycell.tools.agent_process", "--forkserver"],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+            stderr=open(self.dir / "forkserver.log", "wb"), **kw,  # noqa: SIM115
+        )  # fmt: skip
+
+    def spawn_agent(self, extra: Sequence[str] = (), name: str | None = None) -> Any:
+        """Start one more agent process (forked by the fork server, or a fresh interpreter
+        when `fork` is off or the server is gone)."""
         i = len(self.agents)
-        logf = open(self.dir / f"{name or f'agent-{i}'}.log", "wb")  # noqa: SIM115
+        name = name or f"agent-{i}"
+        log = self.dir / f"{name}.log"
+        extra = ["--health-file", str(self.dir / f"{name}.id"), *extra]
+        fs = self.forkserver
+        if self.fork and fs is not None and fs.poll() is None:
+            argv = self.agent_cmd(extra)[len(skycell_cmd()):]
+            fs.stdin.write(json.dumps({"argv": argv, "log": str(log)}) + "\n")
+            fs.stdin.flush()
+            child = Child(int(fs.stdout.readline()))
+            self.agents.append(child)
+            return child
+        logf = open(log, "wb")  # noqa: SIM115
         kw: dict[str, Any] = {}
         if self.pgid is not None and self._group_alive():
             kw["process_group"] = self.pgid
         else:
-            kw["start_new_session"] = True
+            kw["process_group"] = 0
         try:
             p = subprocess.Popen(self.agent_cmd(extra), stdout=logf, stderr=subprocess.STDOUT,
                                  stdin=subprocess.DEVNULL, **kw)
         except PermissionError:  # the group vanished between the check and the spawn
             kw.pop("process_group", None)
             p = subprocess.Popen(self.agent_cmd(extra), stdout=logf, stderr=subprocess.STDOUT,
-                                 stdin=subprocess.DEVNULL, start_new_session=True)
+                                 stdin=subprocess.DEVNULL, process_group=0)
         self.agents.append(p)
         return p
+
+    def agent_id(self, i: int, timeout: float = 30.0) -> int:
+        """The id the hub gave the i-th spawned agent (it writes it once ready)."""
+        f = self.dir / f"agent-{i}.id"
+        t_end = time.monotonic() + timeout
+        while not (f.is_file() and f.read_text().strip()):
+            if time.monotonic() > t_end:
+                raise TimeoutError(f"agent-{i} never became ready")
+            time.sleep(0.02)
+        return int(f.read_text())
 
     def _group_alive(self) -> bool:
         try:
@@ -150,6 +223,8 @@ class Swarm:
 
     def start(self) -> Swarm:
         self.start_hub()
+        if self.fork:
+            self.start_forkserver()
         for _ in range(self.n):
             self.spawn_agent()
         return self
@@ -185,8 +260,8 @@ class Swarm:
                          for f in sorted(self.dir.glob("*.log")))
 
     # ---- stopping -----------------------------------------------------------------------
-    def procs(self) -> list[subprocess.Popen]:
-        return [p for p in [self.hub, *self.agents] if p is not None]
+    def procs(self) -> list[Any]:
+        return [p for p in [self.hub, self.forkserver, *self.agents] if p is not None]
 
     def terminate(self, grace: float = GRACE_S) -> None:
         """SIGTERM to every process (the group and each one), SIGKILL after `grace`."""
@@ -228,8 +303,13 @@ class Swarm:
             return
         self._closed = True
         self.terminate()
-        if self.hub is not None and self.hub.stdout is not None:
-            self.hub.stdout.close()
+        for p in (self.hub, self.forkserver):
+            for f in (p.stdin, p.stdout) if p is not None else ():
+                if f is not None:
+                    try:
+                        f.close()
+                    except OSError:
+                        pass
         atexit.unregister(self.close)
         if self._own_dir and not keep_dir:
             shutil.rmtree(self.dir, ignore_errors=True)
@@ -271,7 +351,12 @@ def run_zenoh(
     try:
         swarm.start()
 
+        started = []
+
         def on_progress(ep: int, done: int, total: int) -> None:
+            if not started:  # the rate and ETA count from step 0, not from the launch
+                started.append(True)
+                bar.reset(total=total)
             bar.set_postfix(episode=ep, refresh=False)
             bar.update(done - bar.n)
 

@@ -1,0 +1,170 @@
+"""`skycell up` (Zenoh) leaves no process behind, after a normal end, after Ctrl-C and after
+one of its agents crashed; compose.yaml parses, its commands exist in the CLI, and its topology
+(router-mode hub, client agents connected only to it) runs natively."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+import yaml
+from skycell.tools import scenario as sc
+from skycell.tools.cli import build_parser
+from skycell.tools.zenoh_swarm import Swarm
+
+pytestmark = pytest.mark.slow
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = ["--set", "users.0.count=30", "--set", "users.1.count=30"]
+
+
+def tagged(tag: str) -> list[int]:
+    """Pids of live processes whose environment carries `tag`."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit() or int(d.name) == os.getpid():
+            continue
+        try:
+            env = (d / "environ").read_bytes()
+            state = (d / "stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if f"SKYCELL_TEST_TAG={tag}".encode() in env and state != "Z":
+            out.append(int(d.name))
+    return out
+
+
+def up(tag: str, args: list[str], tmp: Path) -> subprocess.Popen:
+    env = dict(os.environ, SKYCELL_TEST_TAG=tag)
+    return subprocess.Popen(
+        [sys.executable, "-m", "skycell.tools.cli", "up", "--quiet", *SMALL, *args,
+         "--summary-json", str(tmp / "summary.json")],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+
+
+def wait_gone(tag: str, timeout: float = 10.0) -> list[int]:
+    t_end = time.monotonic() + timeout
+    while (left := tagged(tag)) and time.monotonic() < t_end:
+        time.sleep(0.1)
+    return left
+
+
+def wait_count(tag: str, n: int, timeout: float = 60.0) -> list[int]:
+    t_end = time.monotonic() + timeout
+    while len(pids := tagged(tag)) < n:
+        assert time.monotonic() < t_end, f"only {len(pids)} of {n} processes started"
+        time.sleep(0.1)
+    return pids
+
+
+def test_up_finishes_and_leaves_nothing(tmp_path):
+    tag = uuid.uuid4().hex
+    p = up(tag, ["--agents", "3", "--method", "cmad", "--steps", "20",
+                 "--log", str(tmp_path / "run.mcap")], tmp_path)
+    out, _ = p.communicate(timeout=120)
+    assert p.returncode == 0, out
+    s = json.loads((tmp_path / "summary.json").read_text())
+    for key in ("energy_efficiency_bits_per_joule", "coverage_pct", "total_energy_j",
+                "fairness_users", "fairness_load", "overhead_payload_bits",
+                "overhead_wire_bits", "deaths", "steps", "steps_per_second", "agents",
+                "method", "missed_actions", "missed_telemetry"):
+        assert key in s, key
+    assert s["steps"] == 20 and s["agents"] == 3 and s["transport"] == "zenoh"
+    assert (tmp_path / "run.mcap").stat().st_size > 0
+    assert wait_gone(tag, 5.0) == []
+
+
+def test_up_ctrl_c_leaves_nothing(tmp_path):
+    tag = uuid.uuid4().hex
+    p = up(tag, ["--agents", "3", "--method", "random", "--steps", "100000"], tmp_path)
+    # up, hub, fork server, 3 agents
+    wait_count(tag, 6)
+    time.sleep(1.0)
+    p.send_signal(signal.SIGINT)
+    p.communicate(timeout=30)
+    assert p.returncode == 130
+    assert wait_gone(tag, 10.0) == []
+
+
+def test_up_survives_a_crashed_agent_and_leaves_nothing(tmp_path):
+    tag = uuid.uuid4().hex
+    p = up(tag, ["--agents", "3", "--method", "cmad", "--steps", "150",
+                 "--set", "swarm.action_deadline_s=0.5"], tmp_path)
+    pids = wait_count(tag, 6)
+    # the agents are the fork server's children
+    def ppid(pid: int) -> int:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+
+    parents = {pid: ppid(pid) for pid in pids}
+    agents = [pid for pid, pp in parents.items() if list(parents.values()).count(pp) == 3]
+    assert len(agents) == 3
+    # wait until all three are ready (the swarm's folder is in the hub's command line)
+    hub = next(pid for pid in pids if b"hub" in Path(f"/proc/{pid}/cmdline").read_bytes())
+    argv = Path(f"/proc/{hub}/cmdline").read_bytes().split(b"\0")
+    workdir = Path(argv[argv.index(b"--scenario-json") + 1].decode()).parent
+    t_end = time.monotonic() + 60
+    while len(list(workdir.glob("agent-*.id"))) < 3:
+        assert time.monotonic() < t_end, "agents never became ready"
+        time.sleep(0.05)
+    os.kill(agents[0], signal.SIGKILL)
+    out, _ = p.communicate(timeout=120)
+    assert p.returncode == 0, out
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["steps"] == 150
+    assert wait_gone(tag, 5.0) == []
+
+
+# ---- compose ----------------------------------------------------------------------------------
+_VAR = re.compile(r"\$\{(\w+):-([^}]*)\}")
+
+
+def compose_commands() -> dict[str, list[str]]:
+    data = yaml.safe_load((ROOT / "compose.yaml").read_text())
+    return {name: [_VAR.sub(lambda m: m.group(2), str(a)) for a in svc["command"]]
+            for name, svc in data["services"].items()}
+
+
+def test_compose_parses_and_its_commands_exist():
+    data = yaml.safe_load((ROOT / "compose.yaml").read_text())
+    assert set(data["services"]) == {"hub", "agent"}
+    assert "runs" in data["volumes"]
+    for svc in data["services"].values():
+        assert "healthcheck" in svc and svc.get("stop_signal") == "SIGTERM"
+    parser = build_parser()
+    cmds = compose_commands()
+    hub = parser.parse_args(cmds["hub"])
+    agent = parser.parse_args(cmds["agent"])
+    assert hub.command == "hub" and hub.mode == "router"
+    assert agent.command == "agent" and agent.mode == "client"
+    port = hub.listen[0].rsplit(":", 1)[1]
+    assert agent.connect == [f"tcp/hub:{port}"] and agent.listen == ["none"]
+    assert data["services"]["agent"]["depends_on"]["hub"]["condition"] == "service_healthy"
+    docker = (ROOT / "Dockerfile").read_text()
+    assert "torch==2.13.0" in docker and "download.pytorch.org/whl/cpu" in docker
+    assert 'ENTRYPOINT ["skycell"]' in docker
+
+
+def test_compose_topology_runs_natively(tmp_path):
+    """The router-mode hub on its own endpoint, the agents in client mode connected only to
+    it (no listening sockets of their own): telemetry is routed by the hub's Zenoh router."""
+    s = sc.load("paper-gmm", ["method=cmad", "uavs.count=3", "steps=20", "episodes=1",
+                              "users.0.count=30", "users.1.count=30",
+                              "swarm.action_deadline_s=20.0", "swarm.telemetry_deadline_s=10.0"])
+    with Swarm(s, workdir=tmp_path, mode="client") as sw:
+        cmd = sw.agent_cmd()
+        assert cmd[cmd.index("--mode") + 1] == "client"
+        sw.start()
+        out = sw.wait(timeout=120)
+    from skycell.tools.local_swarm import run_local
+
+    ref = run_local(s)
+    assert out["steps"] == 20 and out["missed_telemetry"] == 0
+    assert out["overhead_payload_bits"] == ref.ledger.totals()["payload_bits"]
