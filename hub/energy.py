@@ -25,6 +25,32 @@ def propulsion_power(speed: np.ndarray | float, cfg: EnergyConfig) -> np.ndarray
     return blade + induced + parasite
 
 
+class StepEnergy:
+    """dt * P(V) elementwise, memoised by speed value for small arrays: a step of a few UAVs
+    is otherwise ~20 numpy calls on a handful of numbers, and discrete moves give only a few
+    distinct speeds. A memo hit returns the very float the formula gave for that speed."""
+
+    MEMO_LIMIT = 4096
+    SMALL = 64
+
+    def __init__(self, dt: float, cfg: EnergyConfig):
+        self.dt, self.cfg = dt, cfg
+        self._memo: dict[float, float] = {}
+
+    def __call__(self, speed: np.ndarray) -> np.ndarray:
+        if speed.size > self.SMALL:
+            return self.dt * propulsion_power(speed, self.cfg)
+        memo = self._memo
+        v = speed.ravel().tolist()
+        try:
+            e = [memo[x] for x in v]
+        except KeyError:
+            e = (self.dt * propulsion_power(speed.ravel(), self.cfg)).tolist()
+            if len(memo) < self.MEMO_LIMIT:
+                memo.update(zip(v, e, strict=True))
+        return np.array(e).reshape(speed.shape)
+
+
 def step_energy(displacement: np.ndarray, dt: float, cfg: EnergyConfig) -> np.ndarray:
     """Energy (J) of one step of length dt for executed displacements (..., 3)."""
     d = np.asarray(displacement, dtype=np.float64)

@@ -26,7 +26,14 @@ def jain(x: np.ndarray, mask: np.ndarray | None = None, axis: int = -1) -> np.nd
 
 
 def jain_counts(c: np.ndarray) -> np.ndarray:
-    """Jain's index along the last axis of a count array (cheaper than jain on floats)."""
+    """Jain's index along the last axis of a count array (cheaper than jain on floats; the
+    same result, since sums of integer-valued floats below 2^53 are exact in any order)."""
+    if c.ndim == 2 and c.shape[0] == 1:
+        # one run: a few numpy calls and Python floats (the same IEEE operations)
+        f = c[0].astype(np.float64)
+        s, s2 = float(f.sum()), float(f @ f)
+        denom = c.shape[-1] * s2
+        return np.array([s * s / denom if denom > 0 else 0.0])
     f = c.astype(np.float64)
     s = f.sum(axis=-1)
     s2 = np.einsum("...i,...i->...", f, f)
@@ -60,15 +67,23 @@ class EpisodeMetrics:
         alive: np.ndarray,
         died: np.ndarray,
         dt: float,
+        all_alive: bool | None = None,
+        any_died: bool | None = None,
     ) -> np.ndarray:
-        """Add one step; returns its coverage fraction (R,)."""
+        """Add one step; returns its coverage fraction (R,). `all_alive` and `any_died`, when
+        the caller knows them, spare a pass over `alive` and `died`."""
         self.steps += 1
-        self.total_bits += rate.sum(axis=1) * dt
+        bits = rate.sum(axis=1)
+        self.total_bits += bits if dt == 1.0 else bits * dt
         self.total_energy += energy.sum(axis=1)
-        cov = connected.mean(axis=1)
+        # = connected.mean(axis=1): a float64 sum of 0/1 values is their exact count
+        cov = connected.sum(axis=1) / connected.shape[1]
         self.coverage_sum += cov
-        self.fairness_load_sum += jain(score, alive)
-        self.deaths += died.sum(axis=1)
+        if all_alive is None:
+            all_alive = bool(alive.all())
+        self.fairness_load_sum += jain_counts(score) if all_alive else jain(score, alive)
+        if any_died is None or any_died:
+            self.deaths += died.sum(axis=1)
         self.connected_steps += connected
         return cov
 

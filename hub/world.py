@@ -32,7 +32,7 @@ import numpy as np
 
 from skycell.hub import channel as ch
 from skycell.hub.config import WorldConfig
-from skycell.hub.energy import propulsion_power
+from skycell.hub.energy import StepEnergy, propulsion_power
 from skycell.hub.kinematics import resolve_moves
 from skycell.hub.metrics import EpisodeMetrics, jain, jain_counts
 from skycell.hub.mobility import MODELS, Mobility
@@ -105,7 +105,12 @@ class World:
         self.metrics = EpisodeMetrics(self.R, self.U, self.N)
         self.episode = -1
         self.t = 0
+        # Seconds per phase, summed over steps, only while `profile` is true (a clock read per
+        # phase costs about 1 us, a noticeable share of a small step).
+        self.profile = False
         self.timings = dict.fromkeys(PHASES, 0.0)
+        self._step_energy = StepEnergy(cfg.dt, cfg.energy)
+        self._all_alive = True
         self._slices: list[tuple[slice, Mobility]] = []
         a = 0
         for gi, g in enumerate(cfg.users):
@@ -137,6 +142,7 @@ class World:
         cfg, R, U, N = self.cfg, self.R, self.U, self.N
         self.pos = self._start_positions()
         self.alive = np.ones((R, U), dtype=bool)
+        self._all_alive = True
         self.energy_used = np.zeros((R, U))
         self.user_xy = np.zeros((R, N, 2))
         for gi, ((sl, model), g) in enumerate(zip(self._slices, cfg.users, strict=True)):
@@ -196,8 +202,7 @@ class World:
             xy = np.broadcast_to(np.asarray(user_pos, dtype=np.float64), (self.R, self.N, 2))
             self.user_xy = xy.copy()
             for sl, model in self._slices:
-                model.x = xy[:, sl, 0].copy()
-                model.y = xy[:, sl, 1].copy()
+                model.set_xy(xy[:, sl])
         info = self.info
         return self._observe(info.energy, info.executed, info.died, accumulate=False)
 
@@ -205,58 +210,95 @@ class World:
     def step(self, moves: np.ndarray) -> StepInfo:
         if self.info is None:
             raise RuntimeError("call reset() before step()")
-        cfg, tm = self.cfg, self.timings
-        t0 = time.perf_counter()
+        cfg, prof = self.cfg, self.profile
+        if prof:
+            t0 = time.perf_counter()
         moves = np.asarray(moves, dtype=np.float64)
         new_pos, executed = resolve_moves(self.pos, moves, self.alive, cfg)
         disp = new_pos - self.pos
         self.pos = new_pos
-        t1 = time.perf_counter()
-        speed = np.sqrt(np.einsum("ruk,ruk->ru", disp, disp)) / cfg.dt
-        energy = np.where(self.alive, cfg.dt * propulsion_power(speed, cfg.energy), 0.0)
-        self.energy_used = self.energy_used + energy
-        died = self.alive & (self.energy_used >= self.battery_j)
-        self.alive = self.alive & ~died
-        t2 = time.perf_counter()
+        if prof:
+            t1 = time.perf_counter()
+        speed = np.sqrt(np.einsum("ruk,ruk->ru", disp, disp))
+        if cfg.dt != 1.0:
+            speed /= cfg.dt
+        energy = self._step_energy(speed)
+        if not self._all_alive:
+            energy = np.where(self.alive, energy, 0.0)
+        used = self.energy_used = self.energy_used + energy
+        died = used >= self.battery_j
+        if not self._all_alive:
+            died &= self.alive
+        any_died = bool(died.any())
+        if any_died:
+            self.alive = self.alive & ~died
+            self._all_alive = False
+        if prof:
+            t2 = time.perf_counter()
         self.t += 1
         if self._any_mobile:
-            # A fresh array each step, so a StepInfo can keep it without a copy.
-            xy = np.empty_like(self.user_xy)
+            # A fresh array each step, so a StepInfo can keep it without a copy; static
+            # groups keep their place in it.
+            xy = self.user_xy.copy()
             for sl, model in self._slices:
                 if model.moves:
                     model.step(self.rng, self.episode, self.t)
-                xy[:, sl, 0] = model.x
-                xy[:, sl, 1] = model.y
+                    xy[:, sl] = model.xy
             self.user_xy = xy
-        t3 = time.perf_counter()
-        tm["kinematics"] += t1 - t0
-        tm["energy"] += t2 - t1
-        tm["mobility"] += t3 - t2
-        return self._observe(energy, executed, died, accumulate=True)
+        if prof:
+            t3 = time.perf_counter()
+            tm = self.timings
+            tm["kinematics"] += t1 - t0
+            tm["energy"] += t2 - t1
+            tm["mobility"] += t3 - t2
+        return self._observe(energy, executed, died, accumulate=True, any_died=any_died)
 
     def _observe(
-        self, energy: np.ndarray, executed: np.ndarray, died: np.ndarray, accumulate: bool
+        self,
+        energy: np.ndarray,
+        executed: np.ndarray,
+        died: np.ndarray,
+        accumulate: bool,
+        any_died: bool = True,
     ) -> StepInfo:
-        cfg, tm = self.cfg, self.timings
-        t0 = time.perf_counter()
+        cfg, prof = self.cfg, self.profile
+        if prof:
+            t0 = time.perf_counter()
         res = ch.compute_channel(self.user_xy, self.pos, self.alive, self.consts)
         score, score_free, rate = res.score, res.score_free, res.uav_rate
-        t1 = time.perf_counter()
+        if prof:
+            t1 = time.perf_counter()
         nb, nd = neighbour_lists(self.pos, self.alive, cfg.comms.range_m, self.K)
         nscore = neighbourhood_score(score, nb)
-        t2 = time.perf_counter()
+        if prof:
+            t2 = time.perf_counter()
         connected = res.serving >= 0
         if accumulate:
-            coverage = self.metrics.update(rate, energy, connected, score, self.alive, died, cfg.dt)
+            coverage = self.metrics.update(
+                rate,
+                energy,
+                connected,
+                score,
+                self.alive,
+                died,
+                cfg.dt,
+                all_alive=self._all_alive,
+                any_died=any_died,
+            )
             self.free_steps += res.free_connected
             fairness_free = jain_counts(self.free_steps)  # Jain is scale-free: / t changes nothing
         else:
             coverage = connected.mean(axis=1)
             fairness_free = jain(res.free_connected.astype(np.float64))
-        t3 = time.perf_counter()
-        tm["channel"] += t1 - t0
-        tm["neighbours"] += t2 - t1
-        tm["metrics"] += t3 - t2
+        if prof:
+            t3 = time.perf_counter()
+            tm = self.timings
+            tm["channel"] += t1 - t0
+            tm["neighbours"] += t2 - t1
+            tm["metrics"] += t3 - t2
+        used = self.energy_used
+        left = self.battery_j - used
+        np.maximum(left, 0.0, out=left)
         self.info = StepInfo(
             step=self.t,
             pos=self.pos.copy(),
@@ -265,8 +307,8 @@ class World:
             score=score,
             score_free=score_free,
             energy=energy,
-            energy_used=self.energy_used.copy(),
-            energy_left=np.maximum(self.battery_j - self.energy_used, 0.0),
+            energy_used=used.copy(),
+            energy_left=left,
             rate=rate,
             serving=res.serving,
             user_pos=self.user_xy,
