@@ -36,6 +36,24 @@ class StateConfig:
         check(self.e_ref > 0, "e_ref", self.e_ref, "must be > 0 (joules)")
 
 
+def _check_replay(cfg: DDQNConfig | MADDPGConfig) -> None:
+    """The replay and minibatch fields both learners share."""
+    check(cfg.batch_size >= 1, "batch_size", cfg.batch_size, "must be >= 1")
+    check(
+        cfg.buffer_size >= cfg.batch_size,
+        "buffer_size",
+        cfg.buffer_size,
+        f"must be >= batch_size = {cfg.batch_size}",
+    )
+    check(
+        cfg.batch_size <= cfg.learning_starts <= cfg.buffer_size,
+        "learning_starts",
+        cfg.learning_starts,
+        f"must be in [batch_size = {cfg.batch_size}, buffer_size = {cfg.buffer_size}]",
+    )
+    check(cfg.train_every >= 1, "train_every", cfg.train_every, "must be >= 1 (steps)")
+
+
 def _check_hidden(name: str, hidden: tuple[int, ...]) -> None:
     check(
         len(hidden) >= 1 and all(int(h) >= 1 for h in hidden),
@@ -75,20 +93,7 @@ class DDQNConfig:
         check(0 < self.rms_alpha < 1, "rms_alpha", self.rms_alpha, "must be in (0, 1)")
         check(self.rms_eps > 0, "rms_eps", self.rms_eps, "must be > 0")
         check(0 <= self.gamma <= 1, "gamma", self.gamma, "must be in [0, 1]")
-        check(self.batch_size >= 1, "batch_size", self.batch_size, "must be >= 1")
-        check(
-            self.buffer_size >= self.batch_size,
-            "buffer_size",
-            self.buffer_size,
-            f"must be >= batch_size = {self.batch_size}",
-        )
-        check(
-            self.batch_size <= self.learning_starts <= self.buffer_size,
-            "learning_starts",
-            self.learning_starts,
-            f"must be in [batch_size = {self.batch_size}, buffer_size = {self.buffer_size}]",
-        )
-        check(self.train_every >= 1, "train_every", self.train_every, "must be >= 1 (steps)")
+        _check_replay(self)
         check(self.target_period >= 1, "target_period", self.target_period, "must be >= 1")
         check(0 <= self.eps_end <= 1, "eps_end", self.eps_end, "must be in [0, 1]")
         check(0 <= self.eps_start <= 1, "eps_start", self.eps_start, "must be in [0, 1]")
@@ -140,20 +145,7 @@ class MADDPGConfig:
         check(self.noise_start >= 0, "noise_start", self.noise_start, "must be >= 0")
         check(self.noise_end >= 0, "noise_end", self.noise_end, "must be >= 0")
         check(self.episodes >= 1, "episodes", self.episodes, "must be >= 1")
-        check(self.batch_size >= 1, "batch_size", self.batch_size, "must be >= 1")
-        check(
-            self.buffer_size >= self.batch_size,
-            "buffer_size",
-            self.buffer_size,
-            f"must be >= batch_size = {self.batch_size}",
-        )
-        check(
-            self.batch_size <= self.learning_starts <= self.buffer_size,
-            "learning_starts",
-            self.learning_starts,
-            f"must be in [batch_size = {self.batch_size}, buffer_size = {self.buffer_size}]",
-        )
-        check(self.train_every >= 1, "train_every", self.train_every, "must be >= 1 (steps)")
+        _check_replay(self)
         check(math.isfinite(self.leave_penalty), "leave_penalty", self.leave_penalty, "finite")
         check(math.isfinite(self.alone_penalty), "alone_penalty", self.alone_penalty, "finite")
         check(self.device in ("cpu", "cuda") or self.device.startswith("cuda:"), "device",

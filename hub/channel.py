@@ -31,10 +31,12 @@ from skycell.hub.config import ChannelConfig
 CHANNEL_DTYPE = np.float32
 TILE_ELEMENTS = 1 << 16  # runs x UAVs x users per tile, ~0.5 MB per float32 temporary
 THREADS = max(1, min(2, os.cpu_count() or 1))
+FAST_PATH = True  # one-tile shortcut for the "sinr" model (tests compare it with the tiles)
 _POOL: ThreadPoolExecutor | None = None
 
 
-def _pool() -> ThreadPoolExecutor:
+def pool() -> ThreadPoolExecutor:
+    """The hub's worker threads (numpy releases the GIL inside big ufunc loops)."""
     global _POOL
     if _POOL is None:
         _POOL = ThreadPoolExecutor(max_workers=THREADS, thread_name_prefix="skycell-channel")
@@ -88,12 +90,19 @@ class ChannelResult:
     score: np.ndarray
     score_free: np.ndarray
     uav_rate: np.ndarray
+    connected: np.ndarray | None = None  # (R, N) serving >= 0, where computed anyway
+    n_connected: np.ndarray | None = None  # (R,) connected users, likewise
 
 
 def compute_channel(
-    user_xy: np.ndarray, pos: np.ndarray, alive: np.ndarray, k: ChannelConstants
+    user_xy: np.ndarray,
+    pos: np.ndarray,
+    alive: np.ndarray,
+    k: ChannelConstants,
+    all_alive: bool | None = None,
 ) -> ChannelResult:
-    """The channel of every run; user_xy (R, N, 2), pos (R, U, 3), alive (R, U)."""
+    """The channel of every run; user_xy (R, N, 2), pos (R, U, 3), alive (R, U); `all_alive`,
+    when the caller knows it, spares a pass over `alive`."""
     R, N, _ = user_xy.shape
     U = pos.shape[1]
     dt = CHANNEL_DTYPE
@@ -118,12 +127,15 @@ def compute_channel(
     score = np.zeros((R, U), np.int64)
     score_free = np.zeros((R, U), np.int64)
     uav_rate = np.zeros((R, U))
+    unserved = np.zeros(R, np.int64)
+
+    lut = U - np.arange(U + 1, dtype=np.int64)  # weight w -> id U - w
 
     def first_max(g: np.ndarray, gm: np.ndarray) -> np.ndarray:
         # argmax over the UAV axis without np.argmax (slow on a middle axis): the largest
         # weight U - j among the maxima is the lowest id j.
         eq = np.equal(g, gm[:, None, :]).view(np.uint8)
-        return U - np.multiply(eq, weight, dtype=itype).max(axis=1).astype(np.int64)
+        return lut.take(np.multiply(eq, weight, dtype=itype).max(axis=1))
 
     def tile(r0: int, r1: int, n0: int, n1: int) -> None:
         ux = user_xy[r0:r1, n0:n1, 0].astype(dt)[:, None, :]
@@ -156,7 +168,10 @@ def compute_channel(
             if free_model:
                 sinr = gmax / noise
             else:
-                sinr = gmax / (np.maximum(gsum - gmax, dt(0.0)) + noise)
+                # max(gsum - gmax, 0) is never below 0 (see _channel_one_tile): no clamp
+                gsum -= gmax
+                gsum += noise
+                sinr = np.divide(gmax, gsum, out=gsum)
             conn = sinr > thr
         rate = np.log2(sinr + dt(1.0))
         rate *= dt(k.bandwidth)
@@ -170,14 +185,20 @@ def compute_channel(
         idx = (np.where(conn, who, U) + base).ravel()
         fidx = (np.where(free, near, U) + base).ravel()
         m = nr * (U + 1)
-        sc = np.bincount(idx, minlength=m).reshape(nr, U + 1)[:, :U]
+        counts = np.bincount(idx, minlength=m).reshape(nr, U + 1)
+        sc = counts[:, :U]
         ur = np.bincount(idx, weights=rate.ravel(), minlength=m).reshape(nr, U + 1)[:, :U]
         sf = np.bincount(fidx, minlength=m).reshape(nr, U + 1)[:, :U]
-        return r0, r1, sc, ur, sf
+        return r0, r1, sc, ur, sf, counts[:, U]
 
     per_run = U * N
-    if per_run < TILE_ELEMENTS and R <= TILE_ELEMENTS // per_run and k.model == "sinr":
-        return _channel_one_tile(user_xy, pos, alive, k)
+    if (
+        FAST_PATH
+        and per_run < TILE_ELEMENTS
+        and R <= TILE_ELEMENTS // per_run
+        and k.model == "sinr"
+    ):
+        return _channel_one_tile(user_xy, pos, alive, k, all_alive)
     if per_run >= TILE_ELEMENTS:
         nb = max(1, TILE_ELEMENTS // U)
         tiles = [(r, r + 1, n, min(n + nb, N)) for r in range(R) for n in range(0, N, nb)]
@@ -185,41 +206,53 @@ def compute_channel(
         rb = max(1, TILE_ELEMENTS // per_run)
         tiles = [(r, min(r + rb, R), 0, N) for r in range(0, R, rb)]
     if len(tiles) > 1 and THREADS > 1:
-        parts = list(_pool().map(lambda t: tile(*t), tiles))
+        parts = list(pool().map(lambda t: tile(*t), tiles))
     else:
         parts = [tile(*t) for t in tiles]
     # Per-UAV sums are added in tile order, whatever thread computed them: the user tiling
     # depends on U and N only, so a run's sums never depend on R.
-    for r0, r1, sc, ur, sf in parts:
+    for r0, r1, sc, ur, sf, nobody in parts:
         score[r0:r1] += sc
         uav_rate[r0:r1] += ur
         score_free[r0:r1] += sf
-    return ChannelResult(
-        serving, sinr_out, rate_out, nearest, free_out, score, score_free, uav_rate
-    )
+        unserved[r0:r1] += nobody
+    res = ChannelResult(serving, sinr_out, rate_out, nearest, free_out, score, score_free, uav_rate)
+    res.n_connected = N - unserved
+    return res
 
 
 def _channel_one_tile(
-    user_xy: np.ndarray, pos: np.ndarray, alive: np.ndarray, k: ChannelConstants
+    user_xy: np.ndarray,
+    pos: np.ndarray,
+    alive: np.ndarray,
+    k: ChannelConstants,
+    all_alive: bool | None = None,
 ) -> ChannelResult:
     """compute_channel's "sinr" model when all runs and users fit in one tile (one run or a
     few small ones): the same operations on the same float32 values, in fewer numpy calls
     (about 30 instead of 75; a single small run is dominated by per-call overhead).
 
-    Equal bit for bit to the tiled path (tests/test_world_channel.py): every array is the
-    tile the general path would compute; the joint x/y subtraction is elementwise the same;
-    max(gsum - gmax, 0) is dropped because a float sum of non-negative terms is never below
-    any of its terms (monotone rounding), so the clamp never acts (NaN passes either way)."""
+    Equal bit for bit to the tiled path (tests/test_world_determinism.py): every array is
+    the tile the general path would compute; max(gsum - gmax, 0) is dropped because a float
+    sum of non-negative terms is never below any of its terms (monotone rounding), so the
+    clamp never acts (NaN passes either way)."""
     R, N, _ = user_xy.shape
     U = pos.shape[1]
     f = CHANNEL_DTYPE
     p = pos.astype(f)
     z = p[..., 2]
-    h = z if alive.all() else np.where(alive, z, f(np.inf))
+    if all_alive is None:
+        all_alive = bool(alive.all())
+    h = z if all_alive else np.where(alive, z, f(np.inf))
     h2 = (h * h)[:, :, None]
-    d = user_xy.astype(f)[:, None, :, :] - p[:, :, None, :2]  # (R, U, N, 2)
-    d *= d
-    d2 = d[..., 0] + d[..., 1]  # dx^2 + dy^2
+    u = np.empty((2, R, 1, N), f)  # users as contiguous float32 x and y planes
+    u[:, :, 0] = user_xy.transpose(2, 0, 1)
+    pt = p.transpose(2, 0, 1)[:, :, :, None]  # (3, R, U, 1)
+    d2 = np.subtract(u[0], pt[0])
+    d2 *= d2
+    dy = np.subtract(u[1], pt[1])
+    dy *= dy
+    d2 += dy  # dx^2 + dy^2
     d2 += h2
     g = np.reciprocal(d2, out=d2) if k.alpha == 2.0 else np.power(d2, f(-k.alpha / 2.0), out=d2)
     gsum = g.sum(axis=1)
@@ -238,7 +271,8 @@ def _channel_one_tile(
     rate *= f(k.bandwidth)
     rate *= conn
     serving = np.where(conn, near, -1)
-    idx = np.where(conn, near, U)
+    # bins per run: 0 collects the users nobody serves, 1 + j those of UAV j
+    idx = serving + 1
     fidx = np.where(free, near, U)
     m = R * (U + 1)
     if R > 1:
@@ -246,12 +280,16 @@ def _channel_one_tile(
         idx += base
         fidx += base
     idx = idx.ravel()
-    sc = np.bincount(idx, minlength=m).reshape(R, U + 1)[:, :U]
-    ur = np.bincount(idx, weights=rate.ravel(), minlength=m).reshape(R, U + 1)[:, :U]
+    counts = np.bincount(idx, minlength=m).reshape(R, U + 1)
+    ur = np.bincount(idx, weights=rate.ravel(), minlength=m).reshape(R, U + 1)[:, 1:]
     sf = np.bincount(fidx.ravel(), minlength=m).reshape(R, U + 1)[:, :U]
+    sc = counts[:, 1:]
     if R > 1:
         sc, ur, sf = sc.copy(), ur.copy(), sf.copy()
-    return ChannelResult(serving, sinr, rate, near, free, sc, sf, ur)
+    res = ChannelResult(serving, sinr, rate, near, free, sc, sf, ur)
+    res.connected = conn
+    res.n_connected = N - counts[:, 0]
+    return res
 
 
 _TABLES: dict[int, tuple[type, np.ndarray, np.ndarray]] = {}

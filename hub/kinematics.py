@@ -20,16 +20,31 @@ import numpy as np
 
 from skycell.hub.config import WorldConfig
 
+try:  # the kernel behind np.einsum, without its Python wrapper (same arithmetic)
+    from numpy._core.multiarray import c_einsum
+except ImportError:  # pragma: no cover - other numpy layouts
+    c_einsum = np.einsum
+
+FULL_TABLE_MAX = 1 << 12  # R U^2 up to which resolve_moves_d2 computes the full table
+
+_BOXES: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
 
 def _box(cfg: WorldConfig) -> tuple[np.ndarray, np.ndarray]:
     a = cfg.area
-    return np.array([0.0, 0.0, a.h_min]), np.array([a.width, a.height, a.h_max])
+    key = (a.width, a.height, a.h_min, a.h_max)
+    b = _BOXES.get(key)
+    if b is None:
+        b = _BOXES[key] = (np.array([0.0, 0.0, a.h_min]), np.array([a.width, a.height, a.h_max]))
+    return b
 
 
 def box_ok(target: np.ndarray, cfg: WorldConfig) -> np.ndarray:
     """(R, U) bool: targets inside the area and the altitude band."""
     lo, hi = _box(cfg)
-    return np.logical_and.reduce((target >= lo) & (target <= hi), axis=-1)
+    inside = target >= lo
+    inside &= target <= hi
+    return np.logical_and.reduce(inside, axis=-1)
 
 
 def max_step(cfg: WorldConfig) -> float:
@@ -39,8 +54,8 @@ def max_step(cfg: WorldConfig) -> float:
 _OTHERS: dict[int, np.ndarray] = {}
 
 
-def _others2(U: int) -> np.ndarray:
-    """(1, U, 2U) bool: k != j, for the [current | target] halves of the contest check."""
+def _others(U: int) -> np.ndarray:
+    """(1, U, 2U) bool: k != j, for the [current | target] columns of the contest check."""
     m = _OTHERS.get(U)
     if m is None:
         ne = ~np.eye(U, dtype=bool)
@@ -52,13 +67,30 @@ def resolve_moves(
     pos: np.ndarray, moves: np.ndarray, alive: np.ndarray, cfg: WorldConfig
 ) -> tuple[np.ndarray, np.ndarray]:
     """New positions (R, U, 3) and executed (R, U) for desired displacements `moves`."""
+    new, executed, _ = resolve_moves_d2(pos, moves, alive, cfg)
+    return new, executed
+
+
+def resolve_moves_d2(
+    pos: np.ndarray,
+    moves: np.ndarray,
+    alive: np.ndarray,
+    cfg: WorldConfig,
+    all_alive: bool | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """resolve_moves, plus the (R, 2U, 2U) squared distances between all of [current |
+    target] positions that the contest check computes (None when it computes none, or
+    only the target rows, for R U^2 > FULL_TABLE_MAX): every
+    new position is its UAV's current or target one, so the new positions' pairwise squared
+    distances are entries of it (see new_pair_d2), the very floats a fresh einsum gives."""
     moves = np.asarray(moves, dtype=np.float64)
     if moves.shape != pos.shape:
         raise ValueError(f"moves must have shape {pos.shape}, got {moves.shape}")
     target = pos + moves
-    norm2 = np.einsum("ruk,ruk->ru", moves, moves)
+    norm2 = c_einsum("ruk,ruk->ru", moves, moves)
     ms = max_step(cfg)
-    all_alive = bool(alive.all())
+    if all_alive is None:
+        all_alive = bool(alive.all())
     # norm2 <= ms^2 also rules out NaN and inf
     ok = box_ok(target, cfg)
     ok &= norm2 <= ms * ms
@@ -67,14 +99,20 @@ def resolve_moves(
     d2col = cfg.uavs.d_col * cfg.uavs.d_col
     R, U, _ = pos.shape
     if U == 1 or d2col == 0.0:
-        return np.where(ok[..., None], target, pos), ok
-    # Contested: j's target within d_col of another alive k's current or target position;
-    # both checks in one (R, U, 2U) pass over [current | target] positions.
-    both = np.concatenate((pos, target), axis=1)
-    dd = target[:, :, None, :] - both[:, None, :, :]
-    near = np.einsum("rjkc,rjkc->rjk", dd, dd) < d2col
+        return np.where(ok[..., None], target, pos), ok, None
+    # Contested: j's target within d_col of another alive k's current or target position.
+    both = np.concatenate((pos, target), axis=1)  # (R, 2U, 3)
+    if R * U * U <= FULL_TABLE_MAX:
+        # small: the whole [current | target] table, which also gives the neighbour lists
+        dd = both[:, :, None, :] - both[:, None, :, :]
+        d2 = c_einsum("rjkc,rjkc->rjk", dd, dd)  # (R, 2U, 2U)
+        near = d2[:, U:] < d2col  # target j against current (k < U) and target (k >= U)
+    else:  # large: only the target rows (a quarter less work than the table)
+        dd = target[:, :, None, :] - both[:, None, :, :]
+        near = c_einsum("rjkc,rjkc->rjk", dd, dd) < d2col
+        d2 = None
     if all_alive:
-        near &= _others2(U)
+        near &= _others(U)
     else:
         other = alive[:, None, :] & ~np.eye(U, dtype=bool)[None]
         near &= np.concatenate((other, other), axis=2)
@@ -87,7 +125,19 @@ def resolve_moves(
         p_new, ex = _sequential(pos[runs], target[runs], ok[runs], alive[runs], d2col)
         new[runs] = p_new
         executed[runs] = ex
-    return new, executed
+    return new, executed, d2
+
+
+def new_pair_d2(d2: np.ndarray, executed: np.ndarray) -> np.ndarray:
+    """(R, U, U) squared distances between the new positions, from resolve_moves_d2's
+    (R, 2U, 2U) table: UAV j stands at its target (row U + j) when executed, else at its
+    current position (row j)."""
+    R, U = executed.shape
+    sel = np.arange(U) + U * executed
+    if R == 1:
+        s = sel[0]
+        return d2[0][s[:, None], s[None, :]][None]
+    return d2[np.arange(R)[:, None, None], sel[:, :, None], sel[:, None, :]]
 
 
 def _sequential(

@@ -28,6 +28,13 @@ def jain(x: np.ndarray, mask: np.ndarray | None = None, axis: int = -1) -> np.nd
 def jain_counts(c: np.ndarray) -> np.ndarray:
     """Jain's index along the last axis of a count array (cheaper than jain on floats; the
     same result, since sums of integer-valued floats below 2^53 are exact in any order)."""
+    if c.ndim == 2 and c.shape[0] == 1 and c.shape[1] <= 64:
+        # a few numbers: exact Python integers; s^2 / (n s2) with both exact below 2^53 is
+        # the same correctly rounded quotient as in float64
+        v = c[0].tolist()
+        s, s2 = sum(v), sum(x * x for x in v)
+        denom = len(v) * s2
+        return np.array([s * s / denom if denom > 0 else 0.0])
     if c.ndim == 2 and c.shape[0] == 1:
         # one run: a few numpy calls and Python floats (the same IEEE operations)
         f = c[0].astype(np.float64)
@@ -69,15 +76,18 @@ class EpisodeMetrics:
         dt: float,
         all_alive: bool | None = None,
         any_died: bool | None = None,
+        n_connected: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Add one step; returns its coverage fraction (R,). `all_alive` and `any_died`, when
-        the caller knows them, spare a pass over `alive` and `died`."""
+        """Add one step; returns its coverage fraction (R,). `all_alive`, `any_died` and
+        `n_connected` (connected.sum(axis=1)), when the caller knows them, spare passes."""
         self.steps += 1
         bits = rate.sum(axis=1)
         self.total_bits += bits if dt == 1.0 else bits * dt
         self.total_energy += energy.sum(axis=1)
         # = connected.mean(axis=1): a float64 sum of 0/1 values is their exact count
-        cov = connected.sum(axis=1) / connected.shape[1]
+        if n_connected is None:
+            n_connected = connected.sum(axis=1)
+        cov = n_connected / connected.shape[1]
         self.coverage_sum += cov
         if all_alive is None:
             all_alive = bool(alive.all())

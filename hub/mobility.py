@@ -60,8 +60,9 @@ def reflect_into(v: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray | N
 
 
 class Mobility:
-    """One group's mobility model; it owns the group's (R, n, 2) positions `xy` (x and y are
-    views of it)."""
+    """One group's mobility model; it owns the group's positions as one planar (R, 2, n)
+    array `p` (x = p[:, 0], y = p[:, 1], contiguous: numpy's inner loops then run over the
+    users, not over a length-2 axis); `xy` is the (R, n, 2) view the world copies out."""
 
     def __init__(self, area: AreaConfig, cfg: MobilityConfig, dt: float, stream: int):
         self.area, self.cfg, self.dt, self.stream = area, cfg, dt, stream
@@ -69,18 +70,22 @@ class Mobility:
 
     @property
     def x(self) -> np.ndarray:
-        return self.xy[..., 0]
+        return self.p[:, 0]
 
     @property
     def y(self) -> np.ndarray:
-        return self.xy[..., 1]
+        return self.p[:, 1]
+
+    @property
+    def xy(self) -> np.ndarray:
+        return self.p.transpose(0, 2, 1)
 
     def set_xy(self, xy: np.ndarray) -> None:
         """Put the group at (R, n, 2) positions (copied); model state is kept."""
-        self.xy = np.array(xy, dtype=np.float64, order="C")
+        self.p = np.ascontiguousarray(np.asarray(xy, dtype=np.float64).transpose(0, 2, 1))
 
     def reset(self, x: np.ndarray, y: np.ndarray, rng: RunRNG, episode: int) -> None:
-        self.set_xy(np.stack((x, y), axis=-1))
+        self.p = np.stack((x, y), axis=1).astype(np.float64, copy=False)
 
     def step(self, rng: RunRNG, episode: int, step: int) -> None:
         pass
@@ -94,19 +99,19 @@ class Static(Mobility):
 
 class RandomWalk(Mobility):
     def step(self, rng, episode, step):
-        n = self.xy.shape[1]
+        n = self.p.shape[2]
         u1, u2 = rng.uniform_pair(episode, self.stream, step, n)
         dist = (self.cfg.speed_max * self.dt) * u1
         c, s = cos_sin(TWO_PI * u2)
         x = reflect_into(self.x + dist * c, self.area.width)[0]
         y = reflect_into(self.y + dist * s, self.area.height)[0]
-        self.xy = np.stack((x, y), axis=-1)
+        self.p = np.stack((x, y), axis=1)
 
 
 class RandomWaypoint(Mobility):
     def reset(self, x, y, rng, episode):
         super().reset(x, y, rng, episode)
-        n = self.xy.shape[1]
+        n = self.p.shape[2]
         u1, u2 = rng.uniform_pair(episode, self.stream, 0, 2 * n)
         self.dest_x = u1[:, :n] * self.area.width
         self.dest_y = u2[:, :n] * self.area.height
@@ -128,9 +133,12 @@ class RandomWaypoint(Mobility):
         arrive = moving & (dist <= travel)
         go = moving & ~arrive
         frac = np.where(go, travel / np.where(dist > 0, dist, 1.0), 0.0)
-        self.xy = np.stack(
-            (np.where(arrive, self.dest_x, x + frac * ex), np.where(arrive, self.dest_y, y + frac * ey)),
-            axis=-1,
+        self.p = np.stack(
+            (
+                np.where(arrive, self.dest_x, x + frac * ex),
+                np.where(arrive, self.dest_y, y + frac * ey),
+            ),
+            axis=1,
         )
         runs, items = np.nonzero(arrive)
         if runs.size:
@@ -153,24 +161,37 @@ for _vx in (-1, 0, 1):
 
 
 class GaussMarkov(Mobility):
-    """Positions in the (R, n, 2) layout, speed and heading in float32, and the heading's
-    (cos, sin) kept as one (R, n, 2) float32 array: x and y move in one numpy call each way.
-    Every value is the same elementwise operation on the same inputs as a per-axis
-    formulation, so the layout changes no result."""
+    """Speed and heading in float32; the heading's (cos, sin) kept as one planar (R, 2, n)
+    float32 array `cs`, so x and y move in one numpy call. Every value is the same
+    elementwise operation on the same inputs as a per-axis formulation: the layout changes
+    no result."""
 
     _key: tuple | None = None
 
     def _constants(self) -> None:
         """Per-model constants from the configuration (rebuilt if it was edited)."""
         a, c = self.area, self.cfg
-        key = (a.width, a.height, c.gmm_edge_fraction, c.gmm_alpha, c.gmm_sigma_speed, c.gmm_sigma_dir)
+        key = (
+            a.width,
+            a.height,
+            c.gmm_edge_fraction,
+            c.gmm_alpha,
+            c.gmm_sigma_speed,
+            c.gmm_sigma_dir,
+        )
         if key == self._key:
             return
         self._key = key
         f = c.gmm_edge_fraction
-        self._size = np.array([a.width, a.height])
-        self._edge_lo = np.array([f * a.width, f * a.height])
-        self._edge_hi = np.array([(1.0 - f) * a.width, (1.0 - f) * a.height])
+        self._size = np.array([a.width, a.height])[:, None]
+        self._edge_lo = np.array([f * a.width, f * a.height])[:, None]
+        self._edge_hi = np.array([(1.0 - f) * a.width, (1.0 - f) * a.height])[:, None]
+        lo, hi = self._edge_lo[:, 0], self._edge_hi[:, 0]
+        self._bins = None
+        if lo[0] == lo[1] and hi[0] == hi[1] and lo[0] <= hi[0]:
+            # x >= lo plus x > hi is the count of [lo, next float above hi] that are <= x
+            self._bins = np.array([lo[0], np.nextafter(hi[0], np.inf)])
+        self._square = a.width == a.height
         alpha = c.gmm_alpha
         self._q = math.sqrt(max(0.0, 1.0 - alpha * alpha))
         # float32 scales of the (speed, heading) noise rows
@@ -178,57 +199,99 @@ class GaussMarkov(Mobility):
             [self._q * c.gmm_sigma_speed, self._q * c.gmm_sigma_dir], dtype=_F32
         )[:, None, None]
 
+    # Normals for up to NOISE_STEPS steps are drawn at once while R x steps x n stays within
+    # NOISE_ELEMENTS: counter-based draws make a block the same numbers as step-by-step ones.
+    NOISE_STEPS = 64
+    NOISE_ELEMENTS = 1 << 15
+    HEAD_TABLE_USERS = 1 << 12
+    _block: tuple | None = None
+
+    def _noise(self, rng: RunRNG, episode: int, step: int) -> np.ndarray:
+        """q sigma-scaled (speed, heading) normals of `step`, (2, R, n) float32."""
+        b = self._block
+        if b is not None and b[0] == (episode, self._key, rng) and b[1] <= step < b[1] + b[2]:
+            return b[3][:, :, step - b[1]]
+        R, _, n = self.p.shape
+        steps = max(1, min(self.NOISE_STEPS, self.NOISE_ELEMENTS // max(1, R * n)))
+        z = _normals2(rng.bits_steps(episode, self.stream, step, steps, n))  # (2, R, S, n)
+        z *= self._noise_scale[..., None]
+        self._block = ((episode, self._key, rng), step, steps, z)
+        return z[:, :, 0]
+
     def reset(self, x, y, rng, episode):
         super().reset(x, y, rng, episode)
-        n = self.xy.shape[1]
+        self._block = None
+        n = self.p.shape[2]
         u1, u2 = rng.uniform_pair(episode, self.stream, 0, n)
         # speed and heading state in float32: half the memory traffic, ample precision
         self.speed = (u1 * self.cfg.speed_max).astype(_F32)
         self.dir = (TWO_PI * u2).astype(_F32)
         self.dir_mean = self.dir.copy()
+        # per user: the 9 mean headings by zone code, the user's own in the middle (code 4),
+        # for few users (a gather from a table this size stays in cache)
+        R = self.dir.shape[0]
+        self._heads = None
+        if R * n <= self.HEAD_TABLE_USERS:
+            heads = np.empty((R, n, 9), dtype=_F32)
+            heads[:] = _EDGE_HEADING
+            heads[:, :, 4] = self.dir_mean
+            self._heads = heads.reshape(-1)
+            self._head_base = (9 * np.arange(R * n, dtype=np.int64)).reshape(R, n)
         self._set_cos_sin()
 
     def _set_cos_sin(self) -> None:
-        cs = np.empty(self.dir.shape + (2,), dtype=_F32)
-        np.cos(self.dir, out=cs[..., 0])
-        np.sin(self.dir, out=cs[..., 1])
+        cs = np.empty((self.dir.shape[0], 2, self.dir.shape[1]), dtype=_F32)
+        np.cos(self.dir, out=cs[:, 0])
+        np.sin(self.dir, out=cs[:, 1])
         self.cs = cs
 
     @property
     def cos(self) -> np.ndarray:
-        return self.cs[..., 0]
+        return self.cs[:, 0]
 
     @property
     def sin(self) -> np.ndarray:
-        return self.cs[..., 1]
+        return self.cs[:, 1]
 
-    def _mean_heading(self, xy: np.ndarray) -> np.ndarray:
+    def _mean_heading(self, p: np.ndarray) -> np.ndarray:
         """d_mean of every user: its own, or Camp's edge heading near a side (SPEC 1.5)."""
-        # zone per axis: 0 low edge, 1 middle, 2 high edge; the int8 pair (cx, cy) read as
-        # one int16 indexes the table of inward headings (NaN-free: middle -> own mean)
-        zone = (xy >= self._edge_lo).view(np.int8) + (xy > self._edge_hi).view(np.int8)
-        code = zone.view(np.int16)[..., 0]
-        edge = _EDGE_NEAR.take(code)
-        return np.where(edge, _EDGE_HEADING.take(code), self.dir_mean)
+        # zone per axis: 0 low edge, 1 middle, 2 high edge (x >= lo, plus x > hi); the
+        # heading is entry 3 zone_x + zone_y of the user's row of _heads (middle: own mean)
+        if self._heads is None:  # many users: comparisons and a 9-entry table
+            zone = (p >= self._edge_lo).view(np.int8) + (p > self._edge_hi).view(np.int8)
+            code = zone[:, 0] * np.int8(3)
+            code += zone[:, 1]
+            return np.where(_EDGE_NEAR.take(code), _EDGE_HEADING.take(code), self.dir_mean)
+        if self._bins is not None:  # same bounds on both axes: one searchsorted
+            zone = self._bins.searchsorted(p, side="right")
+        else:
+            zone = (p >= self._edge_lo).view(np.int8) + (p > self._edge_hi).view(np.int8)
+        code = self._head_base + 3 * zone[:, 0]
+        code += zone[:, 1]
+        return self._heads.take(code)
 
     def step(self, rng, episode, step):
         self._constants()
         c = self.cfg
         f = _F32
         d = self.speed if self.dt == 1.0 else self.speed * self.dt
-        nxy = self.xy + self.cs * d[..., None]
+        p = self.p + self.cs * d[:, None, :]  # float32 step added to float64 positions
         heading = self.dir
-        if ((nxy < 0.0) | (nxy > self._size)).any():
-            nx, fx = reflect_into(nxy[..., 0], self.area.width)
-            ny, fy = reflect_into(nxy[..., 1], self.area.height)
-            nxy = np.stack((nx, ny), axis=-1)
+        if self._square:
+            outside = p.min() < 0.0 or p.max() > self.area.width
+        else:
+            outside = ((p < 0.0) | (p > self._size)).any()
+        if outside:
+            nx, fx = reflect_into(p[:, 0], self.area.width)
+            ny, fy = reflect_into(p[:, 1], self.area.height)
+            p = np.stack((nx, ny), axis=1)
             if fx is not None:
                 heading = np.where(fx, f(math.pi) - heading, heading)
             if fy is not None:
                 heading = np.where(fy, -heading, heading)
-        self.xy = nxy
+        self.p = p
         a = c.gmm_alpha
-        diff = self._mean_heading(nxy)
+        diff = self._mean_heading(p)
         diff -= heading
         # the mean's representative nearest to the heading: diff wrapped into [-pi, pi)
         t = diff + f(math.pi)
@@ -239,37 +302,35 @@ class GaussMarkov(Mobility):
         diff *= f(1.0 - a)
         new_dir = np.add(heading, diff, out=diff)
         if self._q > 0.0:
-            z = _normals2(rng.bits(episode, self.stream, step, nxy.shape[1]))  # (2, R, n)
-            z *= self._noise_scale
-            z0 = z[0]
-            z0 += f(a) * self.speed
+            z = self._noise(rng, episode, step)  # (2, R, n), scaled, read-only
+            z0 = z[0] + f(a) * self.speed
             z0 += f((1.0 - a) * c.gmm_speed_mean)
+            # = np.clip(z0, 0, speed_max): z0 is never -0.0 (its last term is >= +0.0)
             np.maximum(z0, f(0.0), out=z0)
             self.speed = np.minimum(z0, f(c.speed_max), out=z0)
             new_dir += z[1]
         else:
             self.speed = np.clip(self.speed, f(0.0), f(c.speed_max))
-        t = np.multiply(new_dir, f(1.0 / TWO_PI), out=t)
-        np.floor(t, out=t)
+        np.multiply(new_dir, f(1.0 / TWO_PI), t)
+        np.floor(t, t)
         t *= f(TWO_PI)
         new_dir -= t
         # a float32 rounding can land exactly on 2 pi: that heading is 0
-        self.dir = np.where(new_dir >= f(TWO_PI), f(0.0), new_dir)
+        top = new_dir >= f(TWO_PI)
+        if top.any():
+            new_dir[top] = f(0.0)
+        self.dir = new_dir
         self._set_cos_sin()
 
 
-def _edge_tables() -> tuple[np.ndarray, np.ndarray]:
-    """Camp's inward heading (float32) and 'near an edge' by the int16 code of a zone pair."""
-    near = np.zeros(3 * 257, dtype=bool)  # codes are cx + 256 cy (or 256 cx + cy) <= 514
-    heading = np.zeros(3 * 257, dtype=_F32)
-    for cx in (0, 1, 2):
-        for cy in (0, 1, 2):
-            code = int(np.array([cx, cy], dtype=np.int8).view(np.int16)[0])
-            mean = _EDGE_TABLE[8 - (3 * cx + cy)]
-            if not math.isnan(mean):
-                near[code] = True
-                heading[code] = mean
-    return near, heading
+def _edge_heading() -> np.ndarray:
+    """Camp's inward heading (float32) by zone code 3 zone_x + zone_y (middle, 4: unused)."""
+    heading = np.zeros(9, dtype=_F32)
+    for code in range(9):
+        mean = _EDGE_TABLE[8 - code]
+        if not math.isnan(mean):
+            heading[code] = mean
+    return heading
 
 
 def _normals(bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -285,12 +346,13 @@ def _normals(bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _normals2(bits: np.ndarray) -> np.ndarray:
-    """_normals as one (2, R, n) array [z0, z1]: the same float32 operations, fewer calls."""
+    """_normals as one (2, *bits.shape) array [z0, z1]: the same float32 operations in fewer
+    calls."""
     buf = np.empty((2,) + bits.shape, dtype=_F32)
     buf[0] = bits >> _SHIFT40
     buf[1] = bits & _MASK24
     buf += _F32(0.5)
-    buf *= _UNIFORM_SCALE
+    buf *= _UNIFORM_SCALE.reshape((2,) + (1,) * bits.ndim)
     r = np.log(buf[0])
     r *= _F32(-2.0)
     np.sqrt(r, out=r)
@@ -304,8 +366,9 @@ def _normals2(bits: np.ndarray) -> np.ndarray:
 
 _SHIFT40 = np.uint64(40)
 _MASK24 = np.uint64(0xFFFFFF)
-_UNIFORM_SCALE = np.array([1.0 / 16777216.0, TWO_PI / 16777216.0], dtype=_F32)[:, None, None]
-_EDGE_NEAR, _EDGE_HEADING = _edge_tables()
+_UNIFORM_SCALE = np.array([1.0 / 16777216.0, TWO_PI / 16777216.0], dtype=_F32)
+_EDGE_HEADING = _edge_heading()
+_EDGE_NEAR = np.arange(9) != 4
 
 
 MODELS: dict[str, type[Mobility]] = {

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from skycell.hub.kinematics import c_einsum
 
 _NOT_SELF: dict[int, np.ndarray] = {}
 
@@ -20,23 +21,34 @@ def _not_self(U: int) -> np.ndarray:
 
 
 def neighbour_lists(
-    pos: np.ndarray, alive: np.ndarray, range_m: float, k: int
+    pos: np.ndarray,
+    alive: np.ndarray,
+    range_m: float,
+    k: int,
+    d2: np.ndarray | None = None,
+    all_alive: bool | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(R, U, K) neighbour ids (-1 padded) and their distances (inf padded)."""
+    """(R, U, K) neighbour ids (-1 padded) and their distances (inf padded). `d2`, the
+    (R, U, U) squared distances einsum("rjkc,rjkc->rjk") of the pairwise differences, and
+    `all_alive` may be given when the caller has them."""
     R, U, _ = pos.shape
     if k == 0 or U == 1:
         return np.full((R, U, k), -1, dtype=np.int64), np.full((R, U, k), np.inf)
-    d = pos[:, :, None, :] - pos[:, None, :, :]
-    d2 = np.einsum("rjkc,rjkc->rjk", d, d)
+    if d2 is None:
+        d = pos[:, :, None, :] - pos[:, None, :, :]
+        d2 = c_einsum("rjkc,rjkc->rjk", d, d)
     ok = d2 <= range_m * range_m
     ok &= _not_self(U)
-    if not alive.all():
+    if all_alive is None:
+        all_alive = bool(alive.all())
+    if not all_alive:
         ok &= alive[:, :, None]
         ok &= alive[:, None, :]
     key = np.where(ok, d2, np.inf)
-    order = np.argsort(key, axis=2, kind="stable")[:, :, :k]
-    # the k smallest keys are the keys in `order` (sorting values is unique)
-    dist = np.sqrt(np.sort(key, axis=2)[:, :, :k])
+    order = key.argsort(axis=2, kind="stable")[:, :, :k]
+    # the k smallest keys, which are the keys in `order` (sorted values are unique)
+    key.sort(axis=2)
+    dist = np.sqrt(key[:, :, :k])
     ids = np.where(np.isfinite(dist), order, -1)
     if ids.shape[2] < k:
         pad = k - ids.shape[2]

@@ -40,17 +40,21 @@ def mix_int(x: int) -> int:
     return x ^ (x >> 31)
 
 
+_S30, _S27, _S31 = np.uint64(30), np.uint64(27), np.uint64(31)
+_UC1, _UC2, _UGOLDEN = np.uint64(_C1), np.uint64(_C2), np.uint64(GOLDEN)
+
+
 def mix_array(x: np.ndarray) -> np.ndarray:
     """SplitMix64 finaliser in place on a uint64 array (wrapping multiply)."""
     tmp = np.empty_like(x)
-    np.right_shift(x, np.uint64(30), out=tmp)
-    np.bitwise_xor(x, tmp, out=x)
-    np.multiply(x, np.uint64(_C1), out=x)
-    np.right_shift(x, np.uint64(27), out=tmp)
-    np.bitwise_xor(x, tmp, out=x)
-    np.multiply(x, np.uint64(_C2), out=x)
-    np.right_shift(x, np.uint64(31), out=tmp)
-    np.bitwise_xor(x, tmp, out=x)
+    np.right_shift(x, _S30, tmp)
+    np.bitwise_xor(x, tmp, x)
+    np.multiply(x, _UC1, x)
+    np.right_shift(x, _S27, tmp)
+    np.bitwise_xor(x, tmp, x)
+    np.multiply(x, _UC2, x)
+    np.right_shift(x, _S31, tmp)
+    np.bitwise_xor(x, tmp, x)
     return x
 
 
@@ -65,6 +69,7 @@ class RunRNG:
     def __init__(self, seeds: Sequence[int]):
         keys = [mix_int((int(s) & MASK64) ^ _K0) for s in seeds]
         self.keys = np.array(keys, dtype=np.uint64)
+        self._key_ints = keys
         self._ctr_cache: dict[int, np.ndarray] = {}
 
     @property
@@ -75,15 +80,26 @@ class RunRNG:
         ctr = self._ctr_cache.get(n)
         if ctr is None:
             idx = np.arange(1, n + 1, dtype=np.uint64)
-            ctr = idx * np.uint64(GOLDEN)
+            ctr = idx * _UGOLDEN
             self._ctr_cache[n] = ctr
         return ctr
 
     def bits(self, episode: int, stream: int, step: int, n: int) -> np.ndarray:
         """(R, n) uint64: item i of run r."""
-        s = np.uint64(salt(episode, stream, step))
-        base = np.bitwise_xor(self.keys, s)
+        s = salt(episode, stream, step)
+        if len(self._key_ints) == 1:  # one run: the key is a scalar
+            x = self._ctr(n) + np.uint64(self._key_ints[0] ^ s)
+            return mix_array(x[None, :])
+        base = np.bitwise_xor(self.keys, np.uint64(s))
         x = np.add(base[:, None], self._ctr(n)[None, :])
+        return mix_array(x)
+
+    def bits_steps(self, episode: int, stream: int, step0: int, steps: int, n: int) -> np.ndarray:
+        """(R, steps, n) uint64: bits(episode, stream, step0 + s, n) for s < steps, in one go
+        (the same values: each is a pure function of its own coordinates)."""
+        salts = np.array([salt(episode, stream, step0 + s) for s in range(steps)], dtype=np.uint64)
+        base = np.bitwise_xor(self.keys[:, None], salts[None, :])
+        x = np.add(base[:, :, None], self._ctr(n)[None, None, :])
         return mix_array(x)
 
     def bits_at(

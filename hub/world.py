@@ -33,7 +33,7 @@ import numpy as np
 from skycell.hub import channel as ch
 from skycell.hub.config import WorldConfig
 from skycell.hub.energy import StepEnergy, propulsion_power
-from skycell.hub.kinematics import resolve_moves
+from skycell.hub.kinematics import c_einsum, new_pair_d2, resolve_moves_d2
 from skycell.hub.metrics import EpisodeMetrics, jain, jain_counts
 from skycell.hub.mobility import MODELS, Mobility
 from skycell.hub.neighbours import neighbour_lists, neighbourhood_score
@@ -45,6 +45,9 @@ STREAM_UAV_START = 1
 STREAM_PLACE = 1 << 10
 STREAM_MOVE = 2 << 10
 UAV_START_TRIES = 64
+MOBILITY_SHARD_MIN = 1 << 16  # runs x mobile users from which mobility runs on threads
+
+_MOVE_TABLES: dict[tuple[float, float], np.ndarray] = {}
 
 PHASES = ("kinematics", "energy", "mobility", "channel", "neighbours", "metrics")
 
@@ -111,13 +114,25 @@ class World:
         self.timings = dict.fromkeys(PHASES, 0.0)
         self._step_energy = StepEnergy(cfg.dt, cfg.energy)
         self._all_alive = True
-        self._slices: list[tuple[slice, Mobility]] = []
+        # Mobility runs in shards of runs, each with the RNG of its runs' seeds (the same
+        # numbers: they depend on the run's seed only), on threads for big batches.
+        mobile = sum(g.count for g in cfg.users if g.mobility != "static")
+        n_shards = ch.THREADS if self.R >= 2 and self.R * mobile >= MOBILITY_SHARD_MIN else 1
+        bounds = [self.R * i // n_shards for i in range(n_shards + 1)]
+        self._shards = [
+            (r0, r1, self.rng if n_shards == 1 else RunRNG(self.seeds[r0:r1]))
+            for r0, r1 in zip(bounds[:-1], bounds[1:], strict=True)
+        ]
+        self._slices: list[tuple[slice, list[Mobility]]] = []
         a = 0
         for gi, g in enumerate(cfg.users):
-            model = MODELS[g.mobility](cfg.area, cfg.mobility, cfg.dt, STREAM_MOVE + gi)
-            self._slices.append((slice(a, a + g.count), model))
+            models = [
+                MODELS[g.mobility](cfg.area, cfg.mobility, cfg.dt, STREAM_MOVE + gi)
+                for _ in self._shards
+            ]
+            self._slices.append((slice(a, a + g.count), models))
             a += g.count
-        self._any_mobile = any(m.moves for _, m in self._slices)
+        self._any_mobile = any(m[0].moves for _, m in self._slices)
         self.info: StepInfo | None = None
 
     # ------------------------------------------------------------------ actions
@@ -126,12 +141,22 @@ class World:
         """(R, U, 3) displacements of the 7 actions (SPEC 1.4): 0 +x, 1 -x, 2 +y, 3 -y, 4 +z,
         5 -z, 6 hover."""
         xs, zs = cfg.uavs.xy_step, cfg.uavs.z_step
-        table = np.array(
-            [[xs, 0, 0], [-xs, 0, 0], [0, xs, 0], [0, -xs, 0], [0, 0, zs], [0, 0, -zs], [0, 0, 0]],
-            dtype=np.float64,
-        )
+        table = _MOVE_TABLES.get((xs, zs))
+        if table is None:
+            table = _MOVE_TABLES[(xs, zs)] = np.array(
+                [
+                    [xs, 0, 0],
+                    [-xs, 0, 0],
+                    [0, xs, 0],
+                    [0, -xs, 0],
+                    [0, 0, zs],
+                    [0, 0, -zs],
+                    [0, 0, 0],
+                ],
+                dtype=np.float64,
+            )
         idx = np.asarray(index)
-        if np.any((idx < 0) | (idx > 6)):
+        if idx.size and (idx.min() < 0 or idx.max() > 6):
             raise ValueError("discrete action indices must be 0..6")
         return table[idx]
 
@@ -145,10 +170,11 @@ class World:
         self._all_alive = True
         self.energy_used = np.zeros((R, U))
         self.user_xy = np.zeros((R, N, 2))
-        for gi, ((sl, model), g) in enumerate(zip(self._slices, cfg.users, strict=True)):
+        for gi, ((sl, models), g) in enumerate(zip(self._slices, cfg.users, strict=True)):
             xy = place_group(g, cfg.area, self.rng, self.episode, STREAM_PLACE + gi, self.base_dir)
             self.user_xy[:, sl] = xy
-            model.reset(xy[..., 0], xy[..., 1], self.rng, self.episode)
+            for (r0, r1, rng), model in zip(self._shards, models, strict=True):
+                model.reset(xy[r0:r1, :, 0], xy[r0:r1, :, 1], rng, self.episode)
         self.metrics.reset()
         self.free_steps = np.zeros((R, N), dtype=np.int32)
         energy = np.full((R, U), self.hover_energy)
@@ -201,8 +227,9 @@ class World:
         if user_pos is not None:
             xy = np.broadcast_to(np.asarray(user_pos, dtype=np.float64), (self.R, self.N, 2))
             self.user_xy = xy.copy()
-            for sl, model in self._slices:
-                model.set_xy(xy[:, sl])
+            for sl, models in self._slices:
+                for (r0, r1, _), model in zip(self._shards, models, strict=True):
+                    model.set_xy(xy[r0:r1, sl])
         info = self.info
         return self._observe(info.energy, info.executed, info.died, accumulate=False)
 
@@ -214,12 +241,14 @@ class World:
         if prof:
             t0 = time.perf_counter()
         moves = np.asarray(moves, dtype=np.float64)
-        new_pos, executed = resolve_moves(self.pos, moves, self.alive, cfg)
+        new_pos, executed, pair_d2 = resolve_moves_d2(
+            self.pos, moves, self.alive, cfg, self._all_alive
+        )
         disp = new_pos - self.pos
         self.pos = new_pos
         if prof:
             t1 = time.perf_counter()
-        speed = np.sqrt(np.einsum("ruk,ruk->ru", disp, disp))
+        speed = np.sqrt(c_einsum("ruk,ruk->ru", disp, disp))
         if cfg.dt != 1.0:
             speed /= cfg.dt
         energy = self._step_energy(speed)
@@ -240,10 +269,10 @@ class World:
             # A fresh array each step, so a StepInfo can keep it without a copy; static
             # groups keep their place in it.
             xy = self.user_xy.copy()
-            for sl, model in self._slices:
-                if model.moves:
-                    model.step(self.rng, self.episode, self.t)
-                    xy[:, sl] = model.xy
+            if len(self._shards) == 1:
+                self._move_shard(0, xy)
+            else:  # shards write disjoint rows of xy
+                list(ch.pool().map(lambda i: self._move_shard(i, xy), range(len(self._shards))))
             self.user_xy = xy
         if prof:
             t3 = time.perf_counter()
@@ -251,7 +280,17 @@ class World:
             tm["kinematics"] += t1 - t0
             tm["energy"] += t2 - t1
             tm["mobility"] += t3 - t2
-        return self._observe(energy, executed, died, accumulate=True, any_died=any_died)
+        # the new positions' pairwise squared distances, for the neighbour lists
+        d2 = None if pair_d2 is None else new_pair_d2(pair_d2, executed)
+        return self._observe(energy, executed, died, accumulate=True, any_died=any_died, d2=d2)
+
+    def _move_shard(self, i: int, xy: np.ndarray) -> None:
+        r0, r1, rng = self._shards[i]
+        for sl, models in self._slices:
+            model = models[i]
+            if model.moves:
+                model.step(rng, self.episode, self.t)
+                xy[r0:r1, sl] = model.xy
 
     def _observe(
         self,
@@ -260,19 +299,22 @@ class World:
         died: np.ndarray,
         accumulate: bool,
         any_died: bool = True,
+        d2: np.ndarray | None = None,
     ) -> StepInfo:
         cfg, prof = self.cfg, self.profile
         if prof:
             t0 = time.perf_counter()
-        res = ch.compute_channel(self.user_xy, self.pos, self.alive, self.consts)
+        res = ch.compute_channel(self.user_xy, self.pos, self.alive, self.consts, self._all_alive)
         score, score_free, rate = res.score, res.score_free, res.uav_rate
         if prof:
             t1 = time.perf_counter()
-        nb, nd = neighbour_lists(self.pos, self.alive, cfg.comms.range_m, self.K)
+        nb, nd = neighbour_lists(
+            self.pos, self.alive, cfg.comms.range_m, self.K, d2, self._all_alive
+        )
         nscore = neighbourhood_score(score, nb)
         if prof:
             t2 = time.perf_counter()
-        connected = res.serving >= 0
+        connected = res.connected if res.connected is not None else res.serving >= 0
         if accumulate:
             coverage = self.metrics.update(
                 rate,
@@ -284,6 +326,7 @@ class World:
                 cfg.dt,
                 all_alive=self._all_alive,
                 any_died=any_died,
+                n_connected=res.n_connected,
             )
             self.free_steps += res.free_connected
             fairness_free = jain_counts(self.free_steps)  # Jain is scale-free: / t changes nothing

@@ -124,8 +124,14 @@ class ZenohBus:
 
         def on_sample(s: zenoh.Sample) -> None:
             att = s.attachment
-            put((callback, str(s.key_expr), s.payload.to_bytes(),
-                 att.to_bytes() if att is not None else None))
+            put(
+                (
+                    callback,
+                    str(s.key_expr),
+                    s.payload.to_bytes(),
+                    att.to_bytes() if att is not None else None,
+                )
+            )
 
         self._subs.append(self.session.declare_subscriber(key, on_sample))
 

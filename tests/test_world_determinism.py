@@ -72,3 +72,59 @@ def test_episodes_differ():
     p0 = w.reset().user_pos
     p1 = w.reset().user_pos
     assert not np.array_equal(p0, p1)
+
+
+def _all_fields_equal(a, b):
+    for x, y in zip(a, b, strict=True):
+        assert x.step == y.step
+        for f in FIELDS:
+            p, q = getattr(x, f), getattr(y, f)
+            if isinstance(p, np.ndarray):
+                assert p.dtype == q.dtype, f
+                np.testing.assert_array_equal(p, q, err_msg=f)
+
+
+def test_fast_paths_equal_general_paths(monkeypatch):
+    """Every small-size shortcut gives the general path's numbers bit for bit: the one-tile
+    channel, per-user edge tables, blocks of mobility normals, the full kinematics distance
+    table reused by the neighbour lists, the energy memo, and mobility shards on threads."""
+    from skycell.hub import energy, kinematics, mobility, world
+
+    seeds = [3, 1, 4, 7, 5]
+    for cfg_seeds in (seeds, [seeds[1]]):
+        fast, fsum = trajectory(cfg_seeds, steps=30)
+        with monkeypatch.context() as m:
+            m.setattr(channel, "FAST_PATH", False)
+            m.setattr(mobility.GaussMarkov, "HEAD_TABLE_USERS", 0)
+            m.setattr(mobility.GaussMarkov, "NOISE_ELEMENTS", 0)
+            m.setattr(kinematics, "FULL_TABLE_MAX", 0)
+            m.setattr(energy.StepEnergy, "SMALL", 0)
+            m.setattr(world, "MOBILITY_SHARD_MIN", 0)
+            slow, ssum = trajectory(cfg_seeds, steps=30)
+        _all_fields_equal(fast, slow)
+        for k in fsum:
+            np.testing.assert_array_equal(fsum[k], ssum[k], err_msg=k)
+
+
+def test_fast_channel_equals_tiled_channel_all_models(monkeypatch):
+    """The one-tile channel against the general tile, per coverage model, with dead UAVs."""
+    rng = np.random.default_rng(7)
+    from skycell.hub.config import ChannelConfig
+
+    for model in ("sinr", "disk", "interference-free"):
+        k = channel.ChannelConstants.from_config(ChannelConfig(model=model))
+        for R, U, N in ((1, 8, 400), (3, 5, 37), (1, 1, 10)):
+            user_xy = rng.uniform(0, 1000, (R, N, 2))
+            pos = np.concatenate(
+                [rng.uniform(0, 1000, (R, U, 2)), rng.uniform(50, 300, (R, U, 1))], axis=2
+            )
+            for alive in (np.ones((R, U), bool), rng.random((R, U)) < 0.6):
+                a = channel.compute_channel(user_xy, pos, alive, k)
+                with monkeypatch.context() as m:
+                    m.setattr(channel, "FAST_PATH", False)
+                    b = channel.compute_channel(user_xy, pos, alive, k)
+                for f in dataclasses.fields(channel.ChannelResult):
+                    x, y = getattr(a, f.name), getattr(b, f.name)
+                    if x is not None and y is not None:
+                        assert x.dtype == y.dtype, f.name
+                        np.testing.assert_array_equal(x, y, err_msg=f.name)

@@ -11,6 +11,7 @@ import signal
 import time
 
 import pytest
+
 from skycell.protocol import keys as K
 from skycell.protocol.codec import decode, encode
 from skycell.protocol.messages import Action, Observation
@@ -22,10 +23,21 @@ pytestmark = pytest.mark.slow
 
 
 def scenario(method: str, n: int, steps: int, extra=()) -> sc.Scenario:
-    return sc.load("paper-gmm", [f"method={method}", f"uavs.count={n}", f"steps={steps}",
-                                 "episodes=1", "users.0.count=30", "users.1.count=30",
-                                 "swarm.lease_s=1.0", "swarm.action_deadline_s=0.5",
-                                 "swarm.telemetry_deadline_s=0.25", *extra])
+    return sc.load(
+        "paper-gmm",
+        [
+            f"method={method}",
+            f"uavs.count={n}",
+            f"steps={steps}",
+            "episodes=1",
+            "users.0.count=30",
+            "users.1.count=30",
+            "swarm.lease_s=1.0",
+            "swarm.action_deadline_s=0.5",
+            "swarm.telemetry_deadline_s=0.25",
+            *extra,
+        ],
+    )
 
 
 class Spy:
@@ -52,8 +64,11 @@ class Spy:
 
 
 def _events(out: dict, kind: str, agent: int | None = None) -> list[dict]:
-    return [e for e in out["events"] if e["event"] == kind
-            and (agent is None or e.get("agent") == agent)]
+    return [
+        e
+        for e in out["events"]
+        if e["event"] == kind and (agent is None or e.get("agent") == agent)
+    ]
 
 
 def test_kill_restart_freeze_garbage_impostor(tmp_path):
@@ -72,16 +87,21 @@ def test_kill_restart_freeze_garbage_impostor(tmp_path):
             spy.wait_step(spy.step + 40)
             sw.spawn_agent(["--want-id", "1"], name="agent-1-again")
             # 2. garbage on every key the hub and the agents listen to
-            for key in (K.action(0), K.join(), K.telemetry(2), K.obs(3), "sc/x/2"):
-                spy.bus.publish(key, b"\xc1 not msgpack")
+            for _ in range(3):  # a few times: a foreign session's first puts may race
+                for key in (K.action(0), K.join(), K.telemetry(2), K.obs(3), "sc/x/2"):
+                    spy.bus.publish(key, b"\xc1 not msgpack")
+                spy.bus.pump(0.05)
             # 3. an impostor: a valid action for agent 0 from another session
             spy.bus.pump(0.05)
             obs = spy.last
-            spy.bus.publish(K.action(0), encode(Action(agent=0, episode=obs.episode,
-                                                       step=obs.step, index=0)),
-                            attachment=spy.bus.zid.encode())
-            spy.bus.publish(K.action(0), encode(Action(agent=0, episode=obs.episode,
-                                                       step=obs.step, index=0)))
+            spy.bus.publish(
+                K.action(0),
+                encode(Action(agent=0, episode=obs.episode, step=obs.step, index=0)),
+                attachment=spy.bus.zid.encode(),
+            )
+            spy.bus.publish(
+                K.action(0), encode(Action(agent=0, episode=obs.episode, step=obs.step, index=0))
+            )
             spy.wait_step(spy.step + 20)
             # 4. freeze agent 2 for 2.5 s: missed deadlines, the steps go on
             frozen = next(i for i, j in ids.items() if j == 2)

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from skycell.tools import scenario as sc
 from skycell.tools.local_swarm import run_local
 from skycell.tools.zenoh_swarm import Swarm
@@ -26,8 +27,10 @@ SLACK = ["swarm.action_deadline_s=20.0", "swarm.telemetry_deadline_s=10.0"]
 
 
 def scenario(method: str, n: int, steps: int, extra: list[str] = ()) -> sc.Scenario:
-    return sc.load("paper-gmm", [f"method={method}", f"uavs.count={n}", f"steps={steps}",
-                                 "seed=7", *SMALL, *SLACK, *extra])
+    return sc.load(
+        "paper-gmm",
+        [f"method={method}", f"uavs.count={n}", f"steps={steps}", "seed=7", *SMALL, *SLACK, *extra],
+    )
 
 
 def run_zenoh(s: sc.Scenario, tmp: Path, learn: bool = False, **kw) -> tuple[dict, np.ndarray]:
@@ -69,8 +72,10 @@ def test_same_trajectory_and_bytes_as_in_process(tmp_path, method, n, learn, ext
     assert out["overhead_payload_bits"] == tot["payload_bits"]
     assert out["overhead_wire_bits"] == tot["wire_bits"]
     assert out["overhead_messages"] == tot["messages"]
-    want = {k: (c["messages"], c["payload_bits"], c["wire_bits"])
-            for k, c in ref.ledger.per_link().items()}
+    want = {
+        k: (c["messages"], c["payload_bits"], c["wire_bits"])
+        for k, c in ref.ledger.per_link().items()
+    }
     assert links(out["overhead_links"]) == want
     ep = ref.hub.counters.episode_summaries[0]
     assert out["total_energy_j"] == pytest.approx(ep["total_energy_j"], rel=1e-12)
@@ -121,8 +126,9 @@ _SOCK = re.compile(r"(\S+):(\d+)\s+(\S+):(\d+)\s+users:\(\(\"[^\"]*\",pid=(\d+)"
 
 def tcp_sent_by_pid() -> list[tuple[int, tuple[str, int], tuple[str, int], int]]:
     """(pid, local, peer, bytes_sent) of every established TCP socket (`ss -tinpH`)."""
-    out = subprocess.run(["ss", "-tinpH", "state", "established"], capture_output=True,
-                         text=True, check=True).stdout
+    out = subprocess.run(
+        ["ss", "-tinpH", "state", "established"], capture_output=True, text=True, check=True
+    ).stdout
     rows = []
     lines = out.splitlines()
     for i, line in enumerate(lines):
@@ -131,8 +137,14 @@ def tcp_sent_by_pid() -> list[tuple[int, tuple[str, int], tuple[str, int], int]]
             continue
         info = lines[i + 1] if i + 1 < len(lines) else ""
         b = re.search(r"bytes_sent:(\d+)", info) or re.search(r"bytes_sent:(\d+)", line)
-        rows.append((int(m.group(5)), (m.group(1), int(m.group(2))),
-                     (m.group(3), int(m.group(4))), int(b.group(1)) if b else 0))
+        rows.append(
+            (
+                int(m.group(5)),
+                (m.group(1), int(m.group(2))),
+                (m.group(3), int(m.group(4))),
+                int(b.group(1)) if b else 0,
+            )
+        )
     return rows
 
 

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+
 from skycell.tools import scenario as sc
 from skycell.tools.cli import build_parser
 from skycell.tools.zenoh_swarm import Swarm
@@ -67,15 +68,30 @@ def wait_count(tag: str, n: int, timeout: float = 60.0) -> list[int]:
 
 def test_up_finishes_and_leaves_nothing(tmp_path):
     tag = uuid.uuid4().hex
-    p = up(tag, ["--agents", "3", "--method", "cmad", "--steps", "20",
-                 "--log", str(tmp_path / "run.mcap")], tmp_path)
+    p = up(
+        tag,
+        ["--agents", "3", "--method", "cmad", "--steps", "20", "--log", str(tmp_path / "run.mcap")],
+        tmp_path,
+    )
     out, _ = p.communicate(timeout=120)
     assert p.returncode == 0, out
     s = json.loads((tmp_path / "summary.json").read_text())
-    for key in ("energy_efficiency_bits_per_joule", "coverage_pct", "total_energy_j",
-                "fairness_users", "fairness_load", "overhead_payload_bits",
-                "overhead_wire_bits", "deaths", "steps", "steps_per_second", "agents",
-                "method", "missed_actions", "missed_telemetry"):
+    for key in (
+        "energy_efficiency_bits_per_joule",
+        "coverage_pct",
+        "total_energy_j",
+        "fairness_users",
+        "fairness_load",
+        "overhead_payload_bits",
+        "overhead_wire_bits",
+        "deaths",
+        "steps",
+        "steps_per_second",
+        "agents",
+        "method",
+        "missed_actions",
+        "missed_telemetry",
+    ):
         assert key in s, key
     assert s["steps"] == 20 and s["agents"] == 3 and s["transport"] == "zenoh"
     assert (tmp_path / "run.mcap").stat().st_size > 0
@@ -96,9 +112,22 @@ def test_up_ctrl_c_leaves_nothing(tmp_path):
 
 def test_up_survives_a_crashed_agent_and_leaves_nothing(tmp_path):
     tag = uuid.uuid4().hex
-    p = up(tag, ["--agents", "3", "--method", "cmad", "--steps", "150",
-                 "--set", "swarm.action_deadline_s=0.5"], tmp_path)
+    p = up(
+        tag,
+        [
+            "--agents",
+            "3",
+            "--method",
+            "cmad",
+            "--steps",
+            "150",
+            "--set",
+            "swarm.action_deadline_s=0.5",
+        ],
+        tmp_path,
+    )
     pids = wait_count(tag, 6)
+
     # the agents are the fork server's children
     def ppid(pid: int) -> int:
         return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
@@ -128,8 +157,10 @@ _VAR = re.compile(r"\$\{(\w+):-([^}]*)\}")
 
 def compose_commands() -> dict[str, list[str]]:
     data = yaml.safe_load((ROOT / "compose.yaml").read_text())
-    return {name: [_VAR.sub(lambda m: m.group(2), str(a)) for a in svc["command"]]
-            for name, svc in data["services"].items()}
+    return {
+        name: [_VAR.sub(lambda m: m.group(2), str(a)) for a in svc["command"]]
+        for name, svc in data["services"].items()
+    }
 
 
 def test_compose_parses_and_its_commands_exist():
@@ -155,9 +186,19 @@ def test_compose_parses_and_its_commands_exist():
 def test_compose_topology_runs_natively(tmp_path):
     """The router-mode hub on its own endpoint, the agents in client mode connected only to
     it (no listening sockets of their own): telemetry is routed by the hub's Zenoh router."""
-    s = sc.load("paper-gmm", ["method=cmad", "uavs.count=3", "steps=20", "episodes=1",
-                              "users.0.count=30", "users.1.count=30",
-                              "swarm.action_deadline_s=20.0", "swarm.telemetry_deadline_s=10.0"])
+    s = sc.load(
+        "paper-gmm",
+        [
+            "method=cmad",
+            "uavs.count=3",
+            "steps=20",
+            "episodes=1",
+            "users.0.count=30",
+            "users.1.count=30",
+            "swarm.action_deadline_s=20.0",
+            "swarm.telemetry_deadline_s=10.0",
+        ],
+    )
     with Swarm(s, workdir=tmp_path, mode="client") as sw:
         cmd = sw.agent_cmd()
         assert cmd[cmd.index("--mode") + 1] == "client"

@@ -121,14 +121,14 @@ class AgentProcess:
         if self.args.checkpoint:
             from skycell.agent.checkpoint import load_checkpoint
 
-            ck = load_checkpoint(self.args.checkpoint, expect_method=w.method, n_agents=n,
-                                 agents=[j])
+            ck = load_checkpoint(
+                self.args.checkpoint, expect_method=w.method, n_agents=n, agents=[j]
+            )
             policy = ck.policy(j)
         else:
             policy = make_policy(w.method, j, n, agent_seed(w.seed, j), scenario.agent)
         policy.learning = bool(self.args.learn)
-        self.machine = AgentMachine(policy, self._send, n, prefix=self.prefix,
-                                    rejects=self.rejects)
+        self.machine = AgentMachine(policy, self._send, n, prefix=self.prefix, rejects=self.rejects)
         self.action_key = self.keys.action(j)
         self.tel_deadline = scenario.swarm.telemetry_deadline_s
         b, k = self.bus, self.keys
@@ -207,8 +207,9 @@ class AgentProcess:
             "rejected": self.rejects.total,
             "timing": self.timing,
         }
-        self.bus.publish(report_key(self.prefix, m.agent_id), msgpack.packb(rep),
-                         attachment=self.att)
+        self.bus.publish(
+            report_key(self.prefix, m.agent_id), msgpack.packb(rep), attachment=self.att
+        )
 
     def _check_stop(self) -> None:
         if self.stop_reason is not None:
@@ -245,15 +246,22 @@ def run_agent(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(1)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
-                        format="%(asctime)s agent %(levelname)s %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.WARNING,
+        format="%(asctime)s agent %(levelname)s %(message)s",
+    )
     listen = args.listen
     if listen is None:
         listen = ["tcp/127.0.0.1:0"] if args.mode == "peer" else []
     listen = [e for e in listen if e != "none"]
     connect = args.connect if args.connect is not None else ["tcp/127.0.0.1:7447"]
-    cfg = zenoh_config(args.mode, listen=listen, connect=connect, lease_s=args.lease_s,
-                       connect_timeout_ms=-1 if args.mode == "client" else None)
+    cfg = zenoh_config(
+        args.mode,
+        listen=listen,
+        connect=connect,
+        lease_s=args.lease_s,
+        connect_timeout_ms=-1 if args.mode == "client" else None,
+    )
     bus = ZenohBus.open(cfg, retry_s=args.join_timeout if args.mode == "client" else 0.0)
     agent = AgentProcess(bus, args)
 
@@ -275,9 +283,11 @@ def run_agent(args: argparse.Namespace) -> int:
         log.warning("agent stopping: %s", exc)
         if agent.machine is not None and str(exc) != "hub gone":
             agent.report()
-            bus.publish(agent.keys.join(),
-                        encode(Leave(agent=agent.machine.agent_id, session=agent.zid)),
-                        attachment=agent.att)
+            bus.publish(
+                agent.keys.join(),
+                encode(Leave(agent=agent.machine.agent_id, session=agent.zid)),
+                attachment=agent.att,
+            )
             time.sleep(0.05)  # let the last puts leave before the session closes
         if str(exc) == "hub gone":
             print("skycell agent: the hub is gone; leaving", file=sys.stderr)
@@ -292,23 +302,52 @@ def run_agent(args: argparse.Namespace) -> int:
 
 def register(sub: Any) -> None:
     p = sub.add_parser("agent", help="one UAV agent process (Zenoh)")
-    p.add_argument("--method", default=None,
-                   help="the method this agent runs; the hub refuses a mismatch (default: any)")
-    p.add_argument("--want-id", type=int, default=-1, metavar="J",
-                   help="ask for this id (a restarted agent asks for its old one)")
-    p.add_argument("--id-file", default=None, metavar="PATH",
-                   help="remember the id here and ask for it again after a restart")
-    p.add_argument("--checkpoint", default=None, metavar="DIR",
-                   help="load this agent's trained policy from a checkpoint folder")
-    p.add_argument("--learn", action=argparse.BooleanOptionalAction, default=False,
-                   help="keep learning while running (default: off)")
+    p.add_argument(
+        "--method",
+        default=None,
+        help="the method this agent runs; the hub refuses a mismatch (default: any)",
+    )
+    p.add_argument(
+        "--want-id",
+        type=int,
+        default=-1,
+        metavar="J",
+        help="ask for this id (a restarted agent asks for its old one)",
+    )
+    p.add_argument(
+        "--id-file",
+        default=None,
+        metavar="PATH",
+        help="remember the id here and ask for it again after a restart",
+    )
+    p.add_argument(
+        "--checkpoint",
+        default=None,
+        metavar="DIR",
+        help="load this agent's trained policy from a checkpoint folder",
+    )
+    p.add_argument(
+        "--learn",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="keep learning while running (default: off)",
+    )
     p.add_argument("--prefix", default="sc", help="key prefix of the swarm (default sc)")
-    p.add_argument("--lease-s", type=float, default=1.0,
-                   help="Zenoh transport lease in seconds (the swarm's lease_s)")
-    p.add_argument("--join-timeout", type=float, default=60.0,
-                   help="seconds to wait for the hub's Welcome")
-    p.add_argument("--health-file", default=None, metavar="PATH",
-                   help="written once the agent is ready (container health check)")
+    p.add_argument(
+        "--lease-s",
+        type=float,
+        default=1.0,
+        help="Zenoh transport lease in seconds (the swarm's lease_s)",
+    )
+    p.add_argument(
+        "--join-timeout", type=float, default=60.0, help="seconds to wait for the hub's Welcome"
+    )
+    p.add_argument(
+        "--health-file",
+        default=None,
+        metavar="PATH",
+        help="written once the agent is ready (container health check)",
+    )
     add_zenoh_args(p, "peer", None, None)
     p.set_defaults(func=run_agent)
 

@@ -18,6 +18,7 @@ from pathlib import Path
 SECTIONS = {
     "world": "skycell.tools.bench_world",
     "learn": "skycell.tools.bench_learn",
+    "eval": "skycell.tools.bench_eval",
     "swarm": "skycell.tools.bench_swarm",
     "record": "skycell.tools.bench_record",
 }

@@ -23,8 +23,9 @@ from skycell.tools.zenoh_swarm import Swarm
 
 
 def _scenario(n: int, steps: int, method: str = "cmad", extra: list[str] = ()) -> sc.Scenario:
-    return sc.load("paper-gmm", [f"method={method}", f"uavs.count={n}", f"steps={steps}",
-                                 "episodes=1", *extra])
+    return sc.load(
+        "paper-gmm", [f"method={method}", f"uavs.count={n}", f"steps={steps}", "episodes=1", *extra]
+    )
 
 
 def _mem_kib(pid: int) -> tuple[int, int]:
@@ -112,9 +113,17 @@ def run(quick: bool = False) -> str:
         )
     n_learn = 4 if quick else 8
     batch = 1024
-    s = sc.load("paper-gmm", ["method=cmad", f"uavs.count={n_learn}", f"steps={batch}",
-                              "episodes=2", f"ddqn.batch_size={batch}",
-                              f"ddqn.learning_starts={batch}"])
+    s = sc.load(
+        "paper-gmm",
+        [
+            "method=cmad",
+            f"uavs.count={n_learn}",
+            f"steps={batch}",
+            "episodes=2",
+            f"ddqn.batch_size={batch}",
+            f"ddqn.learning_starts={batch}",
+        ],
+    )
     out = zenoh_run(s, learn=True)
     ep = out.get("episode_wall_s", [])
     learn_sps = (batch + 1) / ep[1] if len(ep) > 1 and ep[1] > 0 else float("nan")

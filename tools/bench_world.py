@@ -36,31 +36,50 @@ def _actions(R: int, U: int, cfg: WorldConfig, n: int = 16) -> list[np.ndarray]:
     return [World.discrete_moves(rng.integers(0, 7, (R, U)), cfg) for _ in range(n)]
 
 
-def _time_steps(world: World, acts: list[np.ndarray], steps: int) -> float:
-    """Seconds per step, after one warm-up step; phase timings reset at the start."""
+SINGLE_TARGET_S = 150e-6  # one run, 8 UAVs x 400 users: a whole World.step
+BATCH_TARGET = 25_000  # 2000 runs, 8 x 400: run-steps per second
+
+
+def _time_steps(
+    world: World, acts: list[np.ndarray], steps: int, repeats: int = 1, phases: bool = True
+) -> float:
+    """Median over `repeats` of the seconds per step (after one warm-up step), with phase
+    timing off; then one profiled pass of `steps` fills world.timings (per step)."""
     world.step(acts[0])
+    world.profile = False
+    per = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for t in range(steps):
+            world.step(acts[t % len(acts)])
+        per.append((time.perf_counter() - t0) / steps)
+    if not phases:
+        return float(np.median(per))
     for k in world.timings:
         world.timings[k] = 0.0
-    t0 = time.perf_counter()
+    world.profile = True
     for t in range(steps):
         world.step(acts[t % len(acts)])
-    return (time.perf_counter() - t0) / steps
+    world.profile = False
+    for k in world.timings:
+        world.timings[k] /= steps
+    return float(np.median(per))
 
 
-def single_run(steps: int) -> tuple[float, dict[str, float]]:
+def single_run(steps: int, repeats: int = 5) -> tuple[float, dict[str, float]]:
     cfg = _cfg()
     w = World(cfg, [1])
     w.reset()
-    dt = _time_steps(w, _actions(1, cfg.uavs.count, cfg, 64), steps)
-    return dt, {k: v / steps for k, v in w.timings.items()}
+    dt = _time_steps(w, _actions(1, cfg.uavs.count, cfg, 64), steps, repeats)
+    return dt, dict(w.timings)
 
 
-def batch(R: int, steps: int) -> tuple[float, dict[str, float]]:
+def batch(R: int, steps: int, repeats: int = 3) -> tuple[float, dict[str, float]]:
     cfg = _cfg()
     w = World(cfg, list(range(R)))
     w.reset()
-    dt = _time_steps(w, _actions(R, cfg.uavs.count, cfg, 4), steps)
-    return dt, {k: v / steps for k, v in w.timings.items()}
+    dt = _time_steps(w, _actions(R, cfg.uavs.count, cfg, 4), steps, repeats)
+    return dt, dict(w.timings)
 
 
 def scale_point(uavs: int, users: int, steps: int) -> tuple[float, float]:
@@ -68,7 +87,7 @@ def scale_point(uavs: int, users: int, steps: int) -> tuple[float, float]:
     cfg = _cfg(uavs, users)
     w = World(cfg, [7])
     w.reset()
-    dt = _time_steps(w, _actions(1, uavs, cfg, 8), steps)
+    dt = _time_steps(w, _actions(1, uavs, cfg, 8), steps, phases=False)
     tracemalloc.start()
     w2 = World(cfg, [7])
     w2.reset()
@@ -90,18 +109,34 @@ def run(quick: bool = False) -> str:
         f"users), random discrete actions. {'Quick run: few steps, noisy.' if quick else ''}"
     )
     lines.append("")
-    s_dt, s_ph = single_run(single_steps)
-    b_dt, b_ph = batch(R, batch_steps)
-    lines += ["| case | per step | run-steps/s |", "| --- | ---: | ---: |"]
-    lines.append(f"| 1 run, 8 UAVs x 400 users | {s_dt * 1e6:.0f} us | {1 / s_dt:,.0f} |")
-    lines.append(f"| {R} runs, 8 UAVs x 400 users | {b_dt * 1e3:.1f} ms | {R / b_dt:,.0f} |")
-    lines += ["", "Phase breakdown (time per step):", ""]
+    s_dt, s_ph = single_run(single_steps, 3 if quick else 5)
+    b_dt, b_ph = batch(R, batch_steps, 2 if quick else 3)
+
+    def verdict(ok: bool) -> str:
+        return "**met**" if ok else "**not met**"
+
+    lines += ["| case | per step | run-steps/s | target | |", "| --- | ---: | ---: | ---: | --- |"]
+    lines.append(
+        f"| 1 run, 8 UAVs x 400 users | {s_dt * 1e6:.0f} us | {1 / s_dt:,.0f} | "
+        f"<= {SINGLE_TARGET_S * 1e6:.0f} us | {verdict(s_dt <= SINGLE_TARGET_S)} |"
+    )
+    lines.append(
+        f"| {R} runs, 8 UAVs x 400 users | {b_dt * 1e3:.1f} ms | {R / b_dt:,.0f} | "
+        f">= {BATCH_TARGET:,} run-steps/s | {verdict(R / b_dt >= BATCH_TARGET)} |"
+    )
+    lines += [
+        "",
+        "Times are medians of a few repeats with phase timing off. Phase breakdown (time "
+        "per step, from a separate pass with `World.profile = True`, whose clock reads add "
+        "about 1 us per phase):",
+        "",
+    ]
     lines += ["| phase | 1 run (us) | 2000 runs (ms) |", "| --- | ---: | ---: |"]
     for p in PHASES:
         lines.append(f"| {p} | {s_ph[p] * 1e6:.1f} | {b_ph[p] * 1e3:.2f} |")
     lines.append(
-        f"| rest (arguments, StepInfo) | {(s_dt - sum(s_ph.values())) * 1e6:.1f} | "
-        f"{(b_dt - sum(b_ph.values())) * 1e3:.2f} |"
+        f"| rest (arguments, StepInfo) | {max(s_dt - sum(s_ph.values()), 0.0) * 1e6:.1f} | "
+        f"{max(b_dt - sum(b_ph.values()), 0.0) * 1e3:.2f} |"
     )
     lines += ["", "Scaling, one run (time per step; peak traced memory of a reset + step):", ""]
     users_list, uav_list = (400, 2000, 10000), (8, 25, 100)

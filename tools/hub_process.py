@@ -150,8 +150,7 @@ class HubProcess:
         self.recorder.on_step(coord, info)
 
     def _print_progress(self) -> None:
-        print(f"@progress {self.coord.episode} {self._steps_done} {self.total_steps}",
-              flush=True)
+        print(f"@progress {self.coord.episode} {self._steps_done} {self.total_steps}", flush=True)
 
     def setup(self) -> None:
         b, k = self.bus, self.keys
@@ -182,8 +181,9 @@ class HubProcess:
             return
         if msg.method != "any" and ALIASES_OK(msg.method) != ALIASES_OK(self.scenario.method):
             self.refused_joins += 1
-            log.warning("join from %s runs %s, this swarm runs %s", sender, msg.method,
-                        self.scenario.method)
+            log.warning(
+                "join from %s runs %s, this swarm runs %s", sender, msg.method, self.scenario.method
+            )
             return
         old = self._welcomed.get(msg.session)
         if old is not None:  # a repeated Join: the same answer again
@@ -199,8 +199,14 @@ class HubProcess:
             self._welcomed.pop(previous, None)
         self.bound[j] = msg.session
         self.joins += 1
-        w = Welcome(session=msg.session, agent=j, n_agents=self.n, seed=self.scenario.seed,
-                    method=self.scenario.method, scenario=self._scenario_dict)
+        w = Welcome(
+            session=msg.session,
+            agent=j,
+            n_agents=self.n,
+            seed=self.scenario.seed,
+            method=self.scenario.method,
+            scenario=self._scenario_dict,
+        )
         self._welcomed[msg.session] = w
         self._event("join", agent=j, session=msg.session, rejoin=previous is not None)
         self.bus.publish(self.keys.welcome(msg.session), encode(w))
@@ -232,9 +238,13 @@ class HubProcess:
     def _impostor(self, kind: str, agent: int, sender: str | None) -> None:
         self.impostors += 1
         self.rejects.reject(
-            ProtocolError(kind, "session", f"agent {agent} claimed by session {sender!r}, "
-                          f"bound to {self.bound.get(agent)!r}", reason="impostor",
-                          value=sender)
+            ProtocolError(
+                kind,
+                "session",
+                f"agent {agent} claimed by session {sender!r}, bound to {self.bound.get(agent)!r}",
+                reason="impostor",
+                value=sender,
+            )
         )
 
     def on_action(self, key: str, payload: bytes, attachment: bytes | None) -> None:
@@ -280,8 +290,10 @@ class HubProcess:
         while not (len(self.live) >= self.n and all(j in self.bound for j in self.live)):
             self._check_stop()
             if time.monotonic() > t_end:
-                raise TimeoutError(f"only {len(self.live)} of {self.n} agents joined within "
-                                   f"{self.swarm.join_timeout_s} s")
+                raise TimeoutError(
+                    f"only {len(self.live)} of {self.n} agents joined within "
+                    f"{self.swarm.join_timeout_s} s"
+                )
             self.bus.pump(0.05)
             if time.monotonic() - last_log > 5:
                 last_log = time.monotonic()
@@ -357,19 +369,29 @@ class HubProcess:
             if want <= set(self.reports):
                 return
             self.bus.pump(0.05)
-        log.warning("reports missing from agents %s",
-                    sorted(j for j in self.live if self.bound.get(j) not in self.reports))
+        log.warning(
+            "reports missing from agents %s",
+            sorted(j for j in self.live if self.bound.get(j) not in self.reports),
+        )
 
     def summary(self) -> dict[str, Any]:
         from skycell.tools.up import summarise_run
 
         ledger = Ledger.merged(Ledger.from_dict(r["ledger"]) for r in self.reports.values())
-        missed_tel = sum(int(r["counters"].get("missed_telemetry", 0))
-                         for r in self.reports.values())
+        missed_tel = sum(
+            int(r["counters"].get("missed_telemetry", 0)) for r in self.reports.values()
+        )
         agent_rejects = sum(int(r.get("rejected", 0)) for r in self.reports.values())
-        out = summarise_run(self.scenario, self.coord.counters, ledger, self.wall_s, self.sends,
-                            missed_telemetry=missed_tel,
-                            rejected=self.rejects.total + agent_rejects, transport="zenoh")
+        out = summarise_run(
+            self.scenario,
+            self.coord.counters,
+            ledger,
+            self.wall_s,
+            self.sends,
+            missed_telemetry=missed_tel,
+            rejected=self.rejects.total + agent_rejects,
+            transport="zenoh",
+        )
         c = self.coord.counters
         agent_timing: dict[str, float] = {}
         for r in self.reports.values():
@@ -387,17 +409,25 @@ class HubProcess:
             joins=self.joins,
             refused_joins=self.refused_joins,
             agent_reports=len(self.reports),
-            late_telemetry=sum(int(r["counters"].get("late_telemetry", 0))
-                               for r in self.reports.values()),
+            late_telemetry=sum(
+                int(r["counters"].get("late_telemetry", 0)) for r in self.reports.values()
+            ),
             events=self.events,
             hub_timing_s=dict(self.timing),
-            episode_wall_s=[b - a for a, b in zip(self.episode_starts,
-                                                  [*self.episode_starts[1:],
-                                                   self.t_start + self.wall_s], strict=True)],
+            episode_wall_s=[
+                b - a
+                for a, b in zip(
+                    self.episode_starts,
+                    [*self.episode_starts[1:], self.t_start + self.wall_s],
+                    strict=True,
+                )
+            ],
             agent_timing_s=agent_timing,
             hub_pid=os.getpid(),
-            overhead_links=[[s, r, c["messages"], c["payload_bits"], c["wire_bits"]]
-                            for (s, r), c in ledger.per_link().items()],
+            overhead_links=[
+                [s, r, c["messages"], c["payload_bits"], c["wire_bits"]]
+                for (s, r), c in ledger.per_link().items()
+            ],
         )
         return out
 
@@ -426,24 +456,28 @@ def _scenario_from_args(args: argparse.Namespace):
 
 
 def _make_recorder(path: str | None, scenario: Any) -> Any:
-    """The MCAP hook: hub/recorder.Recorder when --log is given (None otherwise)."""
+    """The MCAP hook: hub/recorder.Recorder when --log is given (None otherwise; "auto" is
+    runs/<time>/run.mcap), opened like the in-process hub's (tools/up.open_recorder)."""
     if not path:
         return None
-    from skycell.hub.recorder import Recorder
+    from skycell.tools.up import open_recorder
 
-    return Recorder(path, scenario.to_dict(), {"method": scenario.method, "transport": "zenoh"})
+    return open_recorder(scenario, path, "zenoh", signals=False)
 
 
 def run_hub(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(1)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(asctime)s hub %(levelname)s %(message)s")
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(asctime)s hub %(levelname)s %(message)s",
+    )
     scenario = _scenario_from_args(args)
     listen = args.listen if args.listen is not None else ["tcp/127.0.0.1:7447"]
-    cfg = zenoh_config(args.mode, listen=listen, connect=args.connect or [],
-                       lease_s=scenario.swarm.lease_s)
+    cfg = zenoh_config(
+        args.mode, listen=listen, connect=args.connect or [], lease_s=scenario.swarm.lease_s
+    )
     bus = ZenohBus.open(cfg)
     recorder = None
     hub: HubProcess | None = None
@@ -458,10 +492,16 @@ def run_hub(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
     try:
         recorder = _make_recorder(args.log, scenario)
-        hub = HubProcess(scenario, bus, trajectory=bool(args.trajectory), barrier=args.barrier,
-                         recorder=recorder, progress=args.progress,
-                         parent_pid=os.getppid() if args.exit_with_parent else None,
-                         pace_s=args.pace)
+        hub = HubProcess(
+            scenario,
+            bus,
+            trajectory=bool(args.trajectory),
+            barrier=args.barrier,
+            recorder=recorder,
+            progress=args.progress,
+            parent_pid=os.getppid() if args.exit_with_parent else None,
+            pace_s=args.pace,
+        )
         hub.setup()
         if args.ready_file:
             Path(args.ready_file).write_text(bus.zid)
@@ -479,8 +519,20 @@ def run_hub(args: argparse.Namespace) -> int:
         if recorder is not None:
             recorder.close(out)
         if not args.progress and not args.quiet:
-            print(json.dumps({k: out[k] for k in ("steps", "steps_per_second", "agents",
-                                                  "missed_actions", "missed_telemetry")}))
+            print(
+                json.dumps(
+                    {
+                        k: out[k]
+                        for k in (
+                            "steps",
+                            "steps_per_second",
+                            "agents",
+                            "missed_actions",
+                            "missed_telemetry",
+                        )
+                    }
+                )
+            )
     except Stop as exc:
         log.warning("hub stopping: %s", exc)
         rc = 143 if str(exc) == "SIGTERM" else 130 if str(exc) == "SIGINT" else 1
@@ -509,14 +561,29 @@ def fast_exit(rc: int) -> None:
     os._exit(rc)
 
 
-def add_zenoh_args(p: argparse.ArgumentParser, mode: str, listen: list[str] | None,
-                   connect: list[str] | None) -> None:
-    p.add_argument("--mode", choices=["peer", "client", "router"], default=mode,
-                   help=f"Zenoh session mode (default {mode})")
-    p.add_argument("--listen", action="append", default=listen, metavar="ENDPOINT",
-                   help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    p.add_argument("--connect", action="append", default=connect, metavar="ENDPOINT",
-                   help="Zenoh endpoint to connect to (repeatable)")
+def add_zenoh_args(
+    p: argparse.ArgumentParser, mode: str, listen: list[str] | None, connect: list[str] | None
+) -> None:
+    p.add_argument(
+        "--mode",
+        choices=["peer", "client", "router"],
+        default=mode,
+        help=f"Zenoh session mode (default {mode})",
+    )
+    p.add_argument(
+        "--listen",
+        action="append",
+        default=listen,
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=connect,
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to connect to (repeatable)",
+    )
     p.add_argument("--verbose", action="store_true", help="log membership and timing")
 
 
@@ -526,23 +593,51 @@ def register(sub: Any) -> None:
     p = sub.add_parser("hub", help="the hub process: world, clock, membership (Zenoh)")
     _scenario_args(p)
     p.add_argument("--agents", type=int, default=8, help="agents to wait for (UAV count)")
-    p.add_argument("--method", choices=["cmad", "mad", "maddpg", "random", "hover"],
-                   default="random")
+    p.add_argument(
+        "--method", choices=["cmad", "mad", "maddpg", "random", "hover"], default="random"
+    )
     p.add_argument("--episodes", type=int, default=1)
     p.add_argument("--log", default=None, metavar="PATH.mcap", help="record the run to MCAP")
-    p.add_argument("--scenario-json", default=None, metavar="PATH",
-                   help="a scenario already resolved (what `skycell up` hands its hub)")
-    p.add_argument("--trajectory", default=None, metavar="PATH.npy",
-                   help="write the UAV positions of every step (tests)")
-    p.add_argument("--barrier", default=None, metavar="DIR",
-                   help="test hook: hold before step 0 and after the last step")
-    p.add_argument("--ready-file", default=None, metavar="PATH",
-                   help="write the hub's Zenoh id here once it listens")
-    p.add_argument("--pace", type=float, default=0.0, metavar="S",
-                   help="at most one step every S seconds (demos, fault tests; default 0)")
-    p.add_argument("--progress", action="store_true",
-                   help="print '@progress episode step total' lines (for `skycell up`)")
-    p.add_argument("--exit-with-parent", action="store_true",
-                   help="stop when the process that started the hub is gone")
+    p.add_argument(
+        "--scenario-json",
+        default=None,
+        metavar="PATH",
+        help="a scenario already resolved (what `skycell up` hands its hub)",
+    )
+    p.add_argument(
+        "--trajectory",
+        default=None,
+        metavar="PATH.npy",
+        help="write the UAV positions of every step (tests)",
+    )
+    p.add_argument(
+        "--barrier",
+        default=None,
+        metavar="DIR",
+        help="test hook: hold before step 0 and after the last step",
+    )
+    p.add_argument(
+        "--ready-file",
+        default=None,
+        metavar="PATH",
+        help="write the hub's Zenoh id here once it listens",
+    )
+    p.add_argument(
+        "--pace",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="at most one step every S seconds (demos, fault tests; default 0)",
+    )
+    p.add_argument(
+        "--progress",
+        action="store_true",
+        help="print '@progress episode step total' lines (for `skycell up`)",
+    )
+    p.add_argument(
+        "--exit-with-parent",
+        action="store_true",
+        help="stop when the process that started the hub is gone",
+    )
     add_zenoh_args(p, "peer", None, None)
     p.set_defaults(func=run_hub)

@@ -115,7 +115,9 @@ def default_log_path(root: str | Path = "runs") -> Path:
     return folder / "run.mcap"
 
 
-def open_recorder(scenario: Scenario, log: str | Path | None, transport: str):
+def open_recorder(
+    scenario: Scenario, log: str | Path | None, transport: str, signals: bool = True
+):
     """The run's MCAP Recorder (hub/recorder.py), or None when `log` is None (--no-log).
 
     `log` "auto" records to default_log_path(). SIGTERM/SIGINT then close the file properly.
@@ -131,7 +133,8 @@ def open_recorder(scenario: Scenario, log: str | Path | None, transport: str):
         {"transport": transport, "scenario_source": scenario.source},
         dt=scenario.world.dt,
     )
-    rec.install_signal_handlers()
+    if signals:  # a process with its own SIGTERM handling (the Zenoh hub) closes it itself
+        rec.install_signal_handlers()
     return rec
 
 

@@ -182,7 +182,7 @@ class Swarm:
         extra = ["--health-file", str(self.dir / f"{name}.id"), *extra]
         fs = self.forkserver
         if self.fork and fs is not None and fs.poll() is None:
-            argv = self.agent_cmd(extra)[len(skycell_cmd()):]
+            argv = self.agent_cmd(extra)[len(skycell_cmd()) :]
             fs.stdin.write(json.dumps({"argv": argv, "log": str(log)}) + "\n")
             fs.stdin.flush()
             child = Child(int(fs.stdout.readline()))
@@ -195,12 +195,22 @@ class Swarm:
         else:
             kw["process_group"] = 0
         try:
-            p = subprocess.Popen(self.agent_cmd(extra), stdout=logf, stderr=subprocess.STDOUT,
-                                 stdin=subprocess.DEVNULL, **kw)
+            p = subprocess.Popen(
+                self.agent_cmd(extra),
+                stdout=logf,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                **kw,
+            )
         except PermissionError:  # the group vanished between the check and the spawn
             kw.pop("process_group", None)
-            p = subprocess.Popen(self.agent_cmd(extra), stdout=logf, stderr=subprocess.STDOUT,
-                                 stdin=subprocess.DEVNULL, process_group=0)
+            p = subprocess.Popen(
+                self.agent_cmd(extra),
+                stdout=logf,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                process_group=0,
+            )
         self.agents.append(p)
         return p
 
@@ -256,8 +266,10 @@ class Swarm:
         return [p.poll() for p in self.agents]
 
     def logs(self) -> str:
-        return "\n".join(f"--- {f.name}\n{f.read_text(errors='replace')[-2000:]}"
-                         for f in sorted(self.dir.glob("*.log")))
+        return "\n".join(
+            f"--- {f.name}\n{f.read_text(errors='replace')[-2000:]}"
+            for f in sorted(self.dir.glob("*.log"))
+        )
 
     # ---- stopping -----------------------------------------------------------------------
     def procs(self) -> list[Any]:
@@ -333,8 +345,7 @@ def run_zenoh(
     """`skycell up`: start the swarm, stream progress, return the hub's summary."""
     from tqdm import tqdm
 
-    swarm = Swarm(scenario, learn=learn, checkpoint=checkpoint, log=log, mode=mode,
-                  progress=True)
+    swarm = Swarm(scenario, learn=learn, checkpoint=checkpoint, log=log, mode=mode, progress=True)
     old_term = signal.getsignal(signal.SIGTERM)
 
     def on_term(signum: int, _frame: Any) -> None:
@@ -345,9 +356,13 @@ def run_zenoh(
             signal.signal(signal.SIGTERM, on_term)
         except ValueError:  # not the main thread
             old_term = None
-    bar = tqdm(total=scenario.episodes * (scenario.world.steps + 1),
-               desc=f"up zenoh {scenario.method} x{swarm.n}", unit="step",
-               disable=not progress, leave=False)
+    bar = tqdm(
+        total=scenario.episodes * (scenario.world.steps + 1),
+        desc=f"up zenoh {scenario.method} x{swarm.n}",
+        unit="step",
+        disable=not progress,
+        leave=False,
+    )
     try:
         swarm.start()
 
