@@ -19,7 +19,10 @@ from array import array
 from collections.abc import Iterable
 from typing import Any
 
-ZENOH_PUT_OVERHEAD = 9  # bytes of framing of one unbatched put, besides the key
+# Bytes of framing of one unbatched express put, besides the key. DESIGN.md gives 9; the
+# kernel's TCP counters on these machines (tests/test_zenoh_swarm.py, eclipse-zenoh 1.10.2,
+# declared express publishers and session.put alike) show exactly 7. docs/ZENOH.md.
+ZENOH_PUT_OVERHEAD = 7
 LONG_PAYLOAD = 128  # from this payload size on, the length field takes one more byte
 
 

@@ -14,12 +14,12 @@ from skycell.protocol.messages import Telemetry
 
 
 def test_wire_formula():
-    assert wire_bytes(32, "sc/t/3") == 32 + 6 + 9
-    assert wire_bytes(127, "k") == 127 + 1 + 9
-    assert wire_bytes(128, "k") == 128 + 1 + 9 + 1  # the 128-byte threshold
-    assert wire_bytes(129, "k") == 129 + 1 + 9 + 1
-    assert wire_bytes(0, "k") == 10
-    assert wire_bytes(10, "k", attachment_len=4) == 10 + 1 + 9 + 4 + 2
+    assert wire_bytes(32, "sc/t/3") == 32 + 6 + 7
+    assert wire_bytes(127, "k") == 127 + 1 + 7
+    assert wire_bytes(128, "k") == 128 + 1 + 7 + 1  # the 128-byte threshold
+    assert wire_bytes(129, "k") == 129 + 1 + 7 + 1
+    assert wire_bytes(0, "k") == 8
+    assert wire_bytes(10, "k", attachment_len=4) == 10 + 1 + 7 + 4 + 2
 
 
 def test_paper_bound():
@@ -130,14 +130,14 @@ def test_per_step_rows():
     led.record(0, 3, 0, 2, 32, "sc/t/2")
     led.record(0, 5, 1, 0, 200, "sc/t/0")
     assert led.per_step() == [
-        {"episode": 0, "step": 3, "messages": 2, "payload_bits": 512, "wire_bits": 8 * 2 * 47},
-        {"episode": 0, "step": 5, "messages": 1, "payload_bits": 1600, "wire_bits": 8 * 216},
+        {"episode": 0, "step": 3, "messages": 2, "payload_bits": 512, "wire_bits": 8 * 2 * 45},
+        {"episode": 0, "step": 5, "messages": 1, "payload_bits": 1600, "wire_bits": 8 * 214},
     ]
     assert led.peak_bits_per_uav_step() == {
-        0: {"payload_bits": 512, "wire_bits": 752},
-        1: {"payload_bits": 1600, "wire_bits": 1728},
+        0: {"payload_bits": 512, "wire_bits": 720},
+        1: {"payload_bits": 1600, "wire_bits": 1712},
     }
     assert led.bits_per_uav_per_step() == {
         "payload_bits": (512 + 1600) / 4,
-        "wire_bits": 8 * (94 + 216) / 4,
+        "wire_bits": 8 * (90 + 214) / 4,
     }

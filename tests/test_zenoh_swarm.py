@@ -171,7 +171,7 @@ def test_wire_bytes_match_kernel_tcp_counters(tmp_path):
     hub's barrier before step 0 and the one after the last step those connections carry
     telemetry only (observations, actions and reports use the agent-hub connections). So the
     kernel's bytes_sent summed over them is the telemetry on the wire, against which the
-    agents' ledgers (payload + key + 9 per put) must hold within 5 %."""
+    agents' ledgers (payload + key + 7 per put) must hold within 5 %."""
     s = scenario("cmad", 4, 40, ["swarm.lease_s=10.0"])  # keep-alives every 2.5 s
     bar = tmp_path / "barrier"
     bar.mkdir()
@@ -191,3 +191,6 @@ def test_wire_bytes_match_kernel_tcp_counters(tmp_path):
     modelled = out["overhead_wire_bits"] // 8
     assert out["missed_telemetry"] == 0 and modelled > 0
     assert abs(kernel - modelled) <= 0.05 * modelled, (kernel, modelled)
+    print(
+        f"wire bytes: kernel {kernel}, modelled {modelled} ({(kernel - modelled) / modelled:+.2%})"
+    )
