@@ -22,6 +22,7 @@ PLUGIN_COMMANDS: list[str] = [
     "skycell.tools.agent_process",
     "skycell.tools.replay",
     "skycell.tools.overhead",
+    "skycell.tools.experiment",
 ]
 
 
