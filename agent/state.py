@@ -22,6 +22,8 @@ floats, so the evaluator fed float64 world state gets the very bits a live agent
 
 from __future__ import annotations
 
+import math
+from array import array
 from collections.abc import Mapping
 
 import numpy as np
@@ -155,6 +157,67 @@ mad_state = own_state
 def cmad_state(obs: Observation, inbox: Mapping[int, Telemetry], cfg: StateConfig) -> np.ndarray:
     """CMAD-DDQN's state, 5 + 3K numbers (float32)."""
     tels = _received(obs, inbox)
+    out = _cmad_state_scalar(obs, tels, cfg)
+    return out if out is not None else _cmad_state_numpy(obs, tels, cfg)
+
+
+_sqrt = math.sqrt
+
+
+def _cmad_state_scalar(obs: Observation, tels: list[Telemetry], cfg: StateConfig):
+    """:func:`cmad_state` for one message in plain Python floats: the very operations of the
+    array core (float32 rounding, then float64 arithmetic in the same order, a stable sort
+    by distance, float32 at the end), without numpy's per-call overhead on arrays of a few
+    numbers. None where it could differ from the array core (a NaN distance, a zero
+    divisor, a value that is not a float): the caller then takes the array path."""
+    try:
+        px, py, pz = obs.pos
+        raw = [px, py, pz, obs.energy]
+        for t in tels:
+            qx, qy, qz = t.pos
+            raw += (qx, qy, qz, t.energy)
+        for v in raw:
+            if type(v) is not float:
+                return None
+        r = array("f", raw).tolist()  # float32 rounding, as on the wire
+        n_users = float(obs.n_users)
+        range_m = cfg.range_m
+        e_ref = cfg.e_ref
+        x, y, z = r[0], r[1], r[2]
+        vals = [
+            x / cfg.width,
+            y / cfg.height,
+            (z - cfg.h_min) / (cfg.h_max - cfg.h_min),
+            float(obs.score) / n_users,
+            r[3] / e_ref,
+        ]
+        k = cfg.max_neighbours
+        m = len(tels)
+        dist = []
+        for i in range(m):
+            b = 4 + 4 * i
+            dx = x - r[b]
+            dy = y - r[b + 1]
+            dz = z - r[b + 2]
+            d = _sqrt(dx * dx + dy * dy + dz * dz)
+            if d != d:  # NaN: numpy's sort places it differently
+                return None
+            dist.append(d)
+        order = sorted(range(m), key=dist.__getitem__)[:k]  # stable, as numpy's
+        pad = k - len(order)
+        vals.extend([dist[i] / range_m for i in order])
+        vals.extend([1.0] * pad)
+        vals.extend([float(tels[i].score) / n_users for i in order])
+        vals.extend([0.0] * pad)
+        vals.extend([r[7 + 4 * i] / e_ref for i in order])
+        vals.extend([0.0] * pad)
+    except (ArithmeticError, TypeError, ValueError):
+        return None
+    return np.array(vals, dtype=np.float32)
+
+
+def _cmad_state_numpy(obs: Observation, tels: list[Telemetry], cfg: StateConfig) -> np.ndarray:
+    """The array-core form of :func:`cmad_state` (the reference the scalar path matches)."""
     m = len(tels)
     nb_pos = np.array([t.pos for t in tels], dtype=np.float64).reshape(m, 3)
     nb_score = np.array([t.score for t in tels], dtype=np.float64)

@@ -193,3 +193,71 @@ def test_distance_uses_float32_rounded_positions():
     b = cmad_state_batch(pos, np.zeros((1, 2)), np.zeros((1, 2)), nbr, 400, StateConfig())
     assert b[0, 0, 5] == pytest.approx(300.0 / 500.0, rel=1e-6)
     assert math.isfinite(float(b.sum()))
+
+
+# ------------------------------------------------------------------ scalar fast path == arrays
+
+_coord = st.one_of(
+    st.floats(-2000.0, 3000.0, allow_nan=False),
+    st.sampled_from([0.0, -0.0, 0.1, 100.0, 500.0, 1e-40, 3.4e38, 1e39]),
+)
+
+
+@st.composite
+def _cmad_case(draw):
+    from skycell.agent.state import _received
+
+    k = draw(st.integers(0, 7))
+    cfg = StateConfig(
+        width=draw(st.sampled_from([1000.0, 1.0, 333.3])),
+        h_min=draw(st.sampled_from([50.0, 0.0])),
+        range_m=draw(st.sampled_from([500.0, 0.1])),
+        max_neighbours=k,
+        e_ref=draw(st.sampled_from([176.35, 1.0])),
+    )
+    m = draw(st.integers(0, 9))
+    tie = draw(st.booleans())
+    own = tuple(draw(_coord) for _ in range(3))
+    ids = draw(st.permutations(list(range(1, m + 1))))
+    inbox = {}
+    for i in ids:
+        pos = own if tie and i % 2 == 0 else tuple(draw(_coord) for _ in range(3))
+        inbox[i] = tel(i, pos, score=draw(st.integers(0, 500)),
+                       energy=draw(st.floats(0.0, 1e7)), step=draw(st.sampled_from([3, 3, 3, 2])))  # fmt: skip
+    o = obs(pos=own, score=draw(st.integers(0, 500)), energy=draw(st.floats(0.0, 1e7)),
+            neighbours=tuple(ids) + draw(st.sampled_from([(), (99,)])),
+            n_users=draw(st.sampled_from([400, 1, 0, 7])))  # fmt: skip
+    return o, inbox, cfg, _received(o, inbox)
+
+
+@settings(max_examples=400, deadline=None)
+@given(case=_cmad_case())
+def test_cmad_scalar_path_bit_identical_to_array_core(case):
+    from skycell.agent.state import _cmad_state_numpy, _cmad_state_scalar
+
+    o, inbox, cfg, tels = case
+    with np.errstate(all="ignore"):
+        ref = _cmad_state_numpy(o, tels, cfg)
+        fast = _cmad_state_scalar(o, tels, cfg)
+        got = cmad_state(o, inbox, cfg)
+        own = np.float32(o.pos).astype(np.float64)
+        nan_dist = any(
+            np.isnan(np.sum((own - np.float32(t.pos).astype(np.float64)) ** 2)) for t in tels
+        )
+    assert got.dtype == np.float32 and got.tobytes() == ref.tobytes()
+    if fast is not None:
+        assert fast.dtype == np.float32 and fast.tobytes() == ref.tobytes()
+    else:  # only a zero divisor or a NaN distance may leave the fast path
+        assert nan_dist or o.n_users == 0
+
+
+def test_cmad_scalar_path_is_taken_for_wire_messages():
+    from skycell.agent.state import _cmad_state_scalar, _received
+
+    o = obs(pos=(500.0, 250.0, 100.0), neighbours=(3, 1))
+    inbox = {1: tel(1, (510.0, 250.0, 100.0)), 3: tel(3, (500.0, 260.0, 90.0))}
+    assert _cmad_state_scalar(o, _received(o, inbox), CFG) is not None
+    # an int where the wire has floats: the array path, same answer
+    o2 = obs(pos=(500, 250, 100), neighbours=(3, 1))
+    assert _cmad_state_scalar(o2, _received(o2, inbox), CFG) is None
+    assert cmad_state(o2, inbox, CFG).tobytes() == cmad_state(o, inbox, CFG).tobytes()
