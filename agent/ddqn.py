@@ -128,6 +128,7 @@ class DDQN:
         self.grad_steps = 0
         self.episode = 0  # completed training episodes: drives epsilon
         self.last_loss = float("nan")
+        self._fast: tuple[nn.Module, _FastForward | None] | None = None
 
     # ------------------------------------------------------------ acting
     @property
@@ -136,6 +137,16 @@ class DDQN:
         return linear_schedule(c.eps_start, c.eps_end, c.episodes, self.episode)
 
     def greedy(self, state: np.ndarray) -> int:
+        fast = self._fast
+        if fast is None or fast[0] is not self.q:
+            fast = self._fast = _FastForward.build(self.q, self.state_size, self.device)
+        if (
+            fast[1] is not None
+            and type(state) is np.ndarray
+            and state.dtype == np.float32
+            and state.shape == fast[1].shape
+        ):
+            return fast[1](state)
         with torch.no_grad():
             x = torch.as_tensor(state, dtype=torch.float32, device=self.device)
             return int(self.q(x[None]).argmax(dim=1).item())
@@ -205,6 +216,7 @@ class DDQN:
         }
 
     def load_learner_state(self, st: dict) -> None:
+        self._fast = None
         self.q.load_state_dict(st["q"])
         self.q_target.load_state_dict(st["q_target"])
         self.optimizer.load_state_dict(st["optimizer"])
@@ -214,3 +226,55 @@ class DDQN:
         self.torch_gen.set_state(st["torch_rng"])
         self.replay.rng.bit_generator.state = st["replay_rng"]
         self.explore_rng.bit_generator.state = st["explore_rng"]
+
+
+class _FastForward:
+    """Greedy inference of one state through an MLP of Linear and ReLU layers on the CPU,
+    without `nn.Module` dispatch: the same kernels as ``q(x[None])`` (a 2-D Linear with bias
+    is ``addmm(bias, x, weight.t())``), so the same bits and the same argmax, into buffers
+    allocated once. The weights are detached views sharing the parameters' storage, so
+    in-place updates (optimiser steps, ``load_state_dict``) are seen without rebuilding."""
+
+    __slots__ = ("shape", "_x", "_xn", "_layers")
+
+    def __init__(self, linears: list[nn.Linear], state_size: int):
+        self.shape = (state_size,)
+        self._x = torch.zeros((1, state_size), dtype=torch.float32)
+        self._xn = self._x.numpy()
+        layers = []
+        for i, lin in enumerate(linears):
+            out = torch.empty((1, lin.out_features), dtype=torch.float32)
+            layers.append((lin.bias.detach(), lin.weight.detach().t(), out, i < len(linears) - 1))
+        self._layers = tuple(layers)
+
+    @classmethod
+    def build(cls, q: nn.Module, state_size: int, device: torch.device):
+        """(q, the fast path or None where `q` is not such an MLP on the CPU)."""
+        net = getattr(q, "net", None)
+        if type(q) is not QNetwork or not isinstance(net, nn.Sequential) or device.type != "cpu":
+            return (q, None)
+        mods = list(net)
+        linears = mods[0::2]
+        ok = (
+            len(mods) % 2 == 1
+            and all(type(m) is nn.Linear and m.bias is not None for m in linears)
+            and all(type(m) is nn.ReLU for m in mods[1::2])
+            and linears[0].in_features == state_size
+            and all(
+                p.dtype == torch.float32 and p.device.type == "cpu"
+                for m in linears
+                for p in (m.weight, m.bias)
+            )
+        )
+        return (q, cls(linears, state_size) if ok else None)
+
+    def __call__(self, state: np.ndarray) -> int:
+        self._xn[0] = state
+        x = self._x
+        addmm, relu_ = torch.addmm, torch.relu_
+        for bias, wt, out, relu in self._layers:
+            addmm(bias, x, wt, out=out)
+            if relu:
+                relu_(out)
+            x = out
+        return int(x.argmax())

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import operator
 import os
 import platform
 import signal
@@ -39,23 +40,49 @@ import subprocess
 import sys
 import threading
 import time
+import zlib
+from array import array
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 import msgpack
 import numpy as np
+import zstandard
+from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
-from mcap.records import MessageIndex
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
 from mcap.well_known import MessageEncoding, SchemaEncoding
-from mcap.writer import CompressionType, Writer
 
 from skycell.protocol import messages as pm
 from skycell.protocol.accounting import Ledger, wire_bytes
 from skycell.protocol.codec import SCHEMA_VERSION, TAGS
 
 RECORDING_VERSION = 1
-_MSG_HEAD = struct.Struct("<BQHIQQ")  # MCAP Message record: opcode, length, channel, seq, times
+# MCAP records packed here (https://mcap.dev/spec): Message (opcode, length, channel, sequence,
+# log time, publish time), Message Index (opcode, length, channel, records' byte length), Chunk
+# (opcode, length, start, end, uncompressed size and CRC, "zstd", records' byte length)
+_MSG_HEAD = struct.Struct("<BQHIQQ")
+_IDX_HEAD = struct.Struct("<BQHI")
+_CHUNK_HEAD = struct.Struct("<BQQQQII4sQ")
+_MAGIC = b"\x89MCAP0\r\n"
+_LITTLE = sys.byteorder == "little"
+_MAX_PENDING = 4096  # queued message() calls written at once even without a step
+_COUNTERS = ("missed_actions", "stale_actions", "impostor_actions", "duplicate_actions")
+_COUNTER_EVENTS = ("missed_action", "stale_action", "impostor_action", "duplicate_action")
 PROFILE = "skycell"
 
 # ---------------------------------------------------------------------------------------------
@@ -325,8 +352,37 @@ def _plain(o: Any) -> Any:
 # ---------------------------------------------------------------------------------------------
 
 
+class _Chan:
+    """One channel's writing state: id, next sequence number, whether its messages belong to
+    the next world record (observations), and its message index in the chunk in progress
+    (log_time, offset pairs, flat)."""
+
+    __slots__ = ("ahead", "cid", "idx", "seq", "topic")
+
+    def __init__(self, cid: int, topic: str, ahead: int):
+        self.cid = cid
+        self.topic = topic
+        self.seq = 0
+        self.ahead = ahead
+        self.idx = array("Q")
+
+
+def _record(rec: Any) -> bytes:
+    """One MCAP record's bytes (mcap's own serialisation: for the rare records only)."""
+    b = RecordBuilder()
+    rec.write(b)
+    return b.end()
+
+
 class Recorder:
-    """Writes one run to `path` (see the module docstring for the calls and what they add)."""
+    """Writes one run to `path` (see the module docstring for the calls and what they add).
+
+    The MCAP writing is done here rather than by mcap's Writer (about 15 us a message in
+    Python): Message records are packed straight into the chunk buffer, the message index is
+    a flat array('Q') per channel, and `message()` only queues (key, bytes, wall time, world
+    index), drained in one loop before every other write. The rare records (schemas,
+    channels, metadata, attachment, indexes, statistics, footer) are mcap's own classes, so
+    the file is what mcap's Writer would write for the same calls."""
 
     def __init__(
         self,
@@ -338,6 +394,7 @@ class Recorder:
         flush_s: float = 2.0,
         chunk_size: int = 1 << 20,
         dt: float | None = None,
+        level: int = 3,
     ):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -352,39 +409,57 @@ class Recorder:
         self._owner = 0
         self._signalled: int | None = None
         self.closed = False
-        self.counts: dict[str, int] = {}
         self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self._writer.start(profile=PROFILE, library=f"skycell-recorder/{RECORDING_VERSION}")
-        self._chunk_size = chunk_size
-        self._fast = self._fast_path()
+        self._fpos = 0
+        self._chunk_size = int(chunk_size)
+        self._cctx = zstandard.ZstdCompressor(level=level)
+        self._buf = bytearray()  # records of the chunk in progress
+        self._chunk_n = 0
+        self._chunk_t0 = 0
+        self._n_msgs = 0
+        self._t_first = 0
+        self._pending: list[tuple[str, bytes, int, int]] = []  # queued message() calls
         self._pack = msgpack.Packer(use_single_float=True, default=_plain).pack
         self._pack64 = msgpack.Packer(default=_plain).pack
+        self._schemas: list[Schema] = []
         self._schema_ids: dict[str, int] = {}
-        self._channel_ids: dict[str, int] = {}
-        self._raw_ahead: dict[str, int] = {}  # raw topic -> 1 for observations, else 0
+        self._channel_recs: list[Channel] = []
+        self._chans: dict[str, _Chan] = {}  # topic -> state
+        self._chan_list: list[_Chan] = []
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._attachment_indexes: list[AttachmentIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._put(_MAGIC)
+        self._put(_record(Header(PROFILE, f"skycell-recorder/{RECORDING_VERSION}")))
         for name, schema in SCHEMAS.items():
-            self._schema_ids[name] = self._writer.register_schema(
-                name, SchemaEncoding.JSONSchema, json.dumps(schema).encode()
-            )
+            self._register_schema(name, json.dumps(schema).encode())
         for topic, schema_name in CHANNELS.items():
-            self._channel_ids[topic] = self._writer.register_channel(
-                topic,
-                MessageEncoding.MessagePack,
-                self._schema_ids[schema_name],
-                {"kind": "hub"},
-            )
+            self._register_channel(topic, self._schema_ids[schema_name], {"kind": "hub"}, 0)
+        self._ch_world = self._chans["/world"]
+        self._ch_metrics = self._chans["/metrics"]
+        self._ch_events = self._chans["/events"]
         ident = run_identity(self.scenario, **dict(metadata or {}))
         self.identity = ident
-        self._writer.add_metadata("skycell.run", ident)
-        now = time.time_ns()
-        self._writer.add_attachment(
-            now,
-            now,
-            "scenario.json",
-            "application/json",
-            json.dumps(self.scenario, indent=1, default=_plain).encode(),
+        rec = _record(Metadata(name="skycell.run", metadata=ident))
+        self._metadata_indexes.append(
+            MetadataIndex(offset=self._fpos, length=len(rec), name="skycell.run")
         )
+        self._put(rec)
+        now = time.time_ns()
+        data = json.dumps(self.scenario, indent=1, default=_plain).encode()
+        rec = _record(Attachment(now, now, "scenario.json", "application/json", data))
+        self._attachment_indexes.append(
+            AttachmentIndex(
+                offset=self._fpos,
+                length=len(rec),
+                log_time=now,
+                create_time=now,
+                data_size=len(data),
+                name="scenario.json",
+                media_type="application/json",
+            )
+        )
+        self._put(rec)
         self._last_ns = now
         # step state
         self._hub: Any = None
@@ -392,104 +467,221 @@ class Recorder:
         self._step = 0
         self._global = -1  # world records written, across episodes (sim-time axis)
         self._episodes_seen = 0
-        self._prev_alive: np.ndarray | None = None
+        self._prev_alive: list[bool] | None = None
         self._counters_seen: dict[str, int] = {}
+        self._counters_key: tuple[int, ...] = (0, 0, 0, 0)
         self._rejects_seen: dict[tuple[str, str], int] = {}
+        self._rejects_total = 0
         self._tel: dict[tuple[int, int], list[list[int]]] = {}
         self._since_flush = 0
         self._last_flush = time.monotonic()
         self._reset_metrics(0)
         self._event_nolock("run_start", path=str(self.path))
-        self._writer.flush()  # header, schemas, identity and scenario are on disk at once
+        self._flush_nolock()  # header, schemas, identity and scenario are on disk at once
 
-    # -- low level ------------------------------------------------------------------------
-    def _now(self) -> int:
-        t = time.time_ns()
-        if t <= self._last_ns:
-            t = self._last_ns + 1
-        self._last_ns = t
-        return t
+    # -- low level: the MCAP file ---------------------------------------------------------
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages written so far per topic."""
+        with self._lock:
+            self._drain()
+            return {c.topic: c.seq for c in self._chan_list if c.seq}
+
+    def _put(self, data: bytes | bytearray) -> None:
+        self._file.write(data)
+        self._fpos += len(data)
+
+    def _register_schema(self, name: str, data: bytes) -> int:
+        sid = len(self._schemas) + 1
+        rec = Schema(id=sid, data=data, encoding=SchemaEncoding.JSONSchema, name=name)
+        self._schemas.append(rec)
+        self._schema_ids[name] = sid
+        self._buf += _record(rec)  # in the chunk, as mcap's Writer does
+        return sid
+
+    def _register_channel(self, topic: str, sid: int, meta: dict[str, str], ahead: int) -> _Chan:
+        cid = len(self._channel_recs) + 1
+        rec = Channel(
+            id=cid,
+            topic=topic,
+            message_encoding=MessageEncoding.MessagePack,
+            schema_id=sid,
+            metadata=meta,
+        )
+        self._channel_recs.append(rec)
+        self._buf += _record(rec)
+        ch = self._chans[topic] = _Chan(cid, topic, ahead)
+        self._chan_list.append(ch)
+        return ch
 
     def _sim_ns(self) -> int:
         return int(round(max(self._global, 0) * self.dt * 1e9))
 
-    def _write(self, topic: str, data: bytes, sim_ns: int | None = None) -> None:
-        cid = self._channel_ids[topic]
-        seq = self.counts.get(topic, 0)
-        self.counts[topic] = seq + 1
-        self._add(cid, self._now(), data, self._sim_ns() if sim_ns is None else sim_ns, seq)
-
-    def _fast_path(self) -> bool:
-        """mcap 1.6's Writer.add_message costs ~15 us a message in Python; the hub records
-        ~20 messages a step, so `_add` appends the Message record to the writer's chunk itself
-        (the same bytes, index and statistics Writer.add_message would produce)."""
-        w = self._writer
-        try:
-            self._cb = w._Writer__chunk_builder
-            self._stats = w._Writer__statistics
-            self._finalize = w._Writer__finalize_chunk
-            self._cbuf_owner = self._cb.record_writer
-            _ = self._cbuf_owner._buffer.tell
-        except AttributeError:
-            return False
-        return self._cb is not None and Opcode.MESSAGE == 0x05
-
-    def _add(self, cid: int, log_time: int, data: bytes, pub: int, seq: int) -> None:
-        if not self._fast:
-            self._writer.add_message(cid, log_time, data, pub, seq)
-            return
-        cb = self._cb
-        buf = self._cbuf_owner._buffer
-        off = buf.tell()
-        idx = cb.message_indices.get(cid)
-        if idx is None:
-            idx = cb.message_indices[cid] = MessageIndex(channel_id=cid, records=[])
-        idx.records.append((log_time, off))
-        if cb.num_messages == 0:
-            cb.message_start_time = cb.message_end_time = log_time
-        else:
-            if log_time < cb.message_start_time:
-                cb.message_start_time = log_time
-            if log_time > cb.message_end_time:
-                cb.message_end_time = log_time
-        cb.num_messages += 1
-        buf.write(_MSG_HEAD.pack(0x05, 22 + len(data), cid, seq, log_time, pub))
-        buf.write(data)
-        st = self._stats
-        if st.message_count == 0:
-            st.message_start_time = st.message_end_time = log_time
-        else:
-            if log_time < st.message_start_time:
-                st.message_start_time = log_time
-            if log_time > st.message_end_time:
-                st.message_end_time = log_time
-        st.channel_message_counts[cid] += 1
-        st.message_count += 1
-        if off + 31 + len(data) > self._chunk_size:
+    def _write(self, ch: _Chan, data: bytes, sim_ns: int | None = None) -> None:
+        """One message of the hub's own channels, now (queued raw messages first)."""
+        if self._pending:
+            self._drain()
+        t = time.time_ns()
+        if t <= self._last_ns:
+            t = self._last_ns + 1
+        self._last_ns = t
+        buf = self._buf
+        off = len(buf)
+        pub = self._sim_ns() if sim_ns is None else sim_ns
+        buf += _MSG_HEAD.pack(0x05, 22 + len(data), ch.cid, ch.seq, t, pub)
+        buf += data
+        ch.seq += 1
+        ch.idx.append(t)
+        ch.idx.append(off)
+        if self._chunk_n == 0:
+            self._chunk_t0 = t
+            if self._n_msgs == 0:
+                self._t_first = t
+        self._chunk_n += 1
+        self._n_msgs += 1
+        if len(buf) > self._chunk_size:
             self._finalize()
 
-    def _raw_channel(self, key: str) -> str:
-        topic = key
-        if topic not in self._channel_ids:
-            parts = key.split("/")
-            letter = parts[-2] if len(parts) >= 2 and parts[-1].isdigit() else parts[-1]
-            if len(parts) >= 2 and parts[-2] == "w":
-                letter = "w"
-            cls, direction = RAW_KINDS.get(letter, (None, "unknown"))
-            name = f"skycell.protocol.{cls.__name__}" if cls else "skycell.protocol.Any"
-            if name not in self._schema_ids:
-                schema = message_schema(cls) if cls else {"description": "undecoded bytes"}
-                self._schema_ids[name] = self._writer.register_schema(
-                    name, SchemaEncoding.JSONSchema, json.dumps(schema).encode()
-                )
-            meta = {"kind": "raw", "key": key, "direction": direction}
-            if parts[-1].isdigit():
-                meta["agent"] = parts[-1]
-            self._raw_ahead[topic] = 1 if letter == "o" else 0
-            self._channel_ids[topic] = self._writer.register_channel(
-                topic, MessageEncoding.MessagePack, self._schema_ids[name], meta
+    def _drain(self) -> None:
+        """Writes the queued message() calls in one loop (under the lock)."""
+        pending = self._pending
+        n = len(pending)
+        if not n:
+            return
+        chans = self._chans
+        buf = self._buf
+        head = _MSG_HEAD.pack
+        last = self._last_ns
+        dt = self.dt
+        sims: dict[int, int] = {}
+        if self._chunk_n == 0:
+            self._chunk_t0 = max(pending[0][2], last + 1)
+            if self._n_msgs == 0:
+                self._t_first = self._chunk_t0
+        for i in range(n):
+            key, payload, t, g = pending[i]
+            ch = chans.get(key)
+            if ch is None:
+                ch = self._raw_channel(key)
+                buf = self._buf
+            g += ch.ahead
+            pub = sims.get(g)
+            if pub is None:
+                pub = sims[g] = int(round(max(g, 0) * dt * 1e9))
+            if t <= last:
+                t = last + 1
+            last = t
+            off = len(buf)
+            buf += head(0x05, 22 + len(payload), ch.cid, ch.seq, t, pub)
+            buf += payload
+            ch.seq += 1
+            ch.idx.append(t)
+            ch.idx.append(off)
+        del pending[:n]  # what other threads appended meanwhile stays queued
+        self._last_ns = last
+        self._chunk_n += n
+        self._n_msgs += n
+        if len(buf) > self._chunk_size:
+            self._finalize()
+
+    def _finalize(self) -> None:
+        """Compresses the chunk in progress and writes it with its message indexes."""
+        if self._chunk_n == 0:
+            return
+        raw = self._buf
+        comp = self._cctx.compress(raw)
+        start = self._fpos
+        t0, t1 = self._chunk_t0, self._last_ns
+        self._put(
+            _CHUNK_HEAD.pack(
+                0x06, 44 + len(comp), t0, t1, len(raw), zlib.crc32(raw), 4, b"zstd", len(comp)
             )
-        return topic
+        )
+        self._put(comp)
+        chunk_length = self._fpos - start
+        mi_start = self._fpos
+        offsets: dict[int, int] = {}
+        for ch in self._chan_list:
+            idx = ch.idx
+            if idx:
+                if not _LITTLE:
+                    idx.byteswap()
+                offsets[ch.cid] = self._fpos
+                self._put(_IDX_HEAD.pack(0x04, 6 + 8 * len(idx), ch.cid, 8 * len(idx)))
+                self._put(idx.tobytes())
+                ch.idx = array("Q")
+        self._chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=t0,
+                message_end_time=t1,
+                chunk_start_offset=start,
+                chunk_length=chunk_length,
+                message_index_offsets=offsets,
+                message_index_length=self._fpos - mi_start,
+                compression="zstd",
+                compressed_size=len(comp),
+                uncompressed_size=len(raw),
+            )
+        )
+        self._buf = bytearray()
+        self._chunk_n = 0
+
+    def _finish(self) -> None:
+        """The end of the file: last chunk, data end, summary section, footer (as mcap's
+        Writer.finish writes them)."""
+        self._finalize()
+        self._put(_record(DataEnd(0)))
+        summary_start = self._fpos
+        sb = RecordBuilder()
+        offsets: list[SummaryOffset] = []
+        stats = Statistics(
+            message_count=self._n_msgs,
+            schema_count=len(self._schemas),
+            channel_count=len(self._channel_recs),
+            attachment_count=len(self._attachment_indexes),
+            metadata_count=len(self._metadata_indexes),
+            chunk_count=len(self._chunk_indexes),
+            message_start_time=self._t_first if self._n_msgs else 0,
+            message_end_time=self._last_ns if self._n_msgs else 0,
+            channel_message_counts={c.cid: c.seq for c in self._chan_list if c.seq},
+        )
+        for opcode, group in (
+            (Opcode.SCHEMA, self._schemas),
+            (Opcode.CHANNEL, self._channel_recs),
+            (Opcode.STATISTICS, [stats]),
+            (Opcode.CHUNK_INDEX, self._chunk_indexes),
+            (Opcode.ATTACHMENT_INDEX, self._attachment_indexes),
+            (Opcode.METADATA_INDEX, self._metadata_indexes),
+        ):
+            g0 = sb.count
+            for rec in group:
+                rec.write(sb)
+            offsets.append(SummaryOffset(opcode, summary_start + g0, sb.count - g0))
+        offset_start = summary_start + sb.count
+        for o in offsets:
+            o.write(sb)
+        summary = sb.end()
+        crc = zlib.crc32(summary)
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, offset_start), crc)
+        self._put(summary)
+        self._put(_record(Footer(summary_start, offset_start, crc)))
+        self._put(_MAGIC)
+
+    def _raw_channel(self, key: str) -> _Chan:
+        parts = key.split("/")
+        letter = parts[-2] if len(parts) >= 2 and parts[-1].isdigit() else parts[-1]
+        if len(parts) >= 2 and parts[-2] == "w":
+            letter = "w"
+        cls, direction = RAW_KINDS.get(letter, (None, "unknown"))
+        name = f"skycell.protocol.{cls.__name__}" if cls else "skycell.protocol.Any"
+        if name not in self._schema_ids:
+            schema = message_schema(cls) if cls else {"description": "undecoded bytes"}
+            self._register_schema(name, json.dumps(schema).encode())
+        meta = {"kind": "raw", "key": key, "direction": direction}
+        if parts[-1].isdigit():
+            meta["agent"] = parts[-1]
+        # an observation is sent just before the on_step of the step it belongs to
+        return self._register_channel(key, self._schema_ids[name], meta, 1 if letter == "o" else 0)
 
     def _enter(self) -> bool:
         self._lock.acquire()
@@ -508,21 +700,26 @@ class Recorder:
 
     # -- public API -------------------------------------------------------------------------
     def message(self, key: str, payload: bytes, log_time_ns: int | None = None) -> None:
-        """One protocol message the hub sent or received on Zenoh key `key`, byte for byte."""
-        if not self._enter():
+        """One protocol message the hub sent or received on Zenoh key `key`, byte for byte.
+
+        Queued with its wall time and world index (list.append is atomic, so no lock), and
+        written before the next record of any other kind."""
+        if self.closed:
             return
-        try:
-            topic = key if key in self._raw_ahead else self._raw_channel(key)
-            cid = self._channel_ids[topic]
-            seq = self.counts.get(topic, 0)
-            self.counts[topic] = seq + 1
-            t = self._now() if log_time_ns is None else int(log_time_ns)
-            # an observation is sent just before the on_step of the step it belongs to
-            g = self._global + self._raw_ahead[topic]
-            sim = int(round(max(g, 0) * self.dt * 1e9))
-            self._add(cid, t, payload, sim, seq)
-        finally:
-            self._leave()
+        self._pending.append(
+            (
+                key,
+                payload,
+                time.time_ns() if log_time_ns is None else int(log_time_ns),
+                self._global,
+            )
+        )
+        if len(self._pending) >= _MAX_PENDING:  # no step for a long while: write them now
+            if self._enter():
+                try:
+                    self._drain()
+                finally:
+                    self._leave()
 
     def telemetry(
         self,
@@ -572,7 +769,7 @@ class Recorder:
         if not self._enter():
             return
         try:
-            self._write("/summary", self._pack64(dict(summary)))
+            self._write(self._chans["/summary"], self._pack64(dict(summary)))
         finally:
             self._leave()
 
@@ -593,13 +790,16 @@ class Recorder:
             self._busy = True
             self._owner = threading.get_ident()
             try:
+                self._drain()
                 self._catch_up(self._hub)
                 self._flush_telemetry(None)
                 if summary is not None:
-                    self._write("/summary", self._pack64(dict(summary)))
+                    self._write(self._chans["/summary"], self._pack64(dict(summary)))
                 reason = "signal" if self._signalled is not None else "closed"
-                self._event_nolock("run_end", reason=reason, counts=dict(self.counts))
-                self._writer.finish()
+                self._event_nolock("run_end", reason=reason, counts=self.counts)
+                self.closed = True  # message() drops from here on
+                self._drain()
+                self._finish()
                 self._file.flush()
                 os.fsync(self._file.fileno())
             finally:
@@ -668,7 +868,7 @@ class Recorder:
     def _event_nolock(self, kind: str, **fields: Any) -> None:
         rec = {"kind": kind, "episode": self._episode, "step": self._step, "wall_time": time.time()}
         rec.update(fields)
-        self._write("/events", self._pack64(rec))
+        self._write(self._ch_events, self._pack64(rec))
 
     def _reset_metrics(self, n_users: int) -> None:
         self._m_steps = 0
@@ -677,7 +877,8 @@ class Recorder:
         self._m_cov = 0.0
         self._m_load = 0.0
         self._m_deaths = 0
-        self._m_connected = np.zeros(n_users, dtype=np.int64)
+        # steps each user was connected; float64 holds the counts exactly (Jain's sums too)
+        self._m_connected = np.zeros(n_users, dtype=np.float64)
 
     def _catch_up(self, hub: Any) -> None:
         """Counter deltas since the last step (missed deadlines, rejects) and finished
@@ -685,19 +886,23 @@ class Recorder:
         if hub is None:
             return
         c = hub.counters
-        for name, kind in (
-            ("missed_actions", "missed_action"),
-            ("stale_actions", "stale_action"),
-            ("impostor_actions", "impostor_action"),
-            ("duplicate_actions", "duplicate_action"),
-        ):
-            now = int(getattr(c, name, 0))
-            seen = self._counters_seen.get(name, 0)
-            if now > seen:
-                self._event_nolock(kind, count=now - seen, total=now)
-                self._counters_seen[name] = now
+        key = (
+            getattr(c, "missed_actions", 0),
+            getattr(c, "stale_actions", 0),
+            getattr(c, "impostor_actions", 0),
+            getattr(c, "duplicate_actions", 0),
+        )
+        if key != self._counters_key:
+            self._counters_key = key
+            for name, kind, now in zip(_COUNTERS, _COUNTER_EVENTS, key, strict=True):
+                now = int(now)
+                seen = self._counters_seen.get(name, 0)
+                if now > seen:
+                    self._event_nolock(kind, count=now - seen, total=now)
+                    self._counters_seen[name] = now
         rejects = getattr(hub, "rejects", None)
-        if rejects is not None:
+        if rejects is not None and getattr(rejects, "total", None) != self._rejects_total:
+            self._rejects_total = getattr(rejects, "total", None)
             counts = rejects.counts()
             if counts != self._rejects_seen:
                 new = {
@@ -710,13 +915,13 @@ class Recorder:
                         "rejected", count=sum(new.values()), by_reason=new, total=int(rejects.total)
                     )
                 self._rejects_seen = dict(counts)
-        summaries = getattr(c, "episode_summaries", [])
+        summaries = getattr(c, "episode_summaries", ())
         while self._episodes_seen < len(summaries):
             ep = self._episodes_seen
             figs = {
                 k: _plain(v) if not isinstance(v, float) else v for k, v in summaries[ep].items()
             }
-            self._write("/episode", self._pack64({"episode": ep, **figs}))
+            self._write(self._chans["/episode"], self._pack64({"episode": ep, **figs}))
             self._event_nolock("episode_end", ended=ep, **figs)
             self._episodes_seen += 1
 
@@ -724,6 +929,7 @@ class Recorder:
         if not self._tel:
             return
         done = sorted(k for k in self._tel if before is None or k < before)
+        ch = self._chans["/telemetry"]
         for ep, st in done:
             links = self._tel.pop((ep, st))
             payload = sum(r[2] for r in links)
@@ -737,54 +943,70 @@ class Recorder:
                 "wire_bits": 8 * wire,
             }
             sim = self._sim_ns() - int(round(max(0, self._step - st) * self.dt * 1e9))
-            self._write("/telemetry", self._pack(rec), max(sim, 0))
+            self._write(ch, self._pack(rec), max(sim, 0))
 
     def _on_step(self, hub: Any, info: Any) -> None:
+        if self._pending:
+            self._drain()  # this step's observations (and the last step's actions)
         self._hub = hub
         episode = int(getattr(hub, "episode", 0))
         step = int(info.step)
         self._global += 1
         self._catch_up(hub)
-        self._flush_telemetry((episode, step))
+        if self._tel:
+            self._flush_telemetry((episode, step))
+        serving = info.serving[0]
         if episode != self._episode:
             self._episode, self._step = episode, step
-            self._reset_metrics(int(info.serving.shape[-1]))
+            self._reset_metrics(int(serving.shape[-1]))
             self._prev_alive = None
             self._event_nolock(
-                "episode_start", uavs=int(info.pos.shape[1]), users=int(info.serving.shape[-1])
+                "episode_start", uavs=int(info.pos.shape[1]), users=int(serving.shape[-1])
             )
         self._episode, self._step = episode, step
-        pos = info.pos[0]
-        alive = info.alive[0]
-        serving = info.serving[0]
-        nb = info.neighbours[0]
+        # each array once to Python lists: the world record and the metrics share them
+        alive = info.alive[0].tolist()
+        score = info.score[0].tolist()
+        rate = info.rate[0].tolist()
+        energy = info.energy[0].tolist()
+        energy_used = info.energy_used[0].tolist()
         t = step * self.dt
-        world = {
-            "episode": episode,
-            "step": step,
-            "t": t,
-            "pos": pos.tolist(),
-            "alive": alive.tolist(),
-            "executed": info.executed[0].tolist(),
-            "score": info.score[0].tolist(),
-            "rate": info.rate[0].tolist(),
-            "energy": info.energy[0].tolist(),
-            "energy_used": info.energy_used[0].tolist(),
-            "energy_left": info.energy_left[0].tolist(),
-            "neighbours": nb.tolist(),
-            "user_pos": info.user_pos[0].astype("<f4").tobytes(),
-            "serving": serving.astype("<i2").tobytes(),
-        }
-        self._write("/world", self._pack(world))
-        died = info.died[0] if getattr(info, "died", None) is not None else None
-        if died is None and self._prev_alive is not None:
-            died = self._prev_alive & ~alive
-        if died is not None and died.any():
-            for j in np.flatnonzero(died):
-                self._event_nolock("death", agent=int(j), energy_used=float(info.energy_used[0, j]))
-        self._prev_alive = alive.copy()
+        self._write(
+            self._ch_world,
+            self._pack(
+                {
+                    "episode": episode,
+                    "step": step,
+                    "t": t,
+                    "pos": info.pos[0].tolist(),
+                    "alive": alive,
+                    "executed": info.executed[0].tolist(),
+                    "score": score,
+                    "rate": rate,
+                    "energy": energy,
+                    "energy_used": energy_used,
+                    "energy_left": info.energy_left[0].tolist(),
+                    "neighbours": info.neighbours[0].tolist(),
+                    "user_pos": memoryview(info.user_pos[0].astype("<f4")),
+                    "serving": memoryview(serving.astype("<i2")),
+                }
+            ),
+        )
+        died_arr = getattr(info, "died", None)
+        if died_arr is not None:
+            died = died_arr[0].tolist()
+        elif self._prev_alive is not None:
+            died = [p and not a for p, a in zip(self._prev_alive, alive, strict=True)]
+        else:
+            died = None
+        n_died = died.count(True) if died is not None else 0
+        if n_died:
+            for j, d in enumerate(died):
+                if d:
+                    self._event_nolock("death", agent=j, energy_used=energy_used[j])
+        self._prev_alive = alive
         if step >= 1:
-            self._metrics(info, episode, step, t, alive, serving, died)
+            self._metrics(info, episode, step, t, alive, score, rate, energy, serving, n_died)
         self._since_flush += 1
         if (
             self._since_flush >= self.flush_steps
@@ -792,22 +1014,30 @@ class Recorder:
         ):
             self._flush_nolock()
 
-    def _metrics(self, info, episode, step, t, alive, serving, died) -> None:
-        bits = float(info.rate[0].sum()) * self.dt
-        energy = float(info.energy[0].sum())
-        connected = serving >= 0
+    def _metrics(self, info, episode, step, t, alive, score, rate, energy, serving, n_died):
+        """One /metrics record, from the lists the world record was made of (Python sums
+        over U numbers cost less than numpy calls) and the world's own coverage."""
+        bits = sum(rate) * self.dt
+        energy_j = sum(energy)
         cov = float(info.coverage[0])
-        load = _jain(info.score[0][alive].astype(np.float64))
+        n_alive = alive.count(True)
+        live = (
+            score if n_alive == len(score) else [s for s, a in zip(score, alive, strict=True) if a]
+        )
+        s2 = len(live) * sum(map(operator.mul, live, live))  # Jain, exact on integers
+        load = sum(live) ** 2 / s2 if s2 > 0 else 0.0
         self._m_steps += 1
         self._m_bits += bits
-        self._m_energy += energy
+        self._m_energy += energy_j
         self._m_cov += cov
         self._m_load += load
-        if died is not None:
-            self._m_deaths += int(np.count_nonzero(died))
-        if self._m_connected.shape != connected.shape:
-            self._m_connected = np.zeros(connected.shape, dtype=np.int64)
-        self._m_connected += connected
+        self._m_deaths += n_died
+        m = self._m_connected
+        if m.shape != serving.shape:
+            m = self._m_connected = np.zeros(serving.shape, dtype=np.float64)
+        np.add(m, serving >= 0, out=m)
+        d = m.size * float(m @ m)  # Jain is scale-free: counts, not fractions of steps
+        fu = float(m.sum()) ** 2 / d if d > 0 else 0.0
         n = self._m_steps
         rec = {
             "episode": episode,
@@ -816,20 +1046,22 @@ class Recorder:
             "coverage_pct": 100.0 * cov,
             "coverage_pct_mean": 100.0 * self._m_cov / n,
             "bits": bits,
-            "energy_j": energy,
-            "ee": bits / energy if energy > 0 else 0.0,
+            "energy_j": energy_j,
+            "ee": bits / energy_j if energy_j > 0 else 0.0,
             "bits_total": self._m_bits,
             "energy_total_j": self._m_energy,
             "ee_total": self._m_bits / self._m_energy if self._m_energy > 0 else 0.0,
-            "fairness_users": _jain(self._m_connected / n),
+            "fairness_users": fu,
             "fairness_load": load,
             "fairness_load_mean": self._m_load / n,
-            "alive": int(np.count_nonzero(alive)),
+            "alive": n_alive,
             "deaths": self._m_deaths,
         }
-        self._write("/metrics", self._pack64(rec))
+        self._write(self._ch_metrics, self._pack64(rec))
 
     def _flush_nolock(self) -> None:
-        self._writer.flush()
+        self._drain()
+        self._finalize()
+        self._file.flush()
         self._since_flush = 0
         self._last_flush = time.monotonic()

@@ -191,3 +191,40 @@ def test_config_dataclass_fields_cover_table3():
         (128, 64), 1e-4, 0.95, 10_000, 1024, 100,
     )  # fmt: skip
     assert d.learning_starts == d.batch_size and d.eps_start == 1.0 and d.eps_end == 0.01
+
+
+def _module_greedy(agent: DDQN, state: np.ndarray) -> tuple[int, torch.Tensor]:
+    with torch.no_grad():
+        q = agent.q(torch.as_tensor(state, dtype=torch.float32)[None])
+    return int(q.argmax(dim=1).item()), q
+
+
+@pytest.mark.parametrize("hidden", [(128, 64), (16,), (8, 8, 8)])
+def test_greedy_fast_path_matches_module_forward_bit_for_bit(hidden):
+    from skycell.agent.ddqn import _FastForward
+
+    agent = DDQN(23, 7, small(hidden=hidden), seed=5)
+    rng = np.random.default_rng(1)
+    states = (rng.random((300, 23)) * 3 - 1).astype(np.float32)
+    states[:20] = 0.0  # all-equal Q rows: ties break on the first index, as argmax does
+    for s in states:
+        assert agent.greedy(s) == _module_greedy(agent, s)[0]
+    fast = agent._fast[1]
+    assert isinstance(fast, _FastForward)
+    # the very Q values, not only the argmax
+    for s in states[:50]:
+        fast(s)
+        assert torch.equal(fast._layers[-1][2], _module_greedy(agent, s)[1])
+    # in-place weight updates (gradient steps, load_state_dict) are seen without a rebuild
+    for i in range(40):
+        agent.observe(states[i], i % 7, float(i % 3), states[i + 1], False)
+    other = DDQN(23, 7, small(hidden=hidden), seed=9)
+    for step in range(2):
+        for s in states[100:160]:
+            assert agent.greedy(s) == _module_greedy(agent, s)[0]
+        agent.load_learner_state(other.learner_state())
+    assert agent.grad_steps > 0
+    # other inputs (float64, a batch row view of another shape) take the module path
+    s64 = states[0].astype(np.float64)
+    assert agent.greedy(s64) == _module_greedy(agent, s64)[0]
+    assert agent.greedy(list(states[1])) == _module_greedy(agent, states[1])[0]

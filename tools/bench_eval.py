@@ -42,7 +42,7 @@ def _measure(runs: int, steps: int, method: str) -> dict:
 def run(quick: bool = False) -> str:
     runs, steps = (200, 100) if quick else (2000, 1500)
     rows = []
-    for method in ("cmad", "mad", "random"):
+    for method in ("cmad", "random"):
         m = _measure(runs, steps, method)
         rows.append(
             f"| {method} | {runs} x {steps} | {m['wall_s']:.1f} | {m['rate']:,.0f} | "

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import skycell.scenarios
 from skycell.agent.config import AgentConfig
 from skycell.hub.config import WorldConfig
 from skycell.protocol.config import (
@@ -31,7 +32,9 @@ from skycell.protocol.config import (
 )
 from skycell.protocol.swarm import SwarmConfig
 
-SCENARIO_DIR = Path(__file__).resolve().parents[1] / "scenarios"
+# scenarios/ is installed as the package skycell.scenarios (package data), so a name
+# resolves the same in a clone and in an installed copy such as the Docker image
+SCENARIO_DIR = Path(skycell.scenarios.__file__).resolve().parent
 Method = Literal["cmad", "mad", "maddpg", "random", "hover"]
 _WORLD_KEYS = {f.name for f in dataclasses.fields(WorldConfig)}
 _AGENT_KEYS = {f.name for f in dataclasses.fields(AgentConfig)}
