@@ -18,9 +18,14 @@ All messages are msgpack (`MessageEncoding.MessagePack`) with a JSON Schema per 
 are zstd-compressed. The scenario is the attachment `scenario.json`, the run's identity the
 metadata record `skycell.run`.
 
-Crash safety: the chunk in progress is finished and the file flushed every `flush_steps`
-steps or `flush_s` seconds, so a SIGKILLed hub leaves a file whose every finished chunk is
-readable (tools/mcap_read.py; `rerun mcap check --recover`). A signal arriving in the middle of
+Crash safety: the chunk in progress is finished every `flush_steps` steps or `flush_s`
+seconds and handed to the writer thread, which compresses it, writes it and flushes the file,
+so a SIGKILLed hub leaves a file whose every written chunk is readable (tools/mcap_read.py;
+`rerun mcap check --recover`).
+
+Cost: `message()` only queues; the queue is written in one loop before the next record of any
+other kind, and the world record and metrics are built from one list per StepInfo array
+(tools/bench_record.py measures what it all costs the swarm). A signal arriving in the middle of
 a write is acted on once that write is done, so the file is never closed half-way through a
 record.
 
@@ -34,6 +39,7 @@ import json
 import operator
 import os
 import platform
+import queue
 import signal
 import struct
 import subprocess
@@ -78,6 +84,7 @@ RECORDING_VERSION = 1
 _MSG_HEAD = struct.Struct("<BQHIQQ")
 _IDX_HEAD = struct.Struct("<BQHI")
 _CHUNK_HEAD = struct.Struct("<BQQQQII4sQ")
+_OP_MESSAGE, _OP_CHUNK, _OP_MESSAGE_INDEX = Opcode.MESSAGE, Opcode.CHUNK, Opcode.MESSAGE_INDEX
 _MAGIC = b"\x89MCAP0\r\n"
 _LITTLE = sys.byteorder == "little"
 _MAX_PENDING = 4096  # queued message() calls written at once even without a step
@@ -395,6 +402,7 @@ class Recorder:
         chunk_size: int = 1 << 20,
         dt: float | None = None,
         level: int = 3,
+        threaded: bool = True,
     ):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -429,6 +437,8 @@ class Recorder:
         self._chunk_indexes: list[ChunkIndex] = []
         self._attachment_indexes: list[AttachmentIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
+        self._jobs: queue.Queue | None = None  # chunks for the writer thread
+        self._writer_error: BaseException | None = None
         self._put(_MAGIC)
         self._put(_record(Header(PROFILE, f"skycell-recorder/{RECORDING_VERSION}")))
         for name, schema in SCHEMAS.items():
@@ -478,6 +488,13 @@ class Recorder:
         self._reset_metrics(0)
         self._event_nolock("run_start", path=str(self.path))
         self._flush_nolock()  # header, schemas, identity and scenario are on disk at once
+        # from here on the file is written by one thread only, the writer
+        self._jobs = queue.Queue() if threaded else None
+        if self._jobs is not None:
+            self._thread = threading.Thread(
+                target=self._writer_loop, name="skycell-recorder-writer", daemon=True
+            )
+            self._thread.start()
 
     # -- low level: the MCAP file ---------------------------------------------------------
     @property
@@ -528,7 +545,7 @@ class Recorder:
         buf = self._buf
         off = len(buf)
         pub = self._sim_ns() if sim_ns is None else sim_ns
-        buf += _MSG_HEAD.pack(0x05, 22 + len(data), ch.cid, ch.seq, t, pub)
+        buf += _MSG_HEAD.pack(_OP_MESSAGE, 22 + len(data), ch.cid, ch.seq, t, pub)
         buf += data
         ch.seq += 1
         ch.idx.append(t)
@@ -572,7 +589,7 @@ class Recorder:
                 t = last + 1
             last = t
             off = len(buf)
-            buf += head(0x05, 22 + len(payload), ch.cid, ch.seq, t, pub)
+            buf += head(_OP_MESSAGE, 22 + len(payload), ch.cid, ch.seq, t, pub)
             buf += payload
             ch.seq += 1
             ch.idx.append(t)
@@ -584,32 +601,71 @@ class Recorder:
         if len(buf) > self._chunk_size:
             self._finalize()
 
-    def _finalize(self) -> None:
-        """Compresses the chunk in progress and writes it with its message indexes."""
-        if self._chunk_n == 0:
-            return
-        raw = self._buf
+    def _finalize(self, wait: bool = False) -> None:
+        """Hands the chunk in progress (with its message indexes) to the writer thread, which
+        compresses and writes it: zstd and the file write release the GIL, so the swarm goes
+        on meanwhile. `wait`: return once it is written and flushed to the OS."""
+        if self._chunk_n:
+            idx = []
+            for ch in self._chan_list:
+                if ch.idx:
+                    idx.append((ch.cid, ch.idx))
+                    ch.idx = array("Q")
+            job = (self._buf, self._chunk_t0, self._last_ns, idx)
+            self._buf = bytearray()
+            self._chunk_n = 0
+            if self._jobs is None:
+                self._write_chunk(job)
+            else:
+                self._jobs.put(job)
+        if wait:
+            self._wait_writer()
+
+    def _wait_writer(self) -> None:
+        if self._jobs is not None:
+            self._jobs.join()
+        if self._writer_error is not None:
+            err, self._writer_error = self._writer_error, None
+            raise OSError(f"recorder: writing {self.path} failed") from err
+        self._file.flush()
+
+    def _writer_loop(self) -> None:
+        jobs = self._jobs
+        assert jobs is not None
+        while True:
+            job = jobs.get()
+            try:
+                if job is None:
+                    return
+                if self._writer_error is None:
+                    self._write_chunk(job)
+                    if jobs.empty():
+                        self._file.flush()  # each chunk reaches the OS as soon as it is done
+            except BaseException as exc:  # noqa: BLE001 - reported by the next flush/close
+                self._writer_error = exc
+            finally:
+                jobs.task_done()
+
+    def _write_chunk(self, job: tuple[bytearray, int, int, list[tuple[int, array]]]) -> None:
+        """Compresses one chunk and writes it and its message indexes (writer thread)."""
+        raw, t0, t1, idx = job
         comp = self._cctx.compress(raw)
         start = self._fpos
-        t0, t1 = self._chunk_t0, self._last_ns
         self._put(
             _CHUNK_HEAD.pack(
-                0x06, 44 + len(comp), t0, t1, len(raw), zlib.crc32(raw), 4, b"zstd", len(comp)
+                _OP_CHUNK, 44 + len(comp), t0, t1, len(raw), zlib.crc32(raw), 4, b"zstd", len(comp)
             )
         )
         self._put(comp)
         chunk_length = self._fpos - start
         mi_start = self._fpos
         offsets: dict[int, int] = {}
-        for ch in self._chan_list:
-            idx = ch.idx
-            if idx:
-                if not _LITTLE:
-                    idx.byteswap()
-                offsets[ch.cid] = self._fpos
-                self._put(_IDX_HEAD.pack(0x04, 6 + 8 * len(idx), ch.cid, 8 * len(idx)))
-                self._put(idx.tobytes())
-                ch.idx = array("Q")
+        for cid, pairs in idx:
+            if not _LITTLE:
+                pairs.byteswap()
+            offsets[cid] = self._fpos
+            self._put(_IDX_HEAD.pack(_OP_MESSAGE_INDEX, 6 + 8 * len(pairs), cid, 8 * len(pairs)))
+            self._put(pairs.tobytes())
         self._chunk_indexes.append(
             ChunkIndex(
                 message_start_time=t0,
@@ -623,13 +679,15 @@ class Recorder:
                 uncompressed_size=len(raw),
             )
         )
-        self._buf = bytearray()
-        self._chunk_n = 0
 
     def _finish(self) -> None:
         """The end of the file: last chunk, data end, summary section, footer (as mcap's
         Writer.finish writes them)."""
-        self._finalize()
+        self._finalize(wait=True)
+        if self._jobs is not None:
+            self._jobs.put(None)
+            self._thread.join()
+            self._jobs = None
         self._put(_record(DataEnd(0)))
         summary_start = self._fpos
         sb = RecordBuilder()
@@ -803,6 +861,10 @@ class Recorder:
                 self._file.flush()
                 os.fsync(self._file.fileno())
             finally:
+                if self._jobs is not None:  # closing after a failure: stop the writer first
+                    self._jobs.put(None)
+                    self._thread.join(timeout=10)
+                    self._jobs = None
                 self._file.close()
                 self.closed = True
                 self._busy = False
@@ -1012,7 +1074,7 @@ class Recorder:
             self._since_flush >= self.flush_steps
             or time.monotonic() - self._last_flush >= self.flush_s
         ):
-            self._flush_nolock()
+            self._flush_nolock(wait=False)  # the writer thread flushes when it is done
 
     def _metrics(self, info, episode, step, t, alive, score, rate, energy, serving, n_died):
         """One /metrics record, from the lists the world record was made of (Python sums
@@ -1059,9 +1121,8 @@ class Recorder:
         }
         self._write(self._ch_metrics, self._pack64(rec))
 
-    def _flush_nolock(self) -> None:
+    def _flush_nolock(self, wait: bool = True) -> None:
         self._drain()
-        self._finalize()
-        self._file.flush()
+        self._finalize(wait)
         self._since_flush = 0
         self._last_flush = time.monotonic()

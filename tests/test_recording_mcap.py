@@ -218,3 +218,31 @@ def test_sigterm_finishes_the_file(tmp_path):
         timeout=60,
     )
     assert check.returncode == 0 and "Error" not in check.stdout + check.stderr
+
+
+def test_mcap_library_reads_it_through_the_summary_and_indexes(cmad_run):
+    """The recorder writes its MCAP records itself: mcap's own seeking reader (summary,
+    chunk indexes, message indexes) must see every message the streaming reader sees."""
+    from mcap.reader import make_reader
+    from mcap.stream_reader import StreamReader
+
+    path = cmad_run[2]
+    ours = open_recording(path).counts()
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.chunk_indexes
+        stats = summary.statistics
+        assert stats.message_count == sum(ours.values())
+        assert {summary.channels[c].topic: n for c, n in stats.channel_message_counts.items()} == (
+            ours
+        )
+        seen: Counter[str] = Counter(ch.topic for _, ch, _ in reader.iter_messages())
+        assert dict(seen) == ours
+        times = [m.log_time for _, _, m in reader.iter_messages(log_time_order=False)]
+        assert times == sorted(times) and len(set(times)) == len(times)  # strictly increasing
+        for ci in summary.chunk_indexes:  # every channel's message index is where it says
+            assert ci.compression == "zstd" and ci.message_index_offsets
+    with open(path, "rb") as f:  # every record parses, message indexes included
+        kinds = Counter(type(r).__name__ for r in StreamReader(f, emit_chunks=True).records)
+    assert kinds["MessageIndex"] >= kinds["Chunk"] > 1 and kinds["Footer"] == 1

@@ -1,16 +1,33 @@
 """Benchmark of recording and replay (a section of `make bench`).
 
-1. What recording costs the in-process swarm: steps per second of 8 random agents with and
-   without the MCAP Recorder, runs interleaved and repeated, best of each (target <= 10 %).
-2. Replay conversion (`skycell replay --save`) of a 1500-step, 8-UAV, 400-user episode.
-3. File size per step.
+1. What recording costs the in-process swarm (8 random agents, 400 users): steps per second
+   with and without the MCAP Recorder. The machine is shared and noisy, so runs are
+   interleaved (the order rotates each repeat), each recording run is paired with the
+   no-recording run next to it, and the figure is the median over repeats of the paired
+   slowdown. Beside it, the recorder's own time per step, measured directly (the time spent
+   inside its calls: message, on_step, event, telemetry) and as a share of the step time
+   without recording: the less noisy of the two figures. Target: <= 10 %.
+2. File size per step, read-back time and replay conversion (`skycell replay --save`) of a
+   1500-step, 8-UAV, 400-user episode.
+
+    python -m skycell.tools.bench_record [--quick] [--reps N] [--steps N]
+        [--baseline OLD_recorder.py]    # also run another Recorder, side by side
+
+`--baseline` loads a Recorder class from a file (`git show HEAD:hub/recorder.py > old.py`)
+and runs it interleaved with the current one, so a change is judged in one run.
 """
 
 from __future__ import annotations
 
+import argparse
+import importlib.util
+import statistics
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
+
+from skycell.hub.recorder import Recorder
 
 
 def _scenario(method: str, steps: int, agents: int = 8):
@@ -21,76 +38,201 @@ def _scenario(method: str, steps: int, agents: int = 8):
     )
 
 
-def _rate(scenario, log: Path | None) -> tuple[float, float]:
-    from skycell.tools.up import run_up
+def load_recorder(path: str | Path) -> type:
+    """The Recorder class of another hub/recorder.py (a baseline to compare against)."""
+    spec = importlib.util.spec_from_file_location(f"baseline_recorder_{abs(hash(path))}", path)
+    mod = importlib.util.module_from_spec(spec)
+    assert spec.loader is not None
+    spec.loader.exec_module(mod)
+    return mod.Recorder
 
-    out = run_up(
-        scenario, transport="local", progress=False, log=str(log) if log is not None else None
-    )
-    return out["steps_per_second"], out["wall_s"]
+
+def timed(cls: type) -> type:
+    """`cls` with the time spent inside its hub-facing calls summed in `.busy_s`."""
+    clock = time.perf_counter
+
+    class Timed(cls):  # type: ignore[misc, valid-type]
+        busy_s = 0.0
+
+        def message(self, *a: Any, **k: Any) -> None:
+            t0 = clock()
+            super().message(*a, **k)
+            self.busy_s += clock() - t0
+
+        def on_step(self, *a: Any, **k: Any) -> None:
+            t0 = clock()
+            super().on_step(*a, **k)
+            self.busy_s += clock() - t0
+
+        def event(self, *a: Any, **k: Any) -> None:
+            t0 = clock()
+            super().event(*a, **k)
+            self.busy_s += clock() - t0
+
+        def telemetry(self, *a: Any, **k: Any) -> None:
+            t0 = clock()
+            super().telemetry(*a, **k)
+            self.busy_s += clock() - t0
+
+    Timed.__name__ = f"Timed{cls.__name__}"
+    return Timed
 
 
-def run(quick: bool = False) -> str:
+def one_run(scenario, cls: type | None, path: Path | None) -> dict[str, float]:
+    """One in-process run (the way `skycell up --transport local` runs it); steps/s from the
+    swarm's own clock, recorder busy time, close time and file size."""
+    from skycell.tools.local_swarm import run_local
+
+    rec = None
+    if cls is not None:
+        rec = timed(cls)(path, scenario.to_dict(), {"transport": "local"}, dt=scenario.world.dt)
+    run = run_local(scenario, recorder=rec)
+    steps = run.hub.counters.world_steps
+    records = steps + run.hub.counters.episodes_done  # on_step calls: resets included
+    out = {"rate": steps / run.wall_s, "step_us": 1e6 * run.wall_s / records}
+    if rec is not None:
+        t0 = time.perf_counter()
+        rec.close({"bench": True})
+        out["close_ms"] = 1e3 * (time.perf_counter() - t0)
+        out["rec_us"] = 1e6 * rec.busy_s / records
+        out["bytes_per_step"] = path.stat().st_size / records
+    return out
+
+
+def compare(
+    scenario, variants: dict[str, type | None], reps: int, tmp: Path
+) -> dict[str, dict[str, Any]]:
+    """Interleaved runs of every variant (None: no recording), `reps` times, the order
+    rotated each time; per variant the median figures and the median paired slowdown."""
+    names = list(variants)
+    one_run(scenario, None, None)  # warm-up: imports, caches
+    runs: dict[str, list[dict[str, float]]] = {n: [] for n in names}
+    for r in range(reps):
+        order = names[r % len(names) :] + names[: r % len(names)]
+        for name in order:
+            cls = variants[name]
+            runs[name].append(one_run(scenario, cls, tmp / f"{name}-{r}.mcap" if cls else None))
+    off = runs[names[0]]
+    out: dict[str, dict[str, Any]] = {}
+    for name in names:
+        rs = runs[name]
+        row: dict[str, Any] = {
+            "rate": statistics.median(x["rate"] for x in rs),
+            "step_us": statistics.median(x["step_us"] for x in rs),
+        }
+        if variants[name] is not None:
+            paired = [100.0 * (o["rate"] / x["rate"] - 1.0) for o, x in zip(off, rs, strict=True)]
+            row["slowdown_pct"] = statistics.median(paired)
+            row["slowdown_range"] = (min(paired), max(paired))
+            row["rec_us"] = statistics.median(x["rec_us"] for x in rs)
+            # the recorder's own time against the step without it (a direct, quieter figure)
+            row["rec_share_pct"] = (
+                100.0 * row["rec_us"] / statistics.median(o["step_us"] for o in off)
+            )
+            row["close_ms"] = statistics.median(x["close_ms"] for x in rs)
+            row["bytes_per_step"] = statistics.median(x["bytes_per_step"] for x in rs)
+        out[name] = row
+    return out
+
+
+def replay_figures(scenario, cls: type, tmp: Path, name: str) -> dict[str, float]:
     from skycell.tools.mcap_read import open_recording
     from skycell.tools.replay import save_rrd
 
-    tmp = Path(tempfile.mkdtemp(prefix="skycell-bench-record-"))
-    lines = ["## Recording and replay", ""]
-    steps = 300 if quick else 1500
-    reps = 3 if quick else 5
-    rows = []
-    for method in ("random",) if quick else ("random", "cmad"):
-        sc = _scenario(method, steps if method == "random" else max(steps // 5, 100))
-        _rate(sc, None)  # warm-up: imports, caches
-        off, on = [], []
-        for r in range(reps):
-            off.append(_rate(sc, None)[0])
-            on.append(_rate(sc, tmp / f"{method}-{r}.mcap")[0])
-        best_off, best_on = max(off), max(on)
-        slow = 100.0 * (best_off / best_on - 1.0)
-        rows.append(
-            f"| {method} | {sc.world.steps} | {best_off:,.0f} | {best_on:,.0f} | {slow:+.1f} % |"
-        )
-    lines += [
-        "Steps per second of the in-process swarm (8 agents, 400 users), best of "
-        f"{reps} interleaved runs each; target: recording costs <= 10 %.",
-        "",
-        "| method | steps | no recording | recording | slowdown |",
-        "| --- | ---: | ---: | ---: | ---: |",
-        *rows,
-        "",
-    ]
-    # replay conversion of a paper-sized episode
-    ep = _scenario("random", 1500)
-    mcap = tmp / "episode.mcap"
-    _rate(ep, mcap)
+    mcap = tmp / f"episode-{name}.mcap"
+    one_run(scenario, cls, mcap)
     size = mcap.stat().st_size
     rec = open_recording(mcap)
-    counts = rec.counts()
-    n_world = counts.get("/world", 0)
-    t0 = time.perf_counter()
-    stats = save_rrd(mcap, tmp / "episode.rrd")
-    conv = time.perf_counter() - t0
-    rrd_size = (tmp / "episode.rrd").stat().st_size
     t0 = time.perf_counter()
     n = sum(1 for _ in rec.messages())
     read = time.perf_counter() - t0
+    n_world = sum(1 for _ in rec.messages(["/world"]))
+    rrd = tmp / f"episode-{name}.rrd"
+    t0 = time.perf_counter()
+    stats = save_rrd(mcap, rrd)
+    conv = time.perf_counter() - t0
+    return {
+        "size": size,
+        "messages": n,
+        "per_step": size / max(n_world, 1),
+        "read_s": read,
+        "convert_s": conv,
+        "steps": stats["steps"],
+        "rrd": rrd.stat().st_size,
+    }
+
+
+def run(
+    quick: bool = False,
+    baseline: str | Path | None = None,
+    reps: int | None = None,
+    steps: int | None = None,
+) -> str:
+    tmp = Path(tempfile.mkdtemp(prefix="skycell-bench-record-"))
+    steps = steps or (300 if quick else 1500)
+    reps = reps or (3 if quick else 7)
+    variants: dict[str, type | None] = {"no recording": None, "recording": Recorder}
+    if baseline is not None:
+        variants["baseline recording"] = load_recorder(baseline)
+    lines = ["## Recording and replay", ""]
+    rows = []
+    for method in ("random",) if quick else ("random", "cmad"):
+        sc = _scenario(method, steps if method == "random" else max(steps // 5, 100))
+        res = compare(sc, variants, reps, tmp)
+        for name, r in res.items():
+            if "rec_us" not in r:
+                rows.append(
+                    f"| {method} | {name} | {r['rate']:,.0f} | {r['step_us']:,.0f} | | | | |"
+                )
+                continue
+            lo, hi = r["slowdown_range"]
+            rows.append(
+                f"| {method} | {name} | {r['rate']:,.0f} | {r['step_us']:,.0f} | "
+                f"{r['slowdown_pct']:+.1f} % ({lo:+.1f} .. {hi:+.1f}) | {r['rec_us']:.1f} | "
+                f"{r['rec_share_pct']:.1f} % | {r['bytes_per_step'] / 1024:.2f} |"
+            )
+    lines += [
+        f"In-process swarm, 8 agents, 400 users, {steps} steps (cmad: fewer), {reps} interleaved "
+        "repeats, medians. Slowdown: median over repeats of the paired steps/s ratio (range in "
+        "brackets). Recorder us/step: time inside the recorder's calls, measured directly; "
+        "share: that over the step time without recording. Target: recording costs <= 10 %.",
+        "",
+        "| method | run | steps/s | us/step | slowdown | recorder us/step | share | KiB/step |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+        *rows,
+        "",
+    ]
+    ep = _scenario("random", 1500)
+    figs = {
+        name: replay_figures(ep, cls, tmp, name.split()[0])
+        for name, cls in variants.items()
+        if cls is not None
+    }
     lines += [
         "One episode of 1500 steps, 8 UAVs, 400 users (random policy):",
         "",
-        "| figure | value |",
-        "| --- | ---: |",
-        f"| MCAP file | {size / 1e6:.2f} MB ({sum(counts.values()):,} messages) |",
-        f"| file size per step | {size / max(n_world, 1) / 1024:.2f} KiB |",
-        f"| read back every message (tools/mcap_read.py) | {read:.2f} s ({n:,} messages) |",
-        f"| replay conversion to .rrd | {conv:.2f} s ({stats['steps']} steps) |",
-        f"| .rrd file | {rrd_size / 1e6:.2f} MB |",
-        "",
+        "| recorder | MCAP file | KiB/step | read back every message | replay to .rrd | .rrd |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |",
     ]
+    for name, f in figs.items():
+        lines.append(
+            f"| {name} | {f['size'] / 1e6:.2f} MB ({f['messages']:,} messages) | "
+            f"{f['per_step'] / 1024:.2f} | {f['read_s']:.2f} s | "
+            f"{f['convert_s']:.2f} s ({f['steps']} steps) | {f['rrd'] / 1e6:.2f} MB |"
+        )
+    lines.append("")
     return "\n".join(lines)
 
 
-if __name__ == "__main__":
-    import sys
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--baseline", metavar="RECORDER.py", help="another Recorder to compare")
+    p.add_argument("--reps", type=int, default=None)
+    p.add_argument("--steps", type=int, default=None)
+    a = p.parse_args(argv)
+    print(run(quick=a.quick, baseline=a.baseline, reps=a.reps, steps=a.steps))
 
-    print(run(quick="--quick" in sys.argv))
+
+if __name__ == "__main__":
+    main()
