@@ -5,12 +5,21 @@ Why it is shaped this way: with equal transmit powers and LoS the strongest UAV 
 gains g_ij = d_ij^-alpha; then SINR = g_max / (sum g - g_max + N0 / (beta P)) and only the
 serving link needs a log2. The common factor beta*P is divided out once.
 
-The heavy (runs x UAVs x users) part is computed in float32 tiles of a few runs by a block of
-users, small enough to stay in the CPU cache, optionally on two threads. Every per-user number
-depends only on that run's UAVs and that user (reductions over UAVs run in a fixed order), so
-tiling and threading never change a result: a batch equals its single runs bit for bit.
+Squared distances come from one matrix product per run, in float64:
+d_ij^2 = |p_j|^2 - 2 p_j.u_i + |u_i|^2 with p_j = (x, y, h) and u_i = (x, y, 0), i.e. rows
+(-2x_j, -2y_j, 1, |p_j|^2) times columns (x_i, y_i, |u_i|^2, 1). The cancellation costs
+about 1e-12 relative (d^2 >= h_min^2); the gains d^-alpha are then float32. The heavy
+(runs x UAVs x users) part is computed in tiles of a few runs by a block of users, small enough
+to stay in the CPU cache, optionally on two threads. Every per-user number depends only on
+that run's UAVs and that user (one matrix product of the same shape per run, reductions over
+UAVs in a fixed order), so tiling and threading never change a result: a batch equals its
+single runs bit for bit.
 
-Dead UAVs get an infinite height: their gain is exactly 0 (no service, no interference).
+Dead UAVs get |p|^2 = DEAD_D2 (finite, so no inf * 0 inside the product) and their gains are
+then set to exactly 0 (no service, no interference).
+
+Per-UAV rates are B * sum of log2(1 + SINR) over the users each UAV serves (float64 sums of
+float32 logs); the per-user rate is not kept.
 
 Coverage-disk model: a user is covered by an alive UAV whose horizontal distance is at most
 h * sqrt(disk_factor^2 - 1); among covering UAVs the nearest (3D) serves it, with rate
@@ -21,12 +30,14 @@ the nearest UAV and SINR = g_max / noise.
 from __future__ import annotations
 
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 
 from skycell.hub.config import ChannelConfig
+from skycell.hub.kinematics import c_einsum
 
 CHANNEL_DTYPE = np.float32
 TILE_ELEMENTS = 1 << 16  # runs x UAVs x users per tile, ~0.5 MB per float32 temporary
@@ -78,13 +89,12 @@ class ChannelConstants:
 
 @dataclass
 class ChannelResult:
-    """Per user (R, N): who serves it (-1: nobody), that link's SINR (float32) and rate; the
-    nearest UAV and its interference-free connectivity. Per UAV (R, U): the connectivity score,
-    the interference-free score and the served rate (bit/s)."""
+    """Per user (R, N): who serves it (-1: nobody), that link's SINR (float32), the nearest
+    UAV and its interference-free connectivity. Per UAV (R, U): the connectivity score, the
+    interference-free score and the served rate (bit/s)."""
 
     serving: np.ndarray
     sinr: np.ndarray
-    rate: np.ndarray
     nearest: np.ndarray
     free_connected: np.ndarray
     score: np.ndarray
@@ -92,6 +102,57 @@ class ChannelResult:
     uav_rate: np.ndarray
     connected: np.ndarray | None = None  # (R, N) serving >= 0, where computed anyway
     n_connected: np.ndarray | None = None  # (R,) connected users, likewise
+
+
+_LOCAL = threading.local()
+DEAD_D2 = 1e30  # |p|^2 of a dead UAV (finite: no inf * 0 in the product); its gain is zeroed
+
+
+def _buffers(r: int, U: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The (r, U, 4) UAV rows and (r, 4, n) user columns of the distance product (constant
+    entries set), and (r, U, n) float64 and float32 scratch for d^2 and the gains; reused per
+    thread and shape (fresh big arrays cost page faults on every call)."""
+    cache = getattr(_LOCAL, "bufs", None)
+    if cache is None:
+        cache = _LOCAL.bufs = {}
+    b = cache.get((r, U, n))
+    if b is None:
+        if len(cache) > 8:
+            cache.clear()
+        rows = np.empty((r, U, 4))
+        rows[..., 2] = 1.0
+        cols = np.empty((r, 4, n))
+        cols[:, 3] = 1.0
+        b = cache[(r, U, n)] = (rows, cols, np.empty((r, U, n)), np.empty((r, U, n), CHANNEL_DTYPE))
+    return b
+
+
+def squared_distances(
+    user_xy: np.ndarray, pos: np.ndarray, alive: np.ndarray, all_alive: bool
+) -> np.ndarray:
+    """(r, U, n) float64 squared 3D distances (DEAD_D2 for dead UAVs), as one matrix product
+    per run (module docstring), into a per-thread scratch array."""
+    r, n, _ = user_xy.shape
+    rows, cols, d2, _ = _buffers(r, pos.shape[1], n)
+    np.multiply(pos[..., :2], -2.0, out=rows[..., :2])
+    c_einsum("ruk,ruk->ru", pos, pos, out=rows[..., 3])
+    if not all_alive:  # a finite stand-in for inf: no inf * 0 inside the product
+        np.copyto(rows[..., 3], DEAD_D2, where=~alive)
+    cols[:, :2] = user_xy.transpose(0, 2, 1)
+    c_einsum("rnk,rnk->rn", user_xy, user_xy, out=cols[:, 2])
+    return np.matmul(rows, cols, out=d2)
+
+
+def _gains(d2: np.ndarray, alpha: float, alive: np.ndarray, all_alive: bool) -> np.ndarray:
+    """float32 d^-alpha from float64 d^2 (a per-thread scratch array); exactly 0 for dead
+    UAVs."""
+    if alpha == 2.0:
+        g = np.reciprocal(d2, out=_buffers(*d2.shape)[3], dtype=CHANNEL_DTYPE)
+    else:
+        g = np.power(d2, -alpha / 2.0).astype(CHANNEL_DTYPE)
+    if not all_alive:
+        g *= alive[:, :, None]
+    return g
 
 
 def compute_channel(
@@ -106,23 +167,27 @@ def compute_channel(
     R, N, _ = user_xy.shape
     U = pos.shape[1]
     dt = CHANNEL_DTYPE
-    p = pos.astype(dt)
-    h = np.where(alive, p[..., 2], dt(np.inf))
-    h2 = (h * h)[:, :, None]
-    px = np.ascontiguousarray(p[..., 0])[:, :, None]
-    py = np.ascontiguousarray(p[..., 1])[:, :, None]
-    rad2 = np.where(alive, p[..., 2] * p[..., 2] * dt(k.disk_k2), dt(-1.0))[:, :, None]
+    user_xy = np.asarray(user_xy, dtype=np.float64)
+    pos = np.ascontiguousarray(pos, dtype=np.float64)
+    if all_alive is None:
+        all_alive = bool(alive.all())
+    per_run = U * N
+    if FAST_PATH and k.model == "sinr" and per_run < TILE_ELEMENTS and R * per_run <= TILE_ELEMENTS:
+        return _channel_one_tile(user_xy, pos, alive, k, all_alive)
+    disk = k.model == "disk"
+    free_model = k.model == "interference-free"
+    if disk:
+        h2 = (pos[..., 2] * pos[..., 2])[:, :, None]
+        rad2 = np.where(alive, pos[..., 2] * pos[..., 2] * k.disk_k2, -1.0)[:, :, None]
     itype = np.uint8 if U < 255 else np.uint16
     weight = (U - np.arange(U)).astype(itype)[None, :, None]  # lower id wins ties
     noise = dt(k.noise_over_signal)
     thr = dt(k.threshold)
-    disk = k.model == "disk"
-    free_model = k.model == "interference-free"
+    free_thr = dt(k.threshold * k.noise_over_signal)  # g / noise > thr
 
     serving = np.empty((R, N), np.int64)
     nearest = np.empty((R, N), np.int64)
     sinr_out = np.empty((R, N), dt)
-    rate_out = np.empty((R, N), dt)
     free_out = np.empty((R, N), bool)
     score = np.zeros((R, U), np.int64)
     score_free = np.zeros((R, U), np.int64)
@@ -138,24 +203,16 @@ def compute_channel(
         return lut.take(np.multiply(eq, weight, dtype=itype).max(axis=1))
 
     def tile(r0: int, r1: int, n0: int, n1: int) -> None:
-        ux = user_xy[r0:r1, n0:n1, 0].astype(dt)[:, None, :]
-        uy = user_xy[r0:r1, n0:n1, 1].astype(dt)[:, None, :]
-        dx = np.subtract(ux, px[r0:r1])
-        hd = np.multiply(dx, dx, out=dx)
-        dy = np.subtract(uy, py[r0:r1])
-        hd += np.multiply(dy, dy, out=dy)
-        d2 = np.add(hd, h2[r0:r1], out=dy)
-        if k.alpha == 2.0:
-            g = np.reciprocal(d2, out=d2)
-        else:
-            g = np.power(d2, dt(-k.alpha / 2.0), out=d2)
+        d2 = squared_distances(user_xy[r0:r1, n0:n1], pos[r0:r1], alive[r0:r1], all_alive)
+        g = _gains(d2, k.alpha, alive[r0:r1], all_alive)
         gsum = g.sum(axis=1)
         gmax = g.max(axis=1)
         near = first_max(g, gmax)
         nearest[r0:r1, n0:n1] = near
-        free = gmax / noise > thr
+        free = gmax > free_thr
         free_out[r0:r1, n0:n1] = free
         if disk:
+            hd = np.subtract(d2, h2[r0:r1], out=d2)
             cov = np.less_equal(hd, rad2[r0:r1])
             cand = np.where(cov, g, dt(-1.0))
             gserv = cand.max(axis=1)
@@ -173,11 +230,7 @@ def compute_channel(
                 gsum += noise
                 sinr = np.divide(gmax, gsum, out=gsum)
             conn = sinr > thr
-        rate = np.log2(sinr + dt(1.0))
-        rate *= dt(k.bandwidth)
-        rate *= conn
         sinr_out[r0:r1, n0:n1] = sinr
-        rate_out[r0:r1, n0:n1] = rate
         serving[r0:r1, n0:n1] = np.where(conn, who, -1)
         nr = r1 - r0
         base = (np.arange(nr) * (U + 1))[:, None]
@@ -187,18 +240,11 @@ def compute_channel(
         m = nr * (U + 1)
         counts = np.bincount(idx, minlength=m).reshape(nr, U + 1)
         sc = counts[:, :U]
-        ur = np.bincount(idx, weights=rate.ravel(), minlength=m).reshape(nr, U + 1)[:, :U]
+        lg = np.log2(sinr + dt(1.0)).ravel()  # unserved users' weights land in bin U
+        ur = np.bincount(idx, weights=lg, minlength=m).reshape(nr, U + 1)[:, :U]
         sf = np.bincount(fidx, minlength=m).reshape(nr, U + 1)[:, :U]
         return r0, r1, sc, ur, sf, counts[:, U]
 
-    per_run = U * N
-    if (
-        FAST_PATH
-        and per_run < TILE_ELEMENTS
-        and R <= TILE_ELEMENTS // per_run
-        and k.model == "sinr"
-    ):
-        return _channel_one_tile(user_xy, pos, alive, k, all_alive)
     if per_run >= TILE_ELEMENTS:
         nb = max(1, TILE_ELEMENTS // U)
         tiles = [(r, r + 1, n, min(n + nb, N)) for r in range(R) for n in range(0, N, nb)]
@@ -216,7 +262,8 @@ def compute_channel(
         uav_rate[r0:r1] += ur
         score_free[r0:r1] += sf
         unserved[r0:r1] += nobody
-    res = ChannelResult(serving, sinr_out, rate_out, nearest, free_out, score, score_free, uav_rate)
+    uav_rate *= k.bandwidth
+    res = ChannelResult(serving, sinr_out, nearest, free_out, score, score_free, uav_rate)
     res.n_connected = N - unserved
     return res
 
@@ -226,11 +273,11 @@ def _channel_one_tile(
     pos: np.ndarray,
     alive: np.ndarray,
     k: ChannelConstants,
-    all_alive: bool | None = None,
+    all_alive: bool,
 ) -> ChannelResult:
     """compute_channel's "sinr" model when all runs and users fit in one tile (one run or a
-    few small ones): the same operations on the same float32 values, in fewer numpy calls
-    (about 30 instead of 75; a single small run is dominated by per-call overhead).
+    few small ones): the same operations on the same values, in fewer numpy calls (a single
+    small run is dominated by per-call overhead).
 
     Equal bit for bit to the tiled path (tests/test_world_determinism.py): every array is
     the tile the general path would compute; max(gsum - gmax, 0) is dropped because a float
@@ -239,41 +286,24 @@ def _channel_one_tile(
     R, N, _ = user_xy.shape
     U = pos.shape[1]
     f = CHANNEL_DTYPE
-    p = pos.astype(f)
-    z = p[..., 2]
-    if all_alive is None:
-        all_alive = bool(alive.all())
-    h = z if all_alive else np.where(alive, z, f(np.inf))
-    h2 = (h * h)[:, :, None]
-    u = np.empty((2, R, 1, N), f)  # users as contiguous float32 x and y planes
-    u[:, :, 0] = user_xy.transpose(2, 0, 1)
-    pt = p.transpose(2, 0, 1)[:, :, :, None]  # (3, R, U, 1)
-    d2 = np.subtract(u[0], pt[0])
-    d2 *= d2
-    dy = np.subtract(u[1], pt[1])
-    dy *= dy
-    d2 += dy  # dx^2 + dy^2
-    d2 += h2
-    g = np.reciprocal(d2, out=d2) if k.alpha == 2.0 else np.power(d2, f(-k.alpha / 2.0), out=d2)
+    g = _gains(squared_distances(user_xy, pos, alive, all_alive), k.alpha, alive, all_alive)
     gsum = g.sum(axis=1)
     gmax = g.max(axis=1)
-    # first maximum over UAVs (lowest id wins ties), as compute_channel's first_max
-    itype, weight, lut = _first_max_tables(U)
+    # first maximum over UAVs (lowest id wins ties), as compute_channel's first_max; the
+    # table gives id + 1 (0 for nobody is the bin of the unserved)
+    itype, weight, lut1 = _first_max_tables(U)
     eq = np.equal(g, gmax[:, None, :]).view(np.uint8)
-    near = lut.take(np.multiply(eq, weight, dtype=itype).max(axis=1))
+    near1 = lut1.take(np.multiply(eq, weight, dtype=itype).max(axis=1))
     noise = f(k.noise_over_signal)
-    free = gmax / noise > f(k.threshold)
+    free = gmax > f(k.threshold * k.noise_over_signal)
     gsum -= gmax
     gsum += noise
     sinr = np.divide(gmax, gsum, out=gsum)
     conn = sinr > f(k.threshold)
-    rate = np.log2(sinr + f(1.0))
-    rate *= f(k.bandwidth)
-    rate *= conn
-    serving = np.where(conn, near, -1)
     # bins per run: 0 collects the users nobody serves, 1 + j those of UAV j
-    idx = serving + 1
-    fidx = np.where(free, near, U)
+    idx = np.multiply(near1, conn)
+    fidx = np.multiply(near1, free)
+    serving = idx - 1
     m = R * (U + 1)
     if R > 1:
         base = (np.arange(R) * (U + 1))[:, None]
@@ -281,12 +311,14 @@ def _channel_one_tile(
         fidx += base
     idx = idx.ravel()
     counts = np.bincount(idx, minlength=m).reshape(R, U + 1)
-    ur = np.bincount(idx, weights=rate.ravel(), minlength=m).reshape(R, U + 1)[:, 1:]
-    sf = np.bincount(fidx.ravel(), minlength=m).reshape(R, U + 1)[:, :U]
+    lg = np.log2(sinr + f(1.0)).ravel()
+    ur = np.bincount(idx, weights=lg, minlength=m).reshape(R, U + 1)[:, 1:]
+    ur *= k.bandwidth
+    sf = np.bincount(fidx.ravel(), minlength=m).reshape(R, U + 1)[:, 1:]
     sc = counts[:, 1:]
     if R > 1:
         sc, ur, sf = sc.copy(), ur.copy(), sf.copy()
-    res = ChannelResult(serving, sinr, rate, near, free, sc, sf, ur)
+    res = ChannelResult(serving, sinr, near1 - 1, free, sc, sf, ur)
     res.connected = conn
     res.n_connected = N - counts[:, 0]
     return res
@@ -296,12 +328,12 @@ _TABLES: dict[int, tuple[type, np.ndarray, np.ndarray]] = {}
 
 
 def _first_max_tables(U: int) -> tuple[type, np.ndarray, np.ndarray]:
-    """(integer type, weights U - j, table weight w -> id U - w) for first_max."""
+    """(integer type, weights U - j, table weight w -> id + 1 = U - w + 1) for first_max."""
     t = _TABLES.get(U)
     if t is None:
         itype = np.uint8 if U < 255 else np.uint16
         weight = (U - np.arange(U)).astype(itype)[None, :, None]
-        t = _TABLES[U] = (itype, weight, U - np.arange(U + 1, dtype=np.int64))
+        t = _TABLES[U] = (itype, weight, U + 1 - np.arange(U + 1, dtype=np.int64))
     return t
 
 

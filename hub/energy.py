@@ -31,15 +31,28 @@ class StepEnergy:
     distinct speeds. A memo hit returns the very float the formula gave for that speed."""
 
     MEMO_LIMIT = 4096
+    ARRAY_MEMO_LIMIT = 8192
     SMALL = 64
 
     def __init__(self, dt: float, cfg: EnergyConfig):
         self.dt, self.cfg = dt, cfg
         self._memo: dict[float, float] = {}
+        self._arrays: dict[tuple, np.ndarray] = {}
 
     def __call__(self, speed: np.ndarray) -> np.ndarray:
         if speed.size > self.SMALL:
             return self.dt * propulsion_power(speed, self.cfg)
+        # whole arrays first (discrete moves repeat few speed patterns), then per value
+        key = (speed.shape, speed.tobytes())
+        e = self._arrays.get(key)
+        if e is None:
+            e = self._per_value(speed)
+            if len(self._arrays) < self.ARRAY_MEMO_LIMIT:
+                self._arrays[key] = e.copy()
+            return e
+        return e.copy()
+
+    def _per_value(self, speed: np.ndarray) -> np.ndarray:
         memo = self._memo
         v = speed.ravel().tolist()
         try:

@@ -11,7 +11,8 @@ take no part in collision checks (they have landed).
 
 Speed: the sequential rule is evaluated in one vectorised pass whenever no target comes within
 d_col of any other UAV's current *or* target position (then the order cannot matter); only the
-runs where some target is contested go through the id-order loop.
+runs where some target is contested go through the id-order loop, and only over the contested
+ids (_sequential_contested; tests check it against the plain loop, _sequential).
 """
 
 from __future__ import annotations
@@ -25,8 +26,6 @@ try:  # the kernel behind np.einsum, without its Python wrapper (same arithmetic
 except ImportError:  # pragma: no cover - other numpy layouts
     c_einsum = np.einsum
 
-FULL_TABLE_MAX = 1 << 12  # R U^2 up to which resolve_moves_d2 computes the full table
-
 _BOXES: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
 
@@ -39,7 +38,7 @@ def _box(cfg: WorldConfig) -> tuple[np.ndarray, np.ndarray]:
     return b
 
 
-def box_ok(target: np.ndarray, cfg: WorldConfig) -> np.ndarray:
+def box_ok(target: np.ndarray, cfg: WorldConfig) -> np.ndarray:  # (resolve_moves inlines it)
     """(R, U) bool: targets inside the area and the altitude band."""
     lo, hi = _box(cfg)
     inside = target >= lo
@@ -67,50 +66,43 @@ def resolve_moves(
     pos: np.ndarray, moves: np.ndarray, alive: np.ndarray, cfg: WorldConfig
 ) -> tuple[np.ndarray, np.ndarray]:
     """New positions (R, U, 3) and executed (R, U) for desired displacements `moves`."""
-    new, executed, _ = resolve_moves_d2(pos, moves, alive, cfg)
+    new, executed, _ = resolve_moves_n2(pos, moves, alive, cfg)
     return new, executed
 
 
-def resolve_moves_d2(
+def resolve_moves_n2(
     pos: np.ndarray,
     moves: np.ndarray,
     alive: np.ndarray,
     cfg: WorldConfig,
     all_alive: bool | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """resolve_moves, plus the (R, 2U, 2U) squared distances between all of [current |
-    target] positions that the contest check computes (None when it computes none, or
-    only the target rows, for R U^2 > FULL_TABLE_MAX): every
-    new position is its UAV's current or target one, so the new positions' pairwise squared
-    distances are entries of it (see new_pair_d2), the very floats a fresh einsum gives."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """resolve_moves, plus the (R, U) squared norms of the desired moves (the executed
+    displacement of UAV j is its move when executed, else 0: speed = sqrt(norm2 executed))."""
     moves = np.asarray(moves, dtype=np.float64)
     if moves.shape != pos.shape:
         raise ValueError(f"moves must have shape {pos.shape}, got {moves.shape}")
     target = pos + moves
     norm2 = c_einsum("ruk,ruk->ru", moves, moves)
+    lo, hi = _box(cfg)
     ms = max_step(cfg)
     if all_alive is None:
         all_alive = bool(alive.all())
-    # norm2 <= ms^2 also rules out NaN and inf
-    ok = box_ok(target, cfg)
+    # inside the box, and norm2 <= ms^2 (which also rules out NaN and inf)
+    inside = target >= lo
+    inside &= target <= hi
+    ok = np.logical_and.reduce(inside, axis=-1)
     ok &= norm2 <= ms * ms
     if not all_alive:
         ok &= alive
     d2col = cfg.uavs.d_col * cfg.uavs.d_col
     R, U, _ = pos.shape
     if U == 1 or d2col == 0.0:
-        return np.where(ok[..., None], target, pos), ok, None
+        return np.where(ok[..., None], target, pos), ok, norm2
     # Contested: j's target within d_col of another alive k's current or target position.
     both = np.concatenate((pos, target), axis=1)  # (R, 2U, 3)
-    if R * U * U <= FULL_TABLE_MAX:
-        # small: the whole [current | target] table, which also gives the neighbour lists
-        dd = both[:, :, None, :] - both[:, None, :, :]
-        d2 = c_einsum("rjkc,rjkc->rjk", dd, dd)  # (R, 2U, 2U)
-        near = d2[:, U:] < d2col  # target j against current (k < U) and target (k >= U)
-    else:  # large: only the target rows (a quarter less work than the table)
-        dd = target[:, :, None, :] - both[:, None, :, :]
-        near = c_einsum("rjkc,rjkc->rjk", dd, dd) < d2col
-        d2 = None
+    dd = target[:, :, None, :] - both[:, None, :, :]
+    near = c_einsum("rjkc,rjkc->rjk", dd, dd) < d2col  # (R, U, 2U)
     if all_alive:
         near &= _others(U)
     else:
@@ -122,22 +114,12 @@ def resolve_moves_d2(
     executed = ok
     if contested.any():
         runs = np.flatnonzero(contested.any(axis=1))
-        p_new, ex = _sequential(pos[runs], target[runs], ok[runs], alive[runs], d2col)
+        p_new, ex = _sequential_contested(
+            pos[runs], new[runs], target[runs], ok[runs], alive[runs], contested[runs], d2col
+        )
         new[runs] = p_new
         executed[runs] = ex
-    return new, executed, d2
-
-
-def new_pair_d2(d2: np.ndarray, executed: np.ndarray) -> np.ndarray:
-    """(R, U, U) squared distances between the new positions, from resolve_moves_d2's
-    (R, 2U, 2U) table: UAV j stands at its target (row U + j) when executed, else at its
-    current position (row j)."""
-    R, U = executed.shape
-    sel = np.arange(U) + U * executed
-    if R == 1:
-        s = sel[0]
-        return d2[0][s[:, None], s[None, :]][None]
-    return d2[np.arange(R)[:, None, None], sel[:, :, None], sel[:, None, :]]
+    return new, executed, norm2
 
 
 def _sequential(
@@ -153,5 +135,34 @@ def _sequential(
         clash[:, j] = False
         accept = ok[:, j] & ~clash.any(axis=1)
         cur[accept, j] = target[accept, j]
+        executed[:, j] = accept
+    return cur, executed
+
+
+def _sequential_contested(
+    pos: np.ndarray,
+    new: np.ndarray,
+    target: np.ndarray,
+    ok: np.ndarray,
+    alive: np.ndarray,
+    contested: np.ndarray,
+    d2col: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """_sequential's result, looping only over the ids contested in some run. An
+    uncontested UAV is accepted iff ok (its target clears every current and target
+    position); an uncontested accepted target also clears every other target, so UAV j's
+    check sees: resolved finals for k < j (`new` holds them, the uncontested ones already
+    right), current positions for k > j."""
+    cur = new.copy()
+    executed = ok.copy()
+    U = pos.shape[1]
+    ids = np.arange(U)[None, :, None]
+    for j in np.flatnonzero(contested.any(axis=0)).tolist():
+        seen = np.where(ids < j, cur, pos)
+        d = target[:, j : j + 1, :] - seen
+        clash = (np.einsum("rkc,rkc->rk", d, d) < d2col) & alive
+        clash[:, j] = False
+        accept = ok[:, j] & ~clash.any(axis=1)
+        cur[:, j] = np.where(accept[:, None], target[:, j], pos[:, j])
         executed[:, j] = accept
     return cur, executed

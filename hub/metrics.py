@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from skycell.hub.kinematics import c_einsum
+
 
 def jain(x: np.ndarray, mask: np.ndarray | None = None, axis: int = -1) -> np.ndarray:
     """Jain's index (sum x)^2 / (n sum x^2) along `axis`, over the entries where `mask`."""
@@ -48,6 +50,17 @@ def jain_counts(c: np.ndarray) -> np.ndarray:
     return np.where(denom > 0, s * s / np.where(denom > 0, denom, 1.0), 0.0)
 
 
+def jain_of_total(c: np.ndarray, total: np.ndarray) -> np.ndarray:
+    """jain_counts(c) for an (R, n) integer array whose row sums `total` are known."""
+    s2 = c_einsum("ri,ri->r", c, c)
+    if c.shape[0] == 1:
+        q = int(s2[0]) * c.shape[1]
+        return np.array([int(total[0]) ** 2 / q if q > 0 else 0.0])
+    s = total.astype(np.float64)
+    denom = c.shape[1] * s2.astype(np.float64)
+    return np.where(denom > 0, s * s / np.where(denom > 0, denom, 1.0), 0.0)
+
+
 class EpisodeMetrics:
     """Running sums for R runs; `summary()` gives the per-run episode figures."""
 
@@ -56,14 +69,28 @@ class EpisodeMetrics:
         self.reset()
 
     def reset(self) -> None:
-        R, N = self.R, self.N
+        R, U, N = self.R, self.U, self.N
         self.steps = 0
-        self.total_bits = np.zeros(R)
-        self.total_energy = np.zeros(R)
-        self.coverage_sum = np.zeros(R)
+        # per-UAV sums over steps (summed over UAVs in summary()) and the count of connected
+        # user-steps: fewer reductions per step than per-step totals
+        self.rate_sum = np.zeros((R, U))
+        self.energy_sum = np.zeros((R, U))
+        self.connected_sum = np.zeros(R, dtype=np.int64)
         self.fairness_load_sum = np.zeros(R)
         self.deaths = np.zeros(R, dtype=np.int64)
         self.connected_steps = np.zeros((R, N), dtype=np.int32)
+
+    @property
+    def total_bits(self) -> np.ndarray:
+        return self.rate_sum.sum(axis=1)
+
+    @property
+    def total_energy(self) -> np.ndarray:
+        return self.energy_sum.sum(axis=1)
+
+    @property
+    def coverage_sum(self) -> np.ndarray:
+        return self.connected_sum / self.N
 
     def update(
         self,
@@ -79,19 +106,25 @@ class EpisodeMetrics:
         n_connected: np.ndarray | None = None,
     ) -> np.ndarray:
         """Add one step; returns its coverage fraction (R,). `all_alive`, `any_died` and
-        `n_connected` (connected.sum(axis=1)), when the caller knows them, spare passes."""
+        `n_connected` (connected.sum(axis=1), the sum of the scores), when the caller knows
+        them, spare passes."""
         self.steps += 1
-        bits = rate.sum(axis=1)
-        self.total_bits += bits if dt == 1.0 else bits * dt
-        self.total_energy += energy.sum(axis=1)
+        self.rate_sum += rate if dt == 1.0 else rate * dt
+        self.energy_sum += energy
         # = connected.mean(axis=1): a float64 sum of 0/1 values is their exact count
-        if n_connected is None:
+        given = n_connected is not None
+        if not given:
             n_connected = connected.sum(axis=1)
+        self.connected_sum += n_connected
         cov = n_connected / connected.shape[1]
-        self.coverage_sum += cov
         if all_alive is None:
             all_alive = bool(alive.all())
-        self.fairness_load_sum += jain_counts(score) if all_alive else jain(score, alive)
+        if all_alive:
+            # the world's scores count its connected users: their sum is n_connected
+            total = n_connected if given else score.sum(axis=1)
+            self.fairness_load_sum += jain_of_total(score, total)
+        else:
+            self.fairness_load_sum += jain(score, alive)
         if any_died is None or any_died:
             self.deaths += died.sum(axis=1)
         self.connected_steps += connected

@@ -28,6 +28,7 @@ import math
 import numpy as np
 
 from skycell.hub.config import AreaConfig, MobilityConfig
+from skycell.hub.kinematics import c_einsum
 from skycell.hub.rng import RunRNG, to_uniform_pair
 
 TWO_PI = 2.0 * math.pi
@@ -82,7 +83,7 @@ class Mobility:
 
     def set_xy(self, xy: np.ndarray) -> None:
         """Put the group at (R, n, 2) positions (copied); model state is kept."""
-        self.p = np.ascontiguousarray(np.asarray(xy, dtype=np.float64).transpose(0, 2, 1))
+        self.p = np.array(np.asarray(xy, dtype=np.float64).transpose(0, 2, 1), order="C")
 
     def reset(self, x: np.ndarray, y: np.ndarray, rng: RunRNG, episode: int) -> None:
         self.p = np.stack((x, y), axis=1).astype(np.float64, copy=False)
@@ -161,10 +162,11 @@ for _vx in (-1, 0, 1):
 
 
 class GaussMarkov(Mobility):
-    """Speed and heading in float32; the heading's (cos, sin) kept as one planar (R, 2, n)
-    float32 array `cs`, so x and y move in one numpy call. Every value is the same
-    elementwise operation on the same inputs as a per-axis formulation: the layout changes
-    no result."""
+    """Speed and heading in float32, kept together as one planar (2, R, n) array `sd`:
+    row 0 the speed (m/s), row 1 the heading in *turns* (radians / 2 pi, in [0, 1)), so the
+    AR(1) update of both is one numpy call per operation and wrapping an angle is a floor
+    or a rint. The heading's (cos, sin) is one planar (R, 2, n) float32 array `cs`, so x and
+    y move in one numpy call. `dir` gives the heading in radians."""
 
     _key: tuple | None = None
 
@@ -178,6 +180,7 @@ class GaussMarkov(Mobility):
             c.gmm_alpha,
             c.gmm_sigma_speed,
             c.gmm_sigma_dir,
+            c.gmm_speed_mean,
         )
         if key == self._key:
             return
@@ -194,10 +197,14 @@ class GaussMarkov(Mobility):
         self._square = a.width == a.height
         alpha = c.gmm_alpha
         self._q = math.sqrt(max(0.0, 1.0 - alpha * alpha))
-        # float32 scales of the (speed, heading) noise rows
+        # float32 scales of the (speed, heading in turns) noise rows, and the constant
+        # (1 - a) s_mean that the speed row adds every step (folded into the noise)
         self._noise_scale = np.array(
-            [self._q * c.gmm_sigma_speed, self._q * c.gmm_sigma_dir], dtype=_F32
+            [self._q * c.gmm_sigma_speed, self._q * c.gmm_sigma_dir / TWO_PI], dtype=_F32
         )[:, None, None]
+        self._noise_shift = np.array([(1.0 - alpha) * c.gmm_speed_mean, 0.0], dtype=_F32)[
+            :, None, None
+        ]
 
     # Normals for up to NOISE_STEPS steps are drawn at once while R x steps x n stays within
     # NOISE_ELEMENTS: counter-based draws make a block the same numbers as step-by-step ones.
@@ -207,7 +214,8 @@ class GaussMarkov(Mobility):
     _block: tuple | None = None
 
     def _noise(self, rng: RunRNG, episode: int, step: int) -> np.ndarray:
-        """q sigma-scaled (speed, heading) normals of `step`, (2, R, n) float32."""
+        """(2, R, n) float32 of `step`: q sigma-scaled normals (heading row in turns), the
+        speed row plus (1 - a) s_mean."""
         b = self._block
         if b is not None and b[0] == (episode, self._key, rng) and b[1] <= step < b[1] + b[2]:
             return b[3][:, :, step - b[1]]
@@ -215,35 +223,52 @@ class GaussMarkov(Mobility):
         steps = max(1, min(self.NOISE_STEPS, self.NOISE_ELEMENTS // max(1, R * n)))
         z = _normals2(rng.bits_steps(episode, self.stream, step, steps, n))  # (2, R, S, n)
         z *= self._noise_scale[..., None]
+        z[0] += self._noise_shift[0, 0, 0]
         self._block = ((episode, self._key, rng), step, steps, z)
         return z[:, :, 0]
 
     def reset(self, x, y, rng, episode):
         super().reset(x, y, rng, episode)
         self._block = None
+        self._constants()
         n = self.p.shape[2]
         u1, u2 = rng.uniform_pair(episode, self.stream, 0, n)
+        R = u1.shape[0]
         # speed and heading state in float32: half the memory traffic, ample precision
-        self.speed = (u1 * self.cfg.speed_max).astype(_F32)
-        self.dir = (TWO_PI * u2).astype(_F32)
-        self.dir_mean = self.dir.copy()
-        # per user: the 9 mean headings by zone code, the user's own in the middle (code 4),
-        # for few users (a gather from a table this size stays in cache)
-        R = self.dir.shape[0]
+        sd = np.empty((2, R, n), dtype=_F32)
+        sd[0] = u1 * self.cfg.speed_max
+        sd[1] = u2  # heading U[0, 2 pi) in turns
+        self.sd = sd
+        self.turn_mean = sd[1].copy()
+        # per user: the 9 mean headings (turns) by zone code, the user's own in the middle
+        # (code 4), for few users (a gather from a table this size stays in cache)
         self._heads = None
         if R * n <= self.HEAD_TABLE_USERS:
             heads = np.empty((R, n, 9), dtype=_F32)
-            heads[:] = _EDGE_HEADING
-            heads[:, :, 4] = self.dir_mean
+            heads[:] = _EDGE_TURN
+            heads[:, :, 4] = self.turn_mean
             self._heads = heads.reshape(-1)
             self._head_base = (9 * np.arange(R * n, dtype=np.int64)).reshape(R, n)
         self._set_cos_sin()
 
     def _set_cos_sin(self) -> None:
-        cs = np.empty((self.dir.shape[0], 2, self.dir.shape[1]), dtype=_F32)
-        np.cos(self.dir, out=cs[:, 0])
-        np.sin(self.dir, out=cs[:, 1])
+        R, n = self.sd.shape[1:]
+        cs = getattr(self, "cs", None)
+        if cs is None or cs.shape != (R, 2, n):  # else refreshed in place (the model owns it)
+            cs = np.empty((R, 2, n), dtype=_F32)
+        angle = np.multiply(self.sd[1], _F32(TWO_PI))
+        np.cos(angle, out=cs[:, 0])
+        np.sin(angle, out=cs[:, 1])
         self.cs = cs
+
+    @property
+    def speed(self) -> np.ndarray:
+        return self.sd[0]
+
+    @property
+    def dir(self) -> np.ndarray:
+        """Heading in radians, [0, 2 pi)."""
+        return np.minimum(self.sd[1] * _F32(TWO_PI), _BELOW_2PI)
 
     @property
     def cos(self) -> np.ndarray:
@@ -253,30 +278,32 @@ class GaussMarkov(Mobility):
     def sin(self) -> np.ndarray:
         return self.cs[:, 1]
 
-    def _mean_heading(self, p: np.ndarray) -> np.ndarray:
-        """d_mean of every user: its own, or Camp's edge heading near a side (SPEC 1.5)."""
+    def _mean_turn(self, p: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """d_mean (turns) of every user into `out`: its own, or Camp's edge heading near a
+        side (SPEC 1.5)."""
         # zone per axis: 0 low edge, 1 middle, 2 high edge (x >= lo, plus x > hi); the
         # heading is entry 3 zone_x + zone_y of the user's row of _heads (middle: own mean)
-        if self._heads is None:  # many users: comparisons and a 9-entry table
+        if self._heads is None:  # many users: int8 comparisons and a 9-entry table
             zone = (p >= self._edge_lo).view(np.int8) + (p > self._edge_hi).view(np.int8)
             code = zone[:, 0] * np.int8(3)
             code += zone[:, 1]
-            return np.where(_EDGE_NEAR.take(code), _EDGE_HEADING.take(code), self.dir_mean)
+            return np.where(_EDGE_NEAR.take(code), _EDGE_TURN.take(code), self.turn_mean)
         if self._bins is not None:  # same bounds on both axes: one searchsorted
             zone = self._bins.searchsorted(p, side="right")
         else:
             zone = (p >= self._edge_lo).view(np.int8) + (p > self._edge_hi).view(np.int8)
-        code = self._head_base + 3 * zone[:, 0]
-        code += zone[:, 1]
-        return self._heads.take(code)
+        code = c_einsum("rkn,k->rn", zone, _ZONE_WEIGHTS[zone.dtype.char])
+        return np.take(self._heads, np.add(code, self._head_base), out=out)
 
     def step(self, rng, episode, step):
         self._constants()
         c = self.cfg
         f = _F32
-        d = self.speed if self.dt == 1.0 else self.speed * self.dt
-        p = self.p + self.cs * d[:, None, :]  # float32 step added to float64 positions
-        heading = self.dir
+        sd = self.sd  # updated in place (the model owns it; nobody else holds it)
+        d = sd[0] if self.dt == 1.0 else sd[0] * f(self.dt)
+        move = np.multiply(self.cs, d[:, None, :])
+        p = self.p  # in place too: the world copies the positions out every step
+        p += move  # float32 step added to float64 positions
         if self._square:
             outside = p.min() < 0.0 or p.max() > self.area.width
         else:
@@ -284,42 +311,29 @@ class GaussMarkov(Mobility):
         if outside:
             nx, fx = reflect_into(p[:, 0], self.area.width)
             ny, fy = reflect_into(p[:, 1], self.area.height)
-            p = np.stack((nx, ny), axis=1)
-            if fx is not None:
-                heading = np.where(fx, f(math.pi) - heading, heading)
-            if fy is not None:
-                heading = np.where(fy, -heading, heading)
-        self.p = p
-        a = c.gmm_alpha
-        diff = self._mean_heading(p)
-        diff -= heading
-        # the mean's representative nearest to the heading: diff wrapped into [-pi, pi)
-        t = diff + f(math.pi)
-        t *= f(1.0 / TWO_PI)
-        np.floor(t, out=t)
-        t *= f(TWO_PI)
-        diff -= t
-        diff *= f(1.0 - a)
-        new_dir = np.add(heading, diff, out=diff)
-        if self._q > 0.0:
-            z = self._noise(rng, episode, step)  # (2, R, n), scaled, read-only
-            z0 = z[0] + f(a) * self.speed
-            z0 += f((1.0 - a) * c.gmm_speed_mean)
-            # = np.clip(z0, 0, speed_max): z0 is never -0.0 (its last term is >= +0.0)
-            np.maximum(z0, f(0.0), out=z0)
-            self.speed = np.minimum(z0, f(c.speed_max), out=z0)
-            new_dir += z[1]
-        else:
-            self.speed = np.clip(self.speed, f(0.0), f(c.speed_max))
-        np.multiply(new_dir, f(1.0 / TWO_PI), t)
-        np.floor(t, t)
-        t *= f(TWO_PI)
-        new_dir -= t
-        # a float32 rounding can land exactly on 2 pi: that heading is 0
-        top = new_dir >= f(TWO_PI)
-        if top.any():
-            new_dir[top] = f(0.0)
-        self.dir = new_dir
+            self.p = p = np.stack((nx, ny), axis=1)
+            if fx is not None:  # pi - heading
+                sd[1] = np.where(fx, f(0.5) - sd[1], sd[1])
+            if fy is not None:  # - heading
+                sd[1] = np.where(fy, -sd[1], sd[1])
+        turn = sd[1]
+        # the mean's representative nearest to the heading: mean - rint(mean - heading)
+        rep = self._mean_turn(p, np.empty_like(turn) if self._heads is not None else None)
+        t = np.subtract(rep, turn)
+        np.rint(t, out=t)
+        rep -= t
+        rep *= f(1.0 - c.gmm_alpha)
+        # [s, d] <- a [s, d] + [(1 - a) s_mean, (1 - a) rep] + q sigma z
+        sd *= f(c.gmm_alpha)
+        sd += self._noise(rng, episode, step) if self._q > 0.0 else self._noise_shift
+        turn += rep
+        s = sd[0]
+        np.maximum(s, f(0.0), out=s)
+        np.minimum(s, f(c.speed_max), out=s)
+        np.floor(turn, out=t)
+        turn -= t
+        # a float32 rounding can land exactly on 1 turn: keep it below
+        np.minimum(turn, _BELOW_ONE, out=turn)
         self._set_cos_sin()
 
 
@@ -368,7 +382,11 @@ _SHIFT40 = np.uint64(40)
 _MASK24 = np.uint64(0xFFFFFF)
 _UNIFORM_SCALE = np.array([1.0 / 16777216.0, TWO_PI / 16777216.0], dtype=_F32)
 _EDGE_HEADING = _edge_heading()
+_EDGE_TURN = (_EDGE_HEADING.astype(np.float64) / TWO_PI).astype(_F32)
 _EDGE_NEAR = np.arange(9) != 4
+_ZONE_WEIGHTS = {np.dtype(t).char: np.array([3, 1], dtype=t) for t in (np.int8, np.int64, np.intp)}
+_BELOW_ONE = np.nextafter(_F32(1.0), _F32(0.0))
+_BELOW_2PI = np.nextafter(_F32(TWO_PI), _F32(0.0))
 
 
 MODELS: dict[str, type[Mobility]] = {

@@ -62,6 +62,7 @@ def neighbourhood_score(score: np.ndarray, neighbours: np.ndarray) -> np.ndarray
     R, U = score.shape
     # each run's scores and a 0 for "no neighbour": id -1 of run r lands on the 0 that ends
     # run r - 1 (run 0's on the last), so padding adds nothing without a mask
-    padded = np.concatenate((score, np.zeros((R, 1), dtype=score.dtype)), axis=1).ravel()
+    padded = np.zeros((R, U + 1), dtype=score.dtype)
+    padded[:, :U] = score
     idx = neighbours if R == 1 else neighbours + (np.arange(R) * (U + 1))[:, None, None]
-    return score + padded[idx].sum(axis=2)
+    return score + padded.take(idx).sum(axis=2)

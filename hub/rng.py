@@ -58,9 +58,22 @@ def mix_array(x: np.ndarray) -> np.ndarray:
     return x
 
 
+_SALT_BASE: dict[tuple[int, int], int] = {}
+
+
+def _salt_base(episode: int, stream: int) -> int:
+    """mix(mix(episode + C) ^ stream), memoised (a pure function of its arguments)."""
+    b = _SALT_BASE.get((episode, stream))
+    if b is None:
+        if len(_SALT_BASE) > 4096:
+            _SALT_BASE.clear()
+        b = _SALT_BASE[(episode, stream)] = mix_int(mix_int(episode + 0x1234567) ^ stream)
+    return b
+
+
 def salt(episode: int, stream: int, step: int) -> int:
     """One 64-bit value naming a (episode, stream, step) draw."""
-    return mix_int(mix_int(mix_int(episode + 0x1234567) ^ stream) ^ (step & MASK64))
+    return mix_int(_salt_base(episode, stream) ^ (step & MASK64))
 
 
 class RunRNG:
@@ -97,7 +110,8 @@ class RunRNG:
     def bits_steps(self, episode: int, stream: int, step0: int, steps: int, n: int) -> np.ndarray:
         """(R, steps, n) uint64: bits(episode, stream, step0 + s, n) for s < steps, in one go
         (the same values: each is a pure function of its own coordinates)."""
-        salts = np.array([salt(episode, stream, step0 + s) for s in range(steps)], dtype=np.uint64)
+        b = _salt_base(episode, stream)
+        salts = np.array([mix_int(b ^ ((step0 + s) & MASK64)) for s in range(steps)], np.uint64)
         base = np.bitwise_xor(self.keys[:, None], salts[None, :])
         x = np.add(base[:, :, None], self._ctr(n)[None, None, :])
         return mix_array(x)

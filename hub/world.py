@@ -33,8 +33,8 @@ import numpy as np
 from skycell.hub import channel as ch
 from skycell.hub.config import WorldConfig
 from skycell.hub.energy import StepEnergy, propulsion_power
-from skycell.hub.kinematics import c_einsum, new_pair_d2, resolve_moves_d2
-from skycell.hub.metrics import EpisodeMetrics, jain, jain_counts
+from skycell.hub.kinematics import resolve_moves_n2
+from skycell.hub.metrics import EpisodeMetrics, jain
 from skycell.hub.mobility import MODELS, Mobility
 from skycell.hub.neighbours import neighbour_lists, neighbourhood_score
 from skycell.hub.placement import place_group
@@ -176,7 +176,7 @@ class World:
             for (r0, r1, rng), model in zip(self._shards, models, strict=True):
                 model.reset(xy[r0:r1, :, 0], xy[r0:r1, :, 1], rng, self.episode)
         self.metrics.reset()
-        self.free_steps = np.zeros((R, N), dtype=np.int32)
+        self.free_steps = np.zeros((R, N))  # whole numbers, kept as floats
         energy = np.full((R, U), self.hover_energy)
         executed = np.ones((R, U), dtype=bool)
         died = np.zeros((R, U), dtype=bool)
@@ -240,25 +240,28 @@ class World:
         cfg, prof = self.cfg, self.profile
         if prof:
             t0 = time.perf_counter()
-        moves = np.asarray(moves, dtype=np.float64)
-        new_pos, executed, pair_d2 = resolve_moves_d2(
+        new_pos, executed, norm2 = resolve_moves_n2(
             self.pos, moves, self.alive, cfg, self._all_alive
         )
-        disp = new_pos - self.pos
         self.pos = new_pos
         if prof:
             t1 = time.perf_counter()
-        speed = np.sqrt(c_einsum("ruk,ruk->ru", disp, disp))
+        # |executed displacement| / dt: the move's norm when executed, else 0
+        speed = np.sqrt(np.multiply(norm2, executed))
         if cfg.dt != 1.0:
             speed /= cfg.dt
         energy = self._step_energy(speed)
         if not self._all_alive:
             energy = np.where(self.alive, energy, 0.0)
         used = self.energy_used = self.energy_used + energy
-        died = used >= self.battery_j
-        if not self._all_alive:
-            died &= self.alive
-        any_died = bool(died.any())
+        if self._all_alive and used.max() < self.battery_j:
+            died = np.zeros(used.shape, dtype=bool)
+            any_died = False
+        else:
+            died = used >= self.battery_j
+            if not self._all_alive:
+                died &= self.alive
+            any_died = bool(died.any())
         if any_died:
             self.alive = self.alive & ~died
             self._all_alive = False
@@ -280,9 +283,7 @@ class World:
             tm["kinematics"] += t1 - t0
             tm["energy"] += t2 - t1
             tm["mobility"] += t3 - t2
-        # the new positions' pairwise squared distances, for the neighbour lists
-        d2 = None if pair_d2 is None else new_pair_d2(pair_d2, executed)
-        return self._observe(energy, executed, died, accumulate=True, any_died=any_died, d2=d2)
+        return self._observe(energy, executed, died, accumulate=True, any_died=any_died)
 
     def _move_shard(self, i: int, xy: np.ndarray) -> None:
         r0, r1, rng = self._shards[i]
@@ -299,7 +300,6 @@ class World:
         died: np.ndarray,
         accumulate: bool,
         any_died: bool = True,
-        d2: np.ndarray | None = None,
     ) -> StepInfo:
         cfg, prof = self.cfg, self.profile
         if prof:
@@ -309,7 +309,7 @@ class World:
         if prof:
             t1 = time.perf_counter()
         nb, nd = neighbour_lists(
-            self.pos, self.alive, cfg.comms.range_m, self.K, d2, self._all_alive
+            self.pos, self.alive, cfg.comms.range_m, self.K, None, self._all_alive
         )
         nscore = neighbourhood_score(score, nb)
         if prof:
@@ -328,8 +328,15 @@ class World:
                 any_died=any_died,
                 n_connected=res.n_connected,
             )
-            self.free_steps += res.free_connected
-            fairness_free = jain_counts(self.free_steps)  # Jain is scale-free: / t changes nothing
+            fs = self.free_steps
+            fs += res.free_connected
+            # Jain is scale-free: / t changes nothing
+            if self.R == 1:  # float64 counts: exact sums
+                s, s2 = float(fs.sum()), float(fs[0] @ fs[0])
+                denom = self.N * s2
+                fairness_free = np.array([s * s / denom if denom > 0 else 0.0])
+            else:
+                fairness_free = jain(fs)
         else:
             coverage = connected.mean(axis=1)
             fairness_free = jain(res.free_connected.astype(np.float64))

@@ -86,9 +86,9 @@ def _all_fields_equal(a, b):
 
 def test_fast_paths_equal_general_paths(monkeypatch):
     """Every small-size shortcut gives the general path's numbers bit for bit: the one-tile
-    channel, per-user edge tables, blocks of mobility normals, the full kinematics distance
-    table reused by the neighbour lists, the energy memo, and mobility shards on threads."""
-    from skycell.hub import energy, kinematics, mobility, world
+    channel, per-user edge tables, blocks of mobility normals, the energy memos, and mobility
+    shards on threads."""
+    from skycell.hub import energy, mobility, world
 
     seeds = [3, 1, 4, 7, 5]
     for cfg_seeds in (seeds, [seeds[1]]):
@@ -97,8 +97,8 @@ def test_fast_paths_equal_general_paths(monkeypatch):
             m.setattr(channel, "FAST_PATH", False)
             m.setattr(mobility.GaussMarkov, "HEAD_TABLE_USERS", 0)
             m.setattr(mobility.GaussMarkov, "NOISE_ELEMENTS", 0)
-            m.setattr(kinematics, "FULL_TABLE_MAX", 0)
             m.setattr(energy.StepEnergy, "SMALL", 0)
+            m.setattr(energy.StepEnergy, "ARRAY_MEMO_LIMIT", 0)
             m.setattr(world, "MOBILITY_SHARD_MIN", 0)
             slow, ssum = trajectory(cfg_seeds, steps=30)
         _all_fields_equal(fast, slow)
@@ -128,3 +128,33 @@ def test_fast_channel_equals_tiled_channel_all_models(monkeypatch):
                     if x is not None and y is not None:
                         assert x.dtype == y.dtype, f.name
                         np.testing.assert_array_equal(x, y, err_msg=f.name)
+
+
+def test_channel_batch_equals_single_runs_paper_size(monkeypatch):
+    """8 UAVs x 400 users (the distance matrix product per run): a batch of R runs, in one
+    tile, in several tiles or on threads, gives each run's numbers bit for bit as alone."""
+    rng = np.random.default_rng(11)
+    k = channel.ChannelConstants.from_config(mixed_cfg().channel)
+    R, U, N = 27, 8, 400
+    user_xy = rng.uniform(0, 1000, (R, N, 2))
+    pos = np.concatenate([rng.uniform(0, 1000, (R, U, 2)), rng.uniform(50, 300, (R, U, 1))], 2)
+    alive = rng.random((R, U)) < 0.8
+    alive[::3] = True
+    singles = [
+        channel.compute_channel(user_xy[r : r + 1], pos[r : r + 1], alive[r : r + 1], k)
+        for r in range(R)
+    ]
+    for n in (R, 5):  # 27 runs: two tiles on threads; 5 runs: one tile
+        b = channel.compute_channel(user_xy[:n], pos[:n], alive[:n], k)
+        for r in range(n):
+            for f in (
+                "serving",
+                "sinr",
+                "nearest",
+                "free_connected",
+                "score",
+                "score_free",
+                "uav_rate",
+                "n_connected",
+            ):
+                np.testing.assert_array_equal(getattr(b, f)[r], getattr(singles[r], f)[0], f)
