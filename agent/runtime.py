@@ -57,6 +57,7 @@ class AgentMachine:
         self.waiting: set[int] = set()
         self._early: dict[tuple[int, int], dict[int, Telemetry]] = {}
         self._action_key = keys.action(self.agent_id, prefix)
+        self._tel_keys: dict[int, str] = {}  # receiver -> its telemetry key
 
     @property
     def busy(self) -> bool:
@@ -85,10 +86,15 @@ class AgentMachine:
         tel = self.policy.telemetry(obs) if obs.alive else None
         if tel is not None and obs.audience:
             data = encode(tel)
+            n = len(data)
+            send, record, tel_keys = self.send, self.ledger.record, self._tel_keys
+            episode, step, me = obs.episode, obs.step, self.agent_id
             for k in obs.audience:
-                key = keys.telemetry(k, self.prefix)
-                self.send(key, data)
-                self.ledger.record(obs.episode, obs.step, self.agent_id, k, len(data), key)
+                key = tel_keys.get(k)
+                if key is None:
+                    key = tel_keys[k] = keys.telemetry(k, self.prefix)
+                send(key, data)
+                record(episode, step, me, k, n, key)
         expect = obs.neighbours if (self.policy.sends != "none" and obs.alive) else ()
         self.inbox = self._early.pop((obs.episode, obs.step), {})
         self._early = {k: v for k, v in self._early.items() if k > (obs.episode, obs.step)}

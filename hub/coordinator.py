@@ -77,6 +77,7 @@ class Coordinator:
         # being waited for and drop out of the others' neighbour lists until they rejoin. The
         # in-process swarm never marks anyone absent.
         self.absent: set[int] = set()
+        self._obs_cache: tuple | None = None  # (info, absent, observations) of this step
 
     # -- publishing -------------------------------------------------------------------------
     def start_episode(self) -> None:
@@ -85,47 +86,89 @@ class Coordinator:
         self._publish()
 
     def observation(self, j: int) -> Observation:
+        """Agent `j`'s observation of the current step."""
+        return self.observations()[j]
+
+    def observations(self) -> list[Observation]:
+        """Every agent's observation of the current step, built when the step is published
+        (and again if the absent set changed since) from the step's arrays turned into Python
+        values in one go: the same values as reading them element by element, at a fraction
+        of the cost."""
         info = self.info
         assert info is not None
-        alive = info.alive[0]
+        cached = self._obs_cache
+        if cached is not None and cached[0] is info and cached[1] == self.absent:
+            return cached[2]
+        u = self.world.U
+        alive = info.alive[0].tolist()
         if self.topology == "global":
-            neighbours = tuple(int(k) for k in np.flatnonzero(alive) if k != j) if alive[j] else ()
+            alive_ids = [k for k in range(u) if alive[k]]
+            neighbours = [
+                tuple(k for k in alive_ids if k != j) if alive[j] else () for j in range(u)
+            ]
             audience = neighbours
         else:
-            row = info.neighbours[0, j]
-            neighbours = tuple(int(k) for k in row[row >= 0])
-            audience = tuple(
-                int(i) for i in range(self.world.U) if i != j and j in info.neighbours[0, i]
-            )
+            rows = info.neighbours[0].tolist()
+            neighbours = [tuple(int(k) for k in row if k >= 0) for row in rows]
+            # j's audience: every other i whose row lists j, in increasing i
+            aud: list[list[int]] = [[] for _ in range(u)]
+            for i, row in enumerate(rows):
+                for k in row:
+                    if k >= 0 and k != i and k < u and k == int(k):
+                        a = aud[int(k)]
+                        if not a or a[-1] != i:
+                            a.append(i)
+            audience = [tuple(a) for a in aud]
         if self.absent:
-            neighbours = tuple(k for k in neighbours if k not in self.absent)
-            audience = tuple(k for k in audience if k not in self.absent)
-        return Observation(
-            episode=self.episode,
-            step=int(info.step),
-            agent=j,
-            pos=tuple(float(v) for v in info.pos[0, j]),
-            score=int(info.score[0, j]),
-            energy=float(info.energy[0, j]),
-            energy_used=float(info.energy_used[0, j]),
-            energy_left=float(info.energy_left[0, j]),
-            alive=bool(alive[j]),
-            executed=bool(info.executed[0, j]),
-            neighbours=neighbours,
-            audience=audience,
-            neighbourhood_score=int(info.neighbourhood_score[0, j]),
-            score_free=int(info.score_free[0, j]),
-            fairness_free=float(info.fairness_free[0]),
-            n_users=int(self.world.N),
-            done=bool(info.step >= self.steps),
-        )
+            gone = self.absent
+            neighbours = [tuple(k for k in nb if k not in gone) for nb in neighbours]
+            audience = [tuple(k for k in au if k not in gone) for au in audience]
+        pos = info.pos[0].tolist()
+        score = info.score[0].tolist()
+        energy = info.energy[0].tolist()
+        energy_used = info.energy_used[0].tolist()
+        energy_left = info.energy_left[0].tolist()
+        executed = info.executed[0].tolist()
+        nscore = info.neighbourhood_score[0].tolist()
+        score_free = info.score_free[0].tolist()
+        episode = self.episode
+        step = int(info.step)
+        fairness = float(info.fairness_free[0])
+        n_users = int(self.world.N)
+        done = bool(info.step >= self.steps)
+        out = [
+            Observation(
+                episode=episode,
+                step=step,
+                agent=j,
+                pos=tuple(float(v) for v in pos[j]),
+                score=int(score[j]),
+                energy=float(energy[j]),
+                energy_used=float(energy_used[j]),
+                energy_left=float(energy_left[j]),
+                alive=bool(alive[j]),
+                executed=bool(executed[j]),
+                neighbours=neighbours[j],
+                audience=audience[j],
+                neighbourhood_score=int(nscore[j]),
+                score_free=int(score_free[j]),
+                fairness_free=fairness,
+                n_users=n_users,
+                done=done,
+            )
+            for j in range(u)
+        ]
+        self._obs_cache = (info, set(self.absent), out)
+        return out
 
     def _publish(self) -> None:
         self.actions = {}
         self.pending = set(self.known) - self.absent
         self.counters.absent_actions += len(self.absent)
-        for j in self.known:
-            self.send(keys.obs(j, self.prefix), encode(self.observation(j)))
+        send, prefix = self.send, self.prefix
+        self._obs_cache = None  # always from the step's arrays as they are now
+        for j, obs in zip(self.known, self.observations(), strict=True):
+            send(keys.obs(j, prefix), encode(obs))
         if self.on_step is not None and self.info is not None:
             self.on_step(self, self.info)
 

@@ -86,6 +86,8 @@ class Ledger:
         self._steps: dict[int, tuple[array, array, array]] = {}
         self._total = _Cell()
         self._key_cache: dict[str, int] = {}  # key -> its framing bytes for a short payload
+        # (sender, receiver) -> the cells a message on that link adds to (see `_cells_of`)
+        self._cells: dict[tuple[int, int], tuple[_Cell, _Cell, _Cell, _Cell]] = {}
         # Peak bytes one sender sent in one step, to check the paper's per-UAV-per-step bound:
         # sender -> [episode, step, payload bytes so far in that step, peak payload, peak wire,
         #            wire bytes so far]
@@ -103,7 +105,10 @@ class Ledger:
         key: str,
         attachment_len: int = 0,
     ) -> None:
-        """One telemetry message of `payload_bytes` put on `key` by `sender` for `receiver`."""
+        """One telemetry message of `payload_bytes` put on `key` by `sender` for `receiver`.
+
+        The hot path of every agent (once per link per step): `_add` for one message, inlined,
+        with the link's and the agents' cells looked up once per (sender, receiver)."""
         if payload_bytes < 0 or episode < 0 or step < 0:
             raise ValueError(f"negative count: episode={episode} step={step} bytes={payload_bytes}")
         frame = self._key_cache.get(key)
@@ -113,24 +118,47 @@ class Ledger:
         if attachment_len:
             wire += attachment_len + 2
         with self._lock:
-            self._add(episode, step, sender, receiver, 1, payload_bytes, wire)
+            cells = self._cells.get((sender, receiver))
+            if cells is None:
+                cells = self._cells_of(sender, receiver)
+            for c in cells:
+                c.messages += 1
+                c.payload += payload_bytes
+                c.wire += wire
+            arrs = self._steps.get(episode)
+            if arrs is None or step >= len(arrs[0]):
+                self._add_steps(episode, step, 1, payload_bytes, wire)
+            else:
+                arrs[0][step] += 1
+                arrs[1][step] += payload_bytes
+                arrs[2][step] += wire
+            peak = self._peak.get(sender)
+            if peak is None or peak[0] != episode or peak[1] != step:
+                self._add_peak(sender, episode, step, payload_bytes, wire)
+            else:
+                peak[2] += payload_bytes
+                peak[5] += wire
+                if peak[2] > peak[3]:
+                    peak[3] = peak[2]
+                if peak[5] > peak[4]:
+                    peak[4] = peak[5]
 
-    def _add(
-        self, episode: int, step: int, sender: int, receiver: int, n: int, payload: int, wire: int
-    ) -> None:
+    def _cells_of(self, sender: int, receiver: int) -> tuple[_Cell, _Cell, _Cell, _Cell]:
+        """The cells one message from `sender` to `receiver` adds to: link, sent, received,
+        total (created as needed; cached, they are the very objects the reports read)."""
         link = self._links.get((sender, receiver))
         if link is None:
             link = self._links[(sender, receiver)] = _Cell()
-        link.add(n, payload, wire)
-        cell = self._sent.get(sender)
-        if cell is None:
-            cell = self._sent[sender] = _Cell()
-        cell.add(n, payload, wire)
-        cell = self._recv.get(receiver)
-        if cell is None:
-            cell = self._recv[receiver] = _Cell()
-        cell.add(n, payload, wire)
-        self._total.add(n, payload, wire)
+        sent = self._sent.get(sender)
+        if sent is None:
+            sent = self._sent[sender] = _Cell()
+        recv = self._recv.get(receiver)
+        if recv is None:
+            recv = self._recv[receiver] = _Cell()
+        cells = self._cells[(sender, receiver)] = (link, sent, recv, self._total)
+        return cells
+
+    def _add_steps(self, episode: int, step: int, n: int, payload: int, wire: int) -> None:
         arrs = self._steps.get(episode)
         if arrs is None:
             arrs = self._steps[episode] = (array("q"), array("q"), array("q"))
@@ -141,18 +169,31 @@ class Ledger:
         arrs[0][step] += n
         arrs[1][step] += payload
         arrs[2][step] += wire
+
+    def _add_peak(self, sender: int, episode: int, step: int, payload: int, wire: int) -> None:
         peak = self._peak.get(sender)
         if peak is None:
             self._peak[sender] = [episode, step, payload, payload, wire, wire]
-        else:
-            if peak[0] != episode or peak[1] != step:
-                peak[0], peak[1], peak[2], peak[5] = episode, step, 0, 0
-            peak[2] += payload
-            peak[5] += wire
-            if peak[2] > peak[3]:
-                peak[3] = peak[2]
-            if peak[5] > peak[4]:
-                peak[4] = peak[5]
+            return
+        if peak[0] != episode or peak[1] != step:
+            peak[0], peak[1], peak[2], peak[5] = episode, step, 0, 0
+        peak[2] += payload
+        peak[5] += wire
+        if peak[2] > peak[3]:
+            peak[3] = peak[2]
+        if peak[5] > peak[4]:
+            peak[4] = peak[5]
+
+    def _add(
+        self, episode: int, step: int, sender: int, receiver: int, n: int, payload: int, wire: int
+    ) -> None:
+        cells = self._cells.get((sender, receiver))
+        if cells is None:
+            cells = self._cells_of(sender, receiver)
+        for c in cells:
+            c.add(n, payload, wire)
+        self._add_steps(episode, step, n, payload, wire)
+        self._add_peak(sender, episode, step, payload, wire)
 
     def merge(self, other: Ledger) -> Ledger:
         """Adds `other`'s counts into this one (the hub merging its agents' ledgers)."""

@@ -122,16 +122,24 @@ class ZenohBus:
         """`callback(key, payload, attachment or None)`, run inside `pump`."""
         put = self.queue.put
 
-        def on_sample(s: zenoh.Sample) -> None:
-            att = s.attachment
-            put(
-                (
-                    callback,
-                    str(s.key_expr),
-                    s.payload.to_bytes(),
-                    att.to_bytes() if att is not None else None,
+        if "*" in key or "$" in key:
+
+            def on_sample(s: zenoh.Sample) -> None:
+                att = s.attachment
+                put(
+                    (
+                        callback,
+                        str(s.key_expr),
+                        s.payload.to_bytes(),
+                        att.to_bytes() if att is not None else None,
+                    )
                 )
-            )
+
+        else:  # an exact key: every sample comes on it, no need to convert the sample's
+
+            def on_sample(s: zenoh.Sample) -> None:
+                att = s.attachment
+                put((callback, key, s.payload.to_bytes(), None if att is None else att.to_bytes()))
 
         self._subs.append(self.session.declare_subscriber(key, on_sample))
 

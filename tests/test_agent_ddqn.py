@@ -218,12 +218,12 @@ def test_greedy_fast_path_matches_module_forward_bit_for_bit(hidden):
     # in-place weight updates (gradient steps, load_state_dict) are seen without a rebuild
     for i in range(40):
         agent.observe(states[i], i % 7, float(i % 3), states[i + 1], False)
+    assert agent.grad_steps > 0
     other = DDQN(23, 7, small(hidden=hidden), seed=9)
-    for step in range(2):
+    for _ in range(2):
         for s in states[100:160]:
             assert agent.greedy(s) == _module_greedy(agent, s)[0]
         agent.load_learner_state(other.learner_state())
-    assert agent.grad_steps > 0
     # other inputs (float64, a batch row view of another shape) take the module path
     s64 = states[0].astype(np.float64)
     assert agent.greedy(s64) == _module_greedy(agent, s64)[0]

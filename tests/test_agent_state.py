@@ -222,8 +222,8 @@ def _cmad_case(draw):
     inbox = {}
     for i in ids:
         pos = own if tie and i % 2 == 0 else tuple(draw(_coord) for _ in range(3))
-        inbox[i] = tel(i, pos, score=draw(st.integers(0, 500)),
-                       energy=draw(st.floats(0.0, 1e7)), step=draw(st.sampled_from([3, 3, 3, 2])))  # fmt: skip
+        score, energy = draw(st.integers(0, 500)), draw(st.floats(0.0, 1e7))
+        inbox[i] = tel(i, pos, score=score, energy=energy, step=draw(st.sampled_from([3, 3, 2])))
     o = obs(pos=own, score=draw(st.integers(0, 500)), energy=draw(st.floats(0.0, 1e7)),
             neighbours=tuple(ids) + draw(st.sampled_from([(), (99,)])),
             n_users=draw(st.sampled_from([400, 1, 0, 7])))  # fmt: skip

@@ -6,6 +6,7 @@ import json
 import random
 
 import pytest
+
 from skycell.protocol.accounting import Ledger, paper_bound_bits, wire_bytes
 from skycell.protocol.bus import LocalBus
 from skycell.protocol.codec import decode, encode, encoded_size
@@ -140,4 +141,63 @@ def test_per_step_rows():
     assert led.bits_per_uav_per_step() == {
         "payload_bits": (512 + 1600) / 4,
         "wire_bits": 8 * (90 + 214) / 4,
+    }
+
+
+def test_record_matches_a_naive_recount_also_after_merges():
+    """`record` (the inlined hot path, with its per-link cell cache) against counts kept
+    naively, with merges in between that create cells the cache has not seen."""
+    rng = random.Random(7)
+    led = Ledger()
+    links: dict = {}
+    sent: dict = {}
+    recv: dict = {}
+    steps: dict = {}
+    peak: dict = {}
+    cur: dict = {}
+
+    def add(ep, st, s, r, p, w):
+        for d, k in ((links, (s, r)), (sent, s), (recv, r), (steps, (ep, st))):
+            m, pp, ww = d.get(k, (0, 0, 0))
+            d[k] = (m + 1, pp + p, ww + w)
+        c = cur.get(s)
+        c = [ep, st, 0, 0] if c is None or c[:2] != [ep, st] else c
+        c[2] += p
+        c[3] += w
+        cur[s] = c
+        pk = peak.get(s, (0, 0))
+        peak[s] = (max(pk[0], c[2]), max(pk[1], c[3]))
+
+    for ep in range(3):
+        for st in range(rng.randrange(1, 40)):
+            for _ in range(rng.randrange(0, 10)):
+                s, r = rng.randrange(5), rng.randrange(5)
+                p = rng.choice([0, 30, 127, 128, 400])
+                att = rng.choice([0, 0, 16])
+                key = f"sc/t/{r}"
+                led.record(ep, st, s, r, p, key, att)
+                add(ep, st, s, r, p, wire_bytes(p, key, att))
+            if rng.random() < 0.1:  # a merge brings links the cache has not seen
+                other = Ledger()
+                s, r = rng.randrange(5, 7), rng.randrange(5)
+                other.record(ep, st, s, r, 30, f"sc/t/{r}")
+                led.merge(other)
+                add(ep, st, s, r, 30, wire_bytes(30, f"sc/t/{r}"))
+    bits = lambda m, p, w: {"messages": m, "payload_bits": 8 * p, "wire_bits": 8 * w}  # noqa: E731
+    assert led.per_link() == {k: bits(*v) for k, v in sorted(links.items())}
+    for a, row in led.per_agent().items():
+        assert {k[5:]: v for k, v in row.items() if k.startswith("sent_")} == bits(
+            *sent.get(a, (0, 0, 0))
+        )
+        assert {k[9:]: v for k, v in row.items() if k.startswith("received_")} == bits(
+            *recv.get(a, (0, 0, 0))
+        )
+    assert led.per_step() == [
+        {"episode": e, "step": t, **bits(*v)} for (e, t), v in sorted(steps.items()) if v[0]
+    ]
+    tot = [sum(v[i] for v in links.values()) for i in range(3)]
+    assert led.totals() == {"payload_bits": 8 * tot[1], "wire_bits": 8 * tot[2],
+                            "messages": tot[0]}  # fmt: skip
+    assert led.peak_bits_per_uav_step() == {
+        s: {"payload_bits": 8 * p, "wire_bits": 8 * w} for s, (p, w) in sorted(peak.items())
     }

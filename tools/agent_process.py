@@ -219,6 +219,7 @@ class AgentProcess:
 
     def loop(self) -> None:
         b, m = self.bus, self.machine
+        cpu_main, cpu_all = time.thread_time(), time.process_time()
         while not self.ended:
             self._check_stop()
             if m.busy:
@@ -230,6 +231,10 @@ class AgentProcess:
                     self.timing["compute_s"] += time.perf_counter() - t
             else:
                 b.pump(0.25)
+        # CPU of this process while it ran steps: the main thread (state machine, codec,
+        # puts) and all threads (plus Zenoh's own: network, rx/tx, callback threads)
+        self.timing["cpu_main_s"] = time.thread_time() - cpu_main
+        self.timing["cpu_process_s"] = time.process_time() - cpu_all
         self.report()
         # Stay until the hub (which waits for every report) is gone, so the report is
         # delivered; never longer than a few seconds.

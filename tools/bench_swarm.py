@@ -1,16 +1,20 @@
 """Benchmark of the Zenoh swarm beside the in-process swarm (docs/ZENOH.md "Performance").
 
 `run(quick)` returns a Markdown section: steps/s with inference only (CMAD-DDQN, learning off,
-fresh weights) for 2, 4, 8, 12 agents over Zenoh and in-process in the same run; a per-step
-breakdown (hub world step, fan-out, telemetry wait, agent compute); the same with learning on
-(batch 1024, timed over an episode during which every step learns); memory per agent process.
+fresh weights) for 2, 4, 8, 12 agents over Zenoh and in-process in the same run (medians of
+`repeats` runs each, interleaved, since the machine is shared); a per-step breakdown (hub world
+step, fan-out, waits, agent compute) and where the CPU goes (each process's main thread and
+its Zenoh threads), so the next bottleneck is visible; the in-process swarm with the random
+policy; the same with learning on (batch 1024, timed over an episode during which every step
+learns); memory per agent process.
 
-    python -m skycell.tools.bench_swarm [--quick]
+    python -m skycell.tools.bench_swarm [--quick] [--repeats N]
 """
 
 from __future__ import annotations
 
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -67,50 +71,108 @@ def zenoh_run(s: sc.Scenario, learn: bool = False) -> dict[str, Any]:
     return out
 
 
+def local_sps(s: sc.Scenario) -> float:
+    ref = run_local(s)
+    return ref.hub.counters.world_steps / ref.wall_s
+
+
 def _breakdown(out: dict[str, Any]) -> dict[str, float]:
+    """Milliseconds per step: the hub's phases, and per agent and step its waits, compute
+    and CPU (main thread; whole process, Zenoh's threads included)."""
     steps = max(1, out["steps"])
     h = out["hub_timing_s"]
     a = out["agent_timing_s"]
     agent_steps = max(1.0, a.get("steps", 0.0))
+    n = max(1, out.get("agent_reports", 1))
+    wall = out["steps"] / out["steps_per_second"] if out.get("steps_per_second") else 0.0
+    cpu_all = h.get("cpu_process_s", 0.0) + a.get("cpu_process_s", 0.0)
     return {
         "world_ms": 1e3 * h["world_s"] / steps,
         "fanout_ms": 1e3 * h["fanout_s"] / steps,
+        "put_ms": 1e3 * h.get("put_s", 0.0) / steps,
         "hub_wait_ms": 1e3 * h["wait_s"] / steps,
         "tel_wait_ms": 1e3 * a.get("telemetry_wait_s", 0.0) / agent_steps,
         "compute_ms": 1e3 * a.get("compute_s", 0.0) / agent_steps,
+        "hub_cpu_main_ms": 1e3 * h.get("cpu_main_s", 0.0) / steps,
+        "hub_cpu_ms": 1e3 * h.get("cpu_process_s", 0.0) / steps,
+        "agent_cpu_main_ms": 1e3 * a.get("cpu_main_s", 0.0) / steps / n,
+        "agent_cpu_ms": 1e3 * a.get("cpu_process_s", 0.0) / steps / n,
+        "cores": cpu_all / wall if wall > 0 else float("nan"),
     }
 
 
-def run(quick: bool = False) -> str:
+def _median_run(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The run whose steps/s is the median (its breakdown goes with it)."""
+    runs = sorted(runs, key=lambda o: o["steps_per_second"])
+    return runs[(len(runs) - 1) // 2]
+
+
+def run(quick: bool = False, repeats: int | None = None) -> str:
     sizes = [2, 8] if quick else [2, 4, 8, 12]
     steps = 150 if quick else 500
+    repeats = repeats or (1 if quick else 3)
+    cores = os.cpu_count()
     lines = [
         "## Swarm over Zenoh vs in-process",
         "",
         f"CMAD-DDQN with fresh weights, learning off, paper world (400 users), {steps} steps, "
-        f"{os.cpu_count()} CPU core(s); one OS process per agent plus the hub, loopback, "
-        "peer mode. Per-step times: hub world step and fan-out (encode + put of the N "
-        "observations), hub waiting for actions; per agent and step: waiting for the "
-        "neighbours' telemetry, and compute (decode, state, inference, encode, put).",
+        f"{cores} CPU core(s); one OS process per agent plus the hub, loopback, peer mode. "
+        f"Steps/s: median of {repeats} run(s) each, Zenoh and in-process interleaved; the "
+        "other columns are the median Zenoh run's. Per step: the hub's world step; its "
+        "fan-out (build, encode and put the N observations; the puts alone in brackets); "
+        "the hub waiting for actions; per agent: waiting for the neighbours' telemetry, and "
+        "compute (decode, state, inference, encode, put).",
         "",
-        "| agents | zenoh steps/s | in-process steps/s | world ms | fan-out ms | hub wait ms "
-        "| telemetry wait ms | agent compute ms | missed actions | agent RSS MiB | agent PSS MiB |",
+        "| agents | zenoh steps/s | in-process steps/s | world ms | fan-out ms (put) "
+        "| hub wait ms | telemetry wait ms | agent compute ms | missed actions "
+        "| agent RSS MiB | agent PSS MiB |",
         "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
+    cpu_rows = []
     for n in sizes:
         s = _scenario(n, steps)
-        out = zenoh_run(s)
-        ref = run_local(s)
-        local_sps = ref.hub.counters.world_steps / ref.wall_s
+        zs, ls = [], []
+        for _ in range(repeats):
+            zs.append(zenoh_run(s))
+            ls.append(local_sps(s))
+        out = _median_run(zs)
+        z_sps = statistics.median(o["steps_per_second"] for o in zs)
         b = _breakdown(out)
         mem = out["agent_mem_kib"]
         rss = sum(m[0] for m in mem) / len(mem) / 1024
         pss = sum(m[1] for m in mem) / len(mem) / 1024
         lines.append(
-            f"| {n} | {out['steps_per_second']:.0f} | {local_sps:.0f} | {b['world_ms']:.2f} "
-            f"| {b['fanout_ms']:.2f} | {b['hub_wait_ms']:.2f} | {b['tel_wait_ms']:.2f} "
-            f"| {b['compute_ms']:.2f} | {out['missed_actions']} | {rss:.0f} | {pss:.0f} |"
+            f"| {n} | {z_sps:.0f} | {statistics.median(ls):.0f} | {b['world_ms']:.2f} "
+            f"| {b['fanout_ms']:.2f} ({b['put_ms']:.2f}) | {b['hub_wait_ms']:.2f} "
+            f"| {b['tel_wait_ms']:.2f} | {b['compute_ms']:.2f} "
+            f"| {sum(o['missed_actions'] for o in zs)} | {rss:.0f} | {pss:.0f} |"
         )
+        cpu_rows.append(
+            f"| {n} | {1e3 / out['steps_per_second']:.2f} | {b['hub_cpu_main_ms']:.2f} "
+            f"| {b['hub_cpu_ms'] - b['hub_cpu_main_ms']:.2f} | {b['agent_cpu_main_ms']:.2f} "
+            f"| {b['agent_cpu_ms'] - b['agent_cpu_main_ms']:.2f} "
+            f"| {b['hub_cpu_ms'] + n * b['agent_cpu_ms']:.2f} | {b['cores']:.2f} |"
+        )
+    lines += [
+        "",
+        "Where the CPU goes (the median Zenoh run above; ms of CPU per step): the hub's main "
+        "thread (world, observations, codec, puts, the handlers of the actions) and its other "
+        "threads (Zenoh's network, rx/tx and callback threads); the same per agent; the whole "
+        f"swarm; and the cores that kept busy on average (of {cores}).",
+        "",
+        "| agents | wall ms/step | hub main | hub Zenoh threads | agent main | "
+        "agent Zenoh threads | swarm CPU ms/step | cores busy |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|",
+        *cpu_rows,
+    ]
+    n_rand = 8
+    s = _scenario(n_rand, steps, "random")
+    rand = statistics.median(local_sps(s) for _ in range(repeats))
+    lines += [
+        "",
+        f"In-process swarm, random policy, {n_rand} agents (every message encoded, decoded "
+        f"and accounted as over Zenoh): {rand:.0f} steps/s (median of {repeats}).",
+    ]
     n_learn = 4 if quick else 8
     batch = 1024
     s = sc.load(
@@ -147,4 +209,8 @@ def run(quick: bool = False) -> str:
 
 
 if __name__ == "__main__":
-    print(run(quick="--quick" in sys.argv[1:]))
+    args = sys.argv[1:]
+    reps = None
+    if "--repeats" in args:
+        reps = int(args[args.index("--repeats") + 1])
+    print(run(quick="--quick" in args, repeats=reps))

@@ -110,7 +110,7 @@ class HubProcess:
         self.total_steps = scenario.episodes * (scenario.world.steps + 1)
         self.t_start = 0.0
         self.wall_s = 0.0
-        self.timing = {"world_s": 0.0, "fanout_s": 0.0, "wait_s": 0.0}
+        self.timing = {"world_s": 0.0, "fanout_s": 0.0, "put_s": 0.0, "wait_s": 0.0}
         world = World(scenario.world, seeds=[scenario.seed])
         self.coord = Coordinator(
             world, scenario.episodes, self._send,
@@ -317,11 +317,27 @@ class HubProcess:
         mono = time.monotonic
         perf = time.perf_counter
         tm = self.timing
+        cpu_main, cpu_all = time.thread_time(), time.process_time()
         self.t_start = perf()
         t = perf()
         coord.start_episode()
         tm["fanout_s"] += perf() - t
         t_next = mono() + self.pace_s
+        # advance = world step + fan-out (observations built, encoded, put); time the fan-out
+        # (and the puts within it) apart for the benchmark
+        send, publish = coord.send, coord._publish
+        fan = [0.0, 0.0]
+
+        def timed_send(key: str, payload: bytes) -> None:
+            t0 = perf()
+            send(key, payload)
+            fan[1] += perf() - t0
+
+        def timed_publish() -> None:
+            t0 = perf()
+            publish()
+            fan[0] += perf() - t0
+
         while not coord.finished:
             self._check_stop()
             if self.pace_s > 0:  # at most one step per pace_s (demos, fault tests)
@@ -343,22 +359,17 @@ class HubProcess:
                 coord.advance()  # end of episode: reset + publish (or End)
                 tm["fanout_s"] += perf() - t2
                 continue
-            # advance = world step + fan-out; split the two for the benchmark
-            send = coord.send
-            fan = [0.0]
-
-            def timed_send(key: str, payload: bytes, _s=send, _f=fan) -> None:
-                t0 = perf()
-                _s(key, payload)
-                _f[0] += perf() - t0
-
-            coord.send = timed_send
+            fan[0] = fan[1] = 0.0
+            coord.send, coord._publish = timed_send, timed_publish
             coord.advance()
-            coord.send = send
+            coord.send, coord._publish = send, publish
             dt = perf() - t2
             tm["fanout_s"] += fan[0]
+            tm["put_s"] += fan[1]
             tm["world_s"] += dt - fan[0]
         self.wall_s = perf() - self.t_start
+        tm["cpu_main_s"] = time.thread_time() - cpu_main
+        tm["cpu_process_s"] = time.process_time() - cpu_all
         if self.progress:
             self._print_progress()
 
