@@ -23,11 +23,15 @@ seconds and handed to the writer thread, which compresses it, writes it and flus
 so a SIGKILLed hub leaves a file whose every written chunk is readable (tools/mcap_read.py;
 `rerun mcap check --recover`).
 
-Cost: `message()` only queues; the queue is written in one loop before the next record of any
-other kind, and the world record and metrics are built from one list per StepInfo array
-(tools/bench_record.py measures what it all costs the swarm). A signal arriving in the middle of
-a write is acted on once that write is done, so the file is never closed half-way through a
-record.
+Cost: `message()` only queues (key, bytes, wall time); per step `on_step` copies the world's
+arrays into per-chunk numpy buffers and queues placeholders for the step's /world and
+/metrics records. When a chunk is finished (every `flush_steps` steps, `flush_s` seconds or
+about `chunk_size` bytes) its world and metrics records are packed for all its steps at once
+(fixed-layout msgpack filled by numpy, metrics vectorised over the steps) and its Message
+records' heads, sequence numbers, log times and indexes are numpy arrays: Python work per
+chunk, not per value or per message (tools/bench_record.py measures what it all costs the
+swarm). A signal arriving in the middle of a write is acted on once that write is done, so the
+file is never closed half-way through a record.
 
 The hub knows no learning: nothing here depends on agent/.
 """
@@ -35,8 +39,8 @@ The hub knows no learning: nothing here depends on agent/.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
-import operator
 import os
 import platform
 import queue
@@ -74,7 +78,7 @@ from mcap.records import (
 from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from skycell.protocol import messages as pm
-from skycell.protocol.accounting import Ledger, wire_bytes
+from skycell.protocol.accounting import LONG_PAYLOAD, Ledger, wire_bytes
 from skycell.protocol.codec import SCHEMA_VERSION, TAGS
 
 RECORDING_VERSION = 1
@@ -87,7 +91,7 @@ _CHUNK_HEAD = struct.Struct("<BQQQQII4sQ")
 _OP_MESSAGE, _OP_CHUNK, _OP_MESSAGE_INDEX = Opcode.MESSAGE, Opcode.CHUNK, Opcode.MESSAGE_INDEX
 _MAGIC = b"\x89MCAP0\r\n"
 _LITTLE = sys.byteorder == "little"
-_MAX_PENDING = 4096  # queued message() calls written at once even without a step
+_MAX_PENDING = 1 << 15  # queued messages: the chunk is finished even without a step
 _COUNTERS = ("missed_actions", "stale_actions", "impostor_actions", "duplicate_actions")
 _COUNTER_EVENTS = ("missed_action", "stale_action", "impostor_action", "duplicate_action")
 PROFILE = "skycell"
@@ -358,20 +362,191 @@ def _plain(o: Any) -> Any:
 
 # ---------------------------------------------------------------------------------------------
 
+# ---------------------------------------------------------------------------------------------
+# Fixed-layout msgpack: the /world and /metrics records of a whole chunk packed at once
+
+
+def _arr_head(n: int) -> bytes:
+    if n < 16:
+        return bytes([0x90 | n])
+    if n < 1 << 16:
+        return b"\xdc" + struct.pack(">H", n)
+    return b"\xdd" + struct.pack(">I", n)
+
+
+def _bin_head(n: int) -> bytes:
+    if n < 1 << 8:
+        return b"\xc4" + struct.pack(">B", n)
+    if n < 1 << 16:
+        return b"\xc5" + struct.pack(">H", n)
+    return b"\xc6" + struct.pack(">I", n)
+
+
+# element kind -> msgpack marker, big-endian value dtype (bool: the marker is the value)
+_KINDS = {"f4": (0xCA, ">f4"), "f8": (0xCB, ">f8"), "i4": (0xD2, ">i4"), "bool": (0xC2, None)}
+
+
+class _Layout:
+    """A msgpack map whose every record has the same keys, shapes and byte layout: floats as
+    float32/float64 (0xca/0xcb), integers as int32 (0xd2), booleans, msgpack bin of a fixed
+    size. Any msgpack reader decodes it as the map it is; the writer fills the value bytes of
+    many records at once with numpy (big-endian, as msgpack requires) into a copy of the
+    template, so packing costs numpy operations per chunk instead of Python per value."""
+
+    def __init__(self, fields: list[tuple[str, str, tuple[int, ...]]]):
+        t = bytearray()
+        n = len(fields)
+        t += bytes([0x80 | n]) if n < 16 else b"\xde" + struct.pack(">H", n)
+        self.fields: list[tuple[str, str, Any]] = []
+        for name, kind, shape in fields:
+            key = name.encode()
+            assert len(key) < 32
+            t += bytes([0xA0 | len(key)]) + key
+            if kind == "bin":  # shape: (bytes,)
+                t += _bin_head(shape[0])
+                self.fields.append((name, kind, slice(len(t), len(t) + shape[0])))
+                t += bytes(shape[0])
+                continue
+            marker, dt = _KINDS[kind]
+            width = np.dtype(dt).itemsize if dt else 0
+            offsets: list[int] = []
+
+            def put(
+                dims: tuple[int, ...],
+                marker: int = marker,
+                width: int = width,
+                t: bytearray = t,
+                offsets: list[int] = offsets,
+            ) -> None:
+                if not dims:
+                    t.append(marker)
+                    offsets.append(len(t) if width else len(t) - 1)
+                    t.extend(bytes(width))
+                    return
+                t.extend(_arr_head(dims[0]))
+                for _ in range(dims[0]):
+                    put(dims[1:])
+
+            put(shape)
+            off = np.asarray(offsets, dtype=np.intp)
+            cols = (off[:, None] + np.arange(max(width, 1))).ravel()
+            self.fields.append((name, kind, cols))
+        self.template = np.frombuffer(bytes(t), dtype=np.uint8)
+        self.size = len(t)
+        cols = [c for _, kind, c in self.fields if kind != "bin"]
+        self._cols = np.concatenate(cols) if cols else np.zeros(0, dtype=np.intp)
+
+    def pack(self, values: Mapping[str, np.ndarray]) -> np.ndarray:
+        """(n, size) uint8: record i holds values[name][i] of every field."""
+        n = len(next(iter(values.values())))
+        out = np.empty((n, self.size), dtype=np.uint8)
+        out[:] = self.template
+        parts = []
+        for name, kind, cols in self.fields:
+            v = values[name]
+            if kind == "bin":
+                out[:, cols] = np.ascontiguousarray(v).reshape(n, -1).view(np.uint8)
+            elif kind == "bool":
+                parts.append(np.add(v.reshape(n, -1), 0xC2, dtype=np.uint8))
+            else:
+                parts.append(np.asarray(v, dtype=_KINDS[kind][1]).reshape(n, -1).view(np.uint8))
+        if parts:  # every fixed-width value in one assignment
+            out[:, self._cols] = np.concatenate(parts, axis=1)
+        return out
+
+
+def world_layout(u: int, k: int, n: int) -> _Layout:
+    return _Layout(
+        [
+            ("episode", "i4", ()),
+            ("step", "i4", ()),
+            ("t", "f8", ()),
+            ("pos", "f4", (u, 3)),
+            ("alive", "bool", (u,)),
+            ("executed", "bool", (u,)),
+            ("score", "i4", (u,)),
+            ("rate", "f4", (u,)),
+            ("energy", "f4", (u,)),
+            ("energy_used", "f4", (u,)),
+            ("energy_left", "f4", (u,)),
+            ("neighbours", "i4", (u, k)),
+            ("user_pos", "bin", (8 * n,)),
+            ("serving", "bin", (2 * n,)),
+        ]
+    )
+
+
+METRICS_LAYOUT = _Layout(
+    [
+        ("episode", "i4", ()),
+        ("step", "i4", ()),
+        *(
+            (name, "f8", ())
+            for name in (
+                "t",
+                "coverage_pct",
+                "coverage_pct_mean",
+                "bits",
+                "energy_j",
+                "ee",
+                "bits_total",
+                "energy_total_j",
+                "ee_total",
+                "fairness_users",
+                "fairness_load",
+                "fairness_load_mean",
+            )
+        ),
+        ("alive", "i4", ()),
+        ("deaths", "i4", ()),
+    ]
+)
+
+# Message record heads of a chunk, packed by numpy: opcode, record length, channel, sequence,
+# log time, publish time (31 bytes, little-endian, unaligned)
+_HEAD_DT = np.dtype(
+    {
+        "names": ["op", "len", "ch", "seq", "log", "pub"],
+        "formats": ["u1", "<u8", "<u2", "<u4", "<u8", "<u8"],
+        "offsets": [0, 1, 9, 11, 15, 23],
+        "itemsize": 31,
+    }
+)
+
+
+@functools.lru_cache(maxsize=32)
+def _splitter(n: int) -> struct.Struct:
+    return struct.Struct("31s" * n)
+
+
+# the StepInfo arrays the recorder keeps per step (run 0 is recorded)
+_STEP_ARRAYS = (
+    "pos",
+    "alive",
+    "executed",
+    "score",
+    "rate",
+    "energy",
+    "energy_used",
+    "energy_left",
+    "neighbours",
+    "user_pos",
+    "serving",
+    "died",
+    "coverage",
+)
+
 
 class _Chan:
-    """One channel's writing state: id, next sequence number, whether its messages belong to
-    the next world record (observations), and its message index in the chunk in progress
-    (log_time, offset pairs, flat)."""
+    """One channel: id, topic, and whether its messages belong to the next world record
+    (observations). Its sequence numbers are Recorder._seq[cid]."""
 
-    __slots__ = ("ahead", "cid", "idx", "seq", "topic")
+    __slots__ = ("ahead", "cid", "topic")
 
     def __init__(self, cid: int, topic: str, ahead: int):
         self.cid = cid
         self.topic = topic
-        self.seq = 0
         self.ahead = ahead
-        self.idx = array("Q")
 
 
 def _record(rec: Any) -> bytes:
@@ -385,11 +560,15 @@ class Recorder:
     """Writes one run to `path` (see the module docstring for the calls and what they add).
 
     The MCAP writing is done here rather than by mcap's Writer (about 15 us a message in
-    Python): Message records are packed straight into the chunk buffer, the message index is
-    a flat array('Q') per channel, and `message()` only queues (key, bytes, wall time, world
-    index), drained in one loop before every other write. The rare records (schemas,
-    channels, metadata, attachment, indexes, statistics, footer) are mcap's own classes, so
-    the file is what mcap's Writer would write for the same calls."""
+    Python). Every message of the chunk in progress, raw or the hub's own, is one entry
+    (topic, bytes, wall time, world index) of a list, in call order; per step the world's
+    arrays are copied into per-chunk numpy buffers and a placeholder entry stands for the
+    step's /world and /metrics records. When the chunk is finished they are built for the
+    whole chunk at once (fixed-layout msgpack filled by numpy, metrics vectorised over the
+    chunk's steps), and the Message records' heads, sequence numbers, strictly increasing log
+    times and message indexes are numpy arrays: Python work per chunk, not per message. The
+    rare records (schemas, channels, metadata, attachment, indexes, statistics, footer) are
+    mcap's own classes, so the file is what mcap's Writer would write for the same calls."""
 
     def __init__(
         self,
@@ -397,7 +576,7 @@ class Recorder:
         scenario: Mapping[str, Any] | None = None,
         metadata: Mapping[str, Any] | None = None,
         *,
-        flush_steps: int = 50,
+        flush_steps: int = 200,
         flush_s: float = 2.0,
         chunk_size: int = 1 << 20,
         dt: float | None = None,
@@ -421,19 +600,21 @@ class Recorder:
         self._fpos = 0
         self._chunk_size = int(chunk_size)
         self._cctx = zstandard.ZstdCompressor(level=level)
-        self._buf = bytearray()  # records of the chunk in progress
-        self._chunk_n = 0
-        self._chunk_t0 = 0
+        self._buf = bytearray()  # schema/channel records for the next chunk
         self._n_msgs = 0
         self._t_first = 0
-        self._pending: list[tuple[str, bytes, int, int]] = []  # queued message() calls
-        self._pack = msgpack.Packer(use_single_float=True, default=_plain).pack
+        # the chunk in progress: (topic, bytes or None, wall time ns, world index), call order
+        self._pending: list[tuple[str, Any, int, int]] = []
         self._pack64 = msgpack.Packer(default=_plain).pack
+        self._pack = msgpack.Packer(use_single_float=True, default=_plain).pack
         self._schemas: list[Schema] = []
         self._schema_ids: dict[str, int] = {}
         self._channel_recs: list[Channel] = []
-        self._chans: dict[str, _Chan] = {}  # topic -> state
+        self._chans: dict[str, _Chan] = {}  # topic -> channel
+        self._cid_of: dict[str, int] = {}
         self._chan_list: list[_Chan] = []
+        self._seq = np.zeros(1, dtype=np.int64)  # next sequence number per channel id
+        self._ahead = np.zeros(1, dtype=np.int64)
         self._chunk_indexes: list[ChunkIndex] = []
         self._attachment_indexes: list[AttachmentIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
@@ -445,9 +626,8 @@ class Recorder:
             self._register_schema(name, json.dumps(schema).encode())
         for topic, schema_name in CHANNELS.items():
             self._register_channel(topic, self._schema_ids[schema_name], {"kind": "hub"}, 0)
-        self._ch_world = self._chans["/world"]
-        self._ch_metrics = self._chans["/metrics"]
-        self._ch_events = self._chans["/events"]
+        self._cid_world = self._cid_of["/world"]
+        self._cid_metrics = self._cid_of["/metrics"]
         ident = run_identity(self.scenario, **dict(metadata or {}))
         self.identity = ident
         rec = _record(Metadata(name="skycell.run", metadata=ident))
@@ -477,15 +657,29 @@ class Recorder:
         self._step = 0
         self._global = -1  # world records written, across episodes (sim-time axis)
         self._episodes_seen = 0
-        self._prev_alive: list[bool] | None = None
         self._counters_seen: dict[str, int] = {}
         self._counters_key: tuple[int, ...] = (0, 0, 0, 0)
         self._rejects_seen: dict[tuple[str, str], int] = {}
         self._rejects_total = 0
-        self._tel: dict[tuple[int, int], list[list[int]]] = {}
+        self._tel_rows: list[tuple[int, int, int, int, int, int]] = []  # telemetry() calls
+        self._tel: dict[tuple[int, int], list[tuple[int, int, int, int]]] = {}
+        self._wire_frame: dict[str, int] = {}
+        # the chunk's world arrays (allocated at the first step) and the metrics' running state
+        self._sig: tuple | None = None
+        self._bufs: list[np.ndarray] = []
+        self._b_ep = np.zeros(0, dtype=np.int64)
+        self._b_step = np.zeros(0, dtype=np.int64)
+        self._rows = 0
+        self._cap = 0
+        self._layout: _Layout | None = None
+        self._has_died = True
+        self._prev_alive: np.ndarray | None = None
+        self._m_episode = -1
+        self._m_state = np.zeros(5)  # steps, bits, energy, coverage, load sums
+        self._m_deaths = 0
+        self._m_connected = np.zeros(0, dtype=np.int64)
         self._since_flush = 0
         self._last_flush = time.monotonic()
-        self._reset_metrics(0)
         self._event_nolock("run_start", path=str(self.path))
         self._flush_nolock()  # header, schemas, identity and scenario are on disk at once
         # from here on the file is written by one thread only, the writer
@@ -499,10 +693,12 @@ class Recorder:
     # -- low level: the MCAP file ---------------------------------------------------------
     @property
     def counts(self) -> dict[str, int]:
-        """Messages written so far per topic."""
+        """Messages written so far per topic (the chunk in progress included)."""
         with self._lock:
-            self._drain()
-            return {c.topic: c.seq for c in self._chan_list if c.seq}
+            out = {c.topic: int(self._seq[c.cid]) for c in self._chan_list}
+            for entry in self._pending[:]:
+                out[entry[0]] = out.get(entry[0], 0) + 1
+            return {k: n for k, n in out.items() if n}
 
     def _put(self, data: bytes | bytearray) -> None:
         self._file.write(data)
@@ -529,97 +725,99 @@ class Recorder:
         self._buf += _record(rec)
         ch = self._chans[topic] = _Chan(cid, topic, ahead)
         self._chan_list.append(ch)
+        self._cid_of[topic] = cid
+        self._seq = np.append(self._seq, 0)
+        self._ahead = np.append(self._ahead, ahead)
         return ch
 
-    def _sim_ns(self) -> int:
-        return int(round(max(self._global, 0) * self.dt * 1e9))
-
-    def _write(self, ch: _Chan, data: bytes, sim_ns: int | None = None) -> None:
-        """One message of the hub's own channels, now (queued raw messages first)."""
-        if self._pending:
-            self._drain()
-        t = time.time_ns()
-        if t <= self._last_ns:
-            t = self._last_ns + 1
-        self._last_ns = t
-        buf = self._buf
-        off = len(buf)
-        pub = self._sim_ns() if sim_ns is None else sim_ns
-        buf += _MSG_HEAD.pack(_OP_MESSAGE, 22 + len(data), ch.cid, ch.seq, t, pub)
-        buf += data
-        ch.seq += 1
-        ch.idx.append(t)
-        ch.idx.append(off)
-        if self._chunk_n == 0:
-            self._chunk_t0 = t
-            if self._n_msgs == 0:
-                self._t_first = t
-        self._chunk_n += 1
-        self._n_msgs += 1
-        if len(buf) > self._chunk_size:
-            self._finalize()
-
-    def _drain(self) -> None:
-        """Writes the queued message() calls in one loop (under the lock)."""
-        pending = self._pending
-        n = len(pending)
-        if not n:
-            return
-        chans = self._chans
-        buf = self._buf
-        head = _MSG_HEAD.pack
-        last = self._last_ns
-        dt = self.dt
-        sims: dict[int, int] = {}
-        if self._chunk_n == 0:
-            self._chunk_t0 = max(pending[0][2], last + 1)
-            if self._n_msgs == 0:
-                self._t_first = self._chunk_t0
-        for i in range(n):
-            key, payload, t, g = pending[i]
-            ch = chans.get(key)
-            if ch is None:
-                ch = self._raw_channel(key)
-                buf = self._buf
-            g += ch.ahead
-            pub = sims.get(g)
-            if pub is None:
-                pub = sims[g] = int(round(max(g, 0) * dt * 1e9))
-            if t <= last:
-                t = last + 1
-            last = t
-            off = len(buf)
-            buf += head(_OP_MESSAGE, 22 + len(payload), ch.cid, ch.seq, t, pub)
-            buf += payload
-            ch.seq += 1
-            ch.idx.append(t)
-            ch.idx.append(off)
-        del pending[:n]  # what other threads appended meanwhile stays queued
-        self._last_ns = last
-        self._chunk_n += n
-        self._n_msgs += n
-        if len(buf) > self._chunk_size:
-            self._finalize()
+    def _write(self, topic: str, data: Any, world: int | None = None) -> None:
+        """One message of the hub's own channels, queued in call order."""
+        self._pending.append(
+            (topic, data, time.time_ns(), self._global if world is None else world)
+        )
 
     def _finalize(self, wait: bool = False) -> None:
-        """Hands the chunk in progress (with its message indexes) to the writer thread, which
-        compresses and writes it: zstd and the file write release the GIL, so the swarm goes
-        on meanwhile. `wait`: return once it is written and flushed to the OS."""
-        if self._chunk_n:
-            idx = []
-            for ch in self._chan_list:
-                if ch.idx:
-                    idx.append((ch.cid, ch.idx))
-                    ch.idx = array("Q")
-            job = (self._buf, self._chunk_t0, self._last_ns, idx)
-            self._buf = bytearray()
-            self._chunk_n = 0
+        """Builds the chunk in progress and hands it to the writer thread, which compresses
+        and writes it: zstd and the file write release the GIL, so the swarm goes on
+        meanwhile. `wait`: return once it is written and flushed to the OS."""
+        job = self._build_chunk()
+        if job is not None:
             if self._jobs is None:
                 self._write_chunk(job)
             else:
                 self._jobs.put(job)
         if wait:
             self._wait_writer()
+
+    def _build_chunk(self) -> tuple[bytes, int, int, list[tuple[int, bytes]]] | None:
+        """The chunk in progress as (records, first and last log time, message indexes)."""
+        pending = self._pending
+        n = len(pending)
+        if not n:
+            return None
+        items = pending[:n]
+        del pending[:n]  # what other threads appended meanwhile goes in the next chunk
+        keys, data, times, worlds = zip(*items, strict=True)
+        get = self._cid_of.get
+        cids = list(map(get, keys))
+        if None in cids:
+            for key in dict.fromkeys(k for k, c in zip(keys, cids, strict=True) if c is None):
+                self._raw_channel(key)
+            cids = list(map(get, keys))
+        cid = np.frombuffer(array("q", cids), dtype=np.int64)
+        payloads = list(data)
+        if self._rows:
+            self._hub_records(cid, payloads)
+        lens = np.fromiter(map(len, payloads), dtype=np.int64, count=n)
+        # publish time: the world record the message belongs to (observations: the next one)
+        g = np.frombuffer(array("q", worlds), dtype=np.int64) + self._ahead[cid]
+        pub = np.rint(np.maximum(g, 0) * self.dt * 1e9).astype(np.uint64)
+        # log time: wall clock, made strictly increasing in file order
+        ar = np.arange(n, dtype=np.int64)
+        log = np.frombuffer(array("q", times), dtype=np.int64) - ar
+        log[0] = max(log[0], self._last_ns + 1)
+        np.maximum.accumulate(log, out=log)
+        log += ar
+        # sequence numbers per channel
+        counts = np.bincount(cid, minlength=len(self._seq))
+        order = np.argsort(cid, kind="stable")
+        starts = np.cumsum(counts) - counts
+        seq = np.empty(n, dtype=np.int64)
+        csorted = cid[order]
+        seq[order] = self._seq[csorted] + (ar - starts[csorted])
+        self._seq += counts
+        head = np.empty(n, dtype=_HEAD_DT)
+        head["op"] = _OP_MESSAGE
+        head["len"] = lens + 22
+        head["ch"] = cid
+        head["seq"] = seq
+        head["log"] = log
+        head["pub"] = pub
+        prefix = bytes(self._buf)  # schemas and channels first
+        self._buf = bytearray()
+        parts: list[Any] = [None] * (2 * n + 1)
+        parts[0] = prefix
+        parts[1::2] = _splitter(n).unpack(head.tobytes())
+        parts[2::2] = payloads
+        raw = b"".join(parts)
+        off = np.empty(n, dtype=np.int64)
+        off[0] = len(prefix)
+        np.cumsum(lens[:-1] + 31, out=off[1:])
+        off[1:] += len(prefix)
+        pairs = np.empty((n, 2), dtype="<u8")
+        pairs[:, 0] = log[order]
+        pairs[:, 1] = off[order]
+        flat = pairs.tobytes()
+        idx = [
+            (c, flat[16 * int(starts[c]) : 16 * int(starts[c] + counts[c])])
+            for c in np.flatnonzero(counts).tolist()
+        ]
+        t0, t1 = int(log[0]), int(log[-1])
+        if self._n_msgs == 0:
+            self._t_first = t0
+        self._n_msgs += n
+        self._last_ns = t1
+        return raw, t0, t1, idx
 
     def _wait_writer(self) -> None:
         if self._jobs is not None:
@@ -646,7 +844,7 @@ class Recorder:
             finally:
                 jobs.task_done()
 
-    def _write_chunk(self, job: tuple[bytearray, int, int, list[tuple[int, array]]]) -> None:
+    def _write_chunk(self, job: tuple[bytes, int, int, list[tuple[int, bytes]]]) -> None:
         """Compresses one chunk and writes it and its message indexes (writer thread)."""
         raw, t0, t1, idx = job
         comp = self._cctx.compress(raw)
@@ -661,11 +859,8 @@ class Recorder:
         mi_start = self._fpos
         offsets: dict[int, int] = {}
         for cid, pairs in idx:
-            if not _LITTLE:
-                pairs.byteswap()
             offsets[cid] = self._fpos
-            self._put(_IDX_HEAD.pack(_OP_MESSAGE_INDEX, 6 + 8 * len(pairs), cid, 8 * len(pairs)))
-            self._put(pairs.tobytes())
+            self._put(_IDX_HEAD.pack(_OP_MESSAGE_INDEX, 6 + len(pairs), cid, len(pairs)) + pairs)
         self._chunk_indexes.append(
             ChunkIndex(
                 message_start_time=t0,
@@ -701,7 +896,9 @@ class Recorder:
             chunk_count=len(self._chunk_indexes),
             message_start_time=self._t_first if self._n_msgs else 0,
             message_end_time=self._last_ns if self._n_msgs else 0,
-            channel_message_counts={c.cid: c.seq for c in self._chan_list if c.seq},
+            channel_message_counts={
+                c.cid: int(self._seq[c.cid]) for c in self._chan_list if self._seq[c.cid]
+            },
         )
         for opcode, group in (
             (Opcode.SCHEMA, self._schemas),
@@ -760,8 +957,8 @@ class Recorder:
     def message(self, key: str, payload: bytes, log_time_ns: int | None = None) -> None:
         """One protocol message the hub sent or received on Zenoh key `key`, byte for byte.
 
-        Queued with its wall time and world index (list.append is atomic, so no lock), and
-        written before the next record of any other kind."""
+        Queued with its wall time and world index (list.append is atomic, so no lock); its
+        Message record is made with the rest of its chunk."""
         if self.closed:
             return
         self._pending.append(
@@ -775,7 +972,7 @@ class Recorder:
         if len(self._pending) >= _MAX_PENDING:  # no step for a long while: write them now
             if self._enter():
                 try:
-                    self._drain()
+                    self._flush_nolock(wait=False)
                 finally:
                     self._leave()
 
@@ -789,20 +986,18 @@ class Recorder:
         wire: int | None = None,
         key: str | None = None,
     ) -> None:
-        """One telemetry message `sender` sent `receiver` (give `wire` bytes or the `key`)."""
+        """One telemetry message `sender` sent `receiver` (give `wire` bytes or the `key`).
+        Queued (list.append is atomic); grouped per step at the next step."""
         if wire is None:
             wire = wire_bytes(payload_bytes, key or "")
-        with self._lock:
-            self._tel.setdefault((int(episode), int(step)), []).append(
-                [int(sender), int(receiver), int(payload_bytes), int(wire)]
-            )
+        self._tel_rows.append(
+            (int(episode), int(step), int(sender), int(receiver), int(payload_bytes), int(wire))
+        )
 
     def telemetry_rows(self, episode: int, step: int, rows: Iterable[Iterable[int]]) -> None:
         """Many at once: rows of [sender, receiver, payload bytes, wire bytes]."""
-        with self._lock:
-            self._tel.setdefault((int(episode), int(step)), []).extend(
-                [int(x) for x in r] for r in rows
-            )
+        ep, st = int(episode), int(step)
+        self._tel_rows.extend((ep, st, *(int(x) for x in r)) for r in rows)
 
     def event(self, kind: str, **fields: Any) -> None:
         """An event of `kind` at the current step, with any msgpack-able fields."""
@@ -827,7 +1022,7 @@ class Recorder:
         if not self._enter():
             return
         try:
-            self._write(self._chans["/summary"], self._pack64(dict(summary)))
+            self._write("/summary", self._pack64(dict(summary)))
         finally:
             self._leave()
 
@@ -848,15 +1043,14 @@ class Recorder:
             self._busy = True
             self._owner = threading.get_ident()
             try:
-                self._drain()
                 self._catch_up(self._hub)
+                self._take_telemetry()
                 self._flush_telemetry(None)
                 if summary is not None:
-                    self._write(self._chans["/summary"], self._pack64(dict(summary)))
+                    self._write("/summary", self._pack64(dict(summary)))
                 reason = "signal" if self._signalled is not None else "closed"
                 self._event_nolock("run_end", reason=reason, counts=self.counts)
                 self.closed = True  # message() drops from here on
-                self._drain()
                 self._finish()
                 self._file.flush()
                 os.fsync(self._file.fileno())
@@ -878,18 +1072,20 @@ class Recorder:
     def tap(self, ledger: Ledger) -> Ledger:
         """Makes `ledger.record` (agent runtime's accounting) also report to this recorder."""
         original = ledger.record
+        rows = self._tel_rows
+        frames = self._wire_frame
         rec = self
 
         def record(episode, step, sender, receiver, payload_bytes, key, attachment_len=0):
             original(episode, step, sender, receiver, payload_bytes, key, attachment_len)
-            rec.telemetry(
-                episode,
-                step,
-                sender,
-                receiver,
-                payload_bytes,
-                wire_bytes(payload_bytes, key, attachment_len),
-            )
+            frame = frames.get(key)
+            if frame is None:
+                frame = frames[key] = wire_bytes(0, key)
+            wire = payload_bytes + frame + (1 if payload_bytes >= LONG_PAYLOAD else 0)
+            if attachment_len:
+                wire += attachment_len + 2
+            if not rec.closed:
+                rows.append((episode, step, sender, receiver, payload_bytes, wire))
 
         ledger.record = record  # type: ignore[method-assign]
         return ledger
@@ -930,17 +1126,7 @@ class Recorder:
     def _event_nolock(self, kind: str, **fields: Any) -> None:
         rec = {"kind": kind, "episode": self._episode, "step": self._step, "wall_time": time.time()}
         rec.update(fields)
-        self._write(self._ch_events, self._pack64(rec))
-
-    def _reset_metrics(self, n_users: int) -> None:
-        self._m_steps = 0
-        self._m_bits = 0.0
-        self._m_energy = 0.0
-        self._m_cov = 0.0
-        self._m_load = 0.0
-        self._m_deaths = 0
-        # steps each user was connected; float64 holds the counts exactly (Jain's sums too)
-        self._m_connected = np.zeros(n_users, dtype=np.float64)
+        self._write("/events", self._pack64(rec))
 
     def _catch_up(self, hub: Any) -> None:
         """Counter deltas since the last step (missed deadlines, rejects) and finished
@@ -983,146 +1169,256 @@ class Recorder:
             figs = {
                 k: _plain(v) if not isinstance(v, float) else v for k, v in summaries[ep].items()
             }
-            self._write(self._chans["/episode"], self._pack64({"episode": ep, **figs}))
+            self._write("/episode", self._pack64({"episode": ep, **figs}))
             self._event_nolock("episode_end", ended=ep, **figs)
             self._episodes_seen += 1
+
+    def _take_telemetry(self) -> None:
+        """Groups the queued telemetry() rows by (episode, step)."""
+        rows = self._tel_rows
+        n = len(rows)
+        if not n:
+            return
+        got = rows[:n]
+        del rows[:n]
+        eps, sts, snd, rcv, pay, wire = zip(*got, strict=True)
+        if eps.count(eps[0]) == n and sts.count(sts[0]) == n:  # the usual: one step
+            self._tel.setdefault((eps[0], sts[0]), []).extend(zip(snd, rcv, pay, wire, strict=True))
+            return
+        tel = self._tel
+        for r in got:
+            tel.setdefault((r[0], r[1]), []).append(r[2:])
 
     def _flush_telemetry(self, before: tuple[int, int] | None) -> None:
         if not self._tel:
             return
         done = sorted(k for k in self._tel if before is None or k < before)
-        ch = self._chans["/telemetry"]
         for ep, st in done:
             links = self._tel.pop((ep, st))
-            payload = sum(r[2] for r in links)
-            wire = sum(r[3] for r in links)
             rec = {
                 "episode": ep,
                 "step": st,
                 "links": links,
                 "messages": len(links),
-                "payload_bits": 8 * payload,
-                "wire_bits": 8 * wire,
+                "payload_bits": 8 * sum(r[2] for r in links),
+                "wire_bits": 8 * sum(r[3] for r in links),
             }
-            sim = self._sim_ns() - int(round(max(0, self._step - st) * self.dt * 1e9))
-            self._write(ch, self._pack(rec), max(sim, 0))
+            self._write(
+                "/telemetry", self._pack(rec), max(self._global - max(0, self._step - st), 0)
+            )
+
+    def _alloc(self, info: Any) -> None:
+        """Per-chunk buffers for the StepInfo arrays (the chunk in progress is finished first
+        when their shapes change)."""
+        sig = tuple(
+            (getattr(info, a).shape, getattr(info, a).dtype)
+            if getattr(info, a, None) is not None
+            else None
+            for a in _STEP_ARRAYS
+        )
+        if sig == self._sig:
+            return
+        if self._rows:
+            self._flush_nolock(wait=False)
+        self._sig = sig
+        self._has_died = getattr(info, "died", None) is not None
+        u = int(info.pos.shape[1])
+        n = int(info.serving.shape[-1])
+        k = int(info.neighbours.shape[-1])
+        self._layout = world_layout(u, k, n)
+        cap = max(1, min(self.flush_steps, self._chunk_size // self._layout.size))
+        self._cap = cap
+        bufs = []
+        for a in _STEP_ARRAYS:
+            v = getattr(info, a, None)
+            if v is None:  # died: from alive
+                v = info.alive
+            # user positions and serving UAVs as the world record holds them (cast on copy)
+            dtype = {"user_pos": "<f4", "serving": "<i2"}.get(a, v.dtype)
+            bufs.append(np.zeros((cap, *v.shape), dtype=dtype))
+        self._bufs = bufs
+        self._b_ep = np.zeros(cap, dtype=np.int64)
+        self._b_step = np.zeros(cap, dtype=np.int64)
+        self._m_connected = np.zeros(n, dtype=np.int64)
 
     def _on_step(self, hub: Any, info: Any) -> None:
-        if self._pending:
-            self._drain()  # this step's observations (and the last step's actions)
         self._hub = hub
         episode = int(getattr(hub, "episode", 0))
         step = int(info.step)
         self._global += 1
         self._catch_up(hub)
+        if self._tel_rows:
+            self._take_telemetry()
         if self._tel:
             self._flush_telemetry((episode, step))
-        serving = info.serving[0]
         if episode != self._episode:
             self._episode, self._step = episode, step
-            self._reset_metrics(int(serving.shape[-1]))
+            self._alloc(info)
             self._prev_alive = None
             self._event_nolock(
-                "episode_start", uavs=int(info.pos.shape[1]), users=int(serving.shape[-1])
+                "episode_start", uavs=int(info.pos.shape[1]), users=int(info.serving.shape[-1])
             )
-        self._episode, self._step = episode, step
-        # each array once to Python lists: the world record and the metrics share them
-        alive = info.alive[0].tolist()
-        score = info.score[0].tolist()
-        rate = info.rate[0].tolist()
-        energy = info.energy[0].tolist()
-        energy_used = info.energy_used[0].tolist()
-        t = step * self.dt
-        self._write(
-            self._ch_world,
-            self._pack(
-                {
-                    "episode": episode,
-                    "step": step,
-                    "t": t,
-                    "pos": info.pos[0].tolist(),
-                    "alive": alive,
-                    "executed": info.executed[0].tolist(),
-                    "score": score,
-                    "rate": rate,
-                    "energy": energy,
-                    "energy_used": energy_used,
-                    "energy_left": info.energy_left[0].tolist(),
-                    "neighbours": info.neighbours[0].tolist(),
-                    "user_pos": memoryview(info.user_pos[0].astype("<f4")),
-                    "serving": memoryview(serving.astype("<i2")),
-                }
-            ),
-        )
-        died_arr = getattr(info, "died", None)
-        if died_arr is not None:
-            died = died_arr[0].tolist()
+        self._step = step
+        i = self._rows
+        (b_pos, b_alive, b_exe, b_score, b_rate, b_en, b_used, b_left, b_nb, b_up, b_srv, b_died,
+         b_cov) = self._bufs  # fmt: skip
+        b_pos[i] = info.pos
+        b_alive[i] = info.alive
+        b_exe[i] = info.executed
+        b_score[i] = info.score
+        b_rate[i] = info.rate
+        b_en[i] = info.energy
+        b_used[i] = info.energy_used
+        b_left[i] = info.energy_left
+        b_nb[i] = info.neighbours
+        b_up[i] = info.user_pos
+        b_srv[i] = info.serving
+        b_cov[i] = info.coverage
+        self._b_ep[i] = episode
+        self._b_step[i] = step
+        if self._has_died:
+            b_died[i] = info.died
         elif self._prev_alive is not None:
-            died = [p and not a for p, a in zip(self._prev_alive, alive, strict=True)]
+            np.greater(self._prev_alive, info.alive, out=b_died[i])
         else:
-            died = None
-        n_died = died.count(True) if died is not None else 0
-        if n_died:
-            for j, d in enumerate(died):
-                if d:
-                    self._event_nolock("death", agent=j, energy_used=energy_used[j])
-        self._prev_alive = alive
+            b_died[i] = False
+        if not self._has_died:
+            self._prev_alive = info.alive.copy()
+        self._rows = i + 1
+        t = time.time_ns()
+        pending = self._pending
+        g = self._global
+        pending.append(("/world", None, t, g))
+        died = b_died[i, 0]
+        if np.count_nonzero(died):
+            used = b_used[i, 0]
+            for j in np.flatnonzero(died).tolist():
+                self._event_nolock("death", agent=j, energy_used=float(used[j]))
         if step >= 1:
-            self._metrics(info, episode, step, t, alive, score, rate, energy, serving, n_died)
+            pending.append(("/metrics", None, t, g))
         self._since_flush += 1
         if (
             self._since_flush >= self.flush_steps
+            or self._rows >= self._cap
             or time.monotonic() - self._last_flush >= self.flush_s
         ):
             self._flush_nolock(wait=False)  # the writer thread flushes when it is done
 
-    def _metrics(self, info, episode, step, t, alive, score, rate, energy, serving, n_died):
-        """One /metrics record, from the lists the world record was made of (Python sums
-        over U numbers cost less than numpy calls) and the world's own coverage."""
-        bits = sum(rate) * self.dt
-        energy_j = sum(energy)
-        cov = float(info.coverage[0])
-        n_alive = alive.count(True)
-        live = (
-            score if n_alive == len(score) else [s for s, a in zip(score, alive, strict=True) if a]
+    def _hub_records(self, cid: np.ndarray, payloads: list[Any]) -> None:
+        """The /world and /metrics records of the chunk's steps, in place of their
+        placeholders in `payloads`."""
+        k = self._rows
+        self._rows = 0
+        (pos, alive, exe, score, rate, en, used, left, nb, up, srv, died, cov) = (
+            b[:k, 0] for b in self._bufs
         )
-        s2 = len(live) * sum(map(operator.mul, live, live))  # Jain, exact on integers
-        load = sum(live) ** 2 / s2 if s2 > 0 else 0.0
-        self._m_steps += 1
-        self._m_bits += bits
-        self._m_energy += energy_j
-        self._m_cov += cov
-        self._m_load += load
-        self._m_deaths += n_died
-        m = self._m_connected
-        if m.shape != serving.shape:
-            m = self._m_connected = np.zeros(serving.shape, dtype=np.float64)
-        np.add(m, serving >= 0, out=m)
-        d = m.size * float(m @ m)  # Jain is scale-free: counts, not fractions of steps
-        fu = float(m.sum()) ** 2 / d if d > 0 else 0.0
-        n = self._m_steps
-        rec = {
-            "episode": episode,
-            "step": step,
-            "t": t,
-            "coverage_pct": 100.0 * cov,
-            "coverage_pct_mean": 100.0 * self._m_cov / n,
-            "bits": bits,
-            "energy_j": energy_j,
-            "ee": bits / energy_j if energy_j > 0 else 0.0,
-            "bits_total": self._m_bits,
-            "energy_total_j": self._m_energy,
-            "ee_total": self._m_bits / self._m_energy if self._m_energy > 0 else 0.0,
-            "fairness_users": fu,
-            "fairness_load": load,
-            "fairness_load_mean": self._m_load / n,
-            "alive": n_alive,
-            "deaths": self._m_deaths,
-        }
-        self._write(self._ch_metrics, self._pack64(rec))
+        ep, step = self._b_ep[:k], self._b_step[:k]
+        t = step * self.dt
+        assert self._layout is not None
+        world = self._layout.pack(
+            {
+                "episode": ep,
+                "step": step,
+                "t": t,
+                "pos": pos,
+                "alive": alive,
+                "executed": exe,
+                "score": score,
+                "rate": rate,
+                "energy": en,
+                "energy_used": used,
+                "energy_left": left,
+                "neighbours": nb,
+                "user_pos": up,
+                "serving": srv,
+            }
+        )
+        where = np.flatnonzero(cid == self._cid_world).tolist()
+        assert len(where) == k, (len(where), k)
+        size = self._layout.size
+        mv = memoryview(world.reshape(-1))
+        for r, p in enumerate(where):
+            payloads[p] = mv[r * size : (r + 1) * size]
+        # metrics of the steps >= 1, vectorised over each episode's run of rows (a step 0,
+        # the reset snapshot, can only open a run)
+        live = score * alive
+        n_alive = np.count_nonzero(alive, axis=1)
+        s1 = live.sum(axis=1)
+        s2 = n_alive * np.einsum("ij,ij->i", live, live)  # Jain over alive UAVs, exact ints
+        per = np.empty((k, 4))  # bits, energy, coverage, load of each step
+        np.multiply(rate.sum(axis=1), self.dt, out=per[:, 0])
+        en.sum(axis=1, out=per[:, 1])
+        per[:, 2] = cov
+        np.divide(s1 * s1, s2, out=per[:, 3], where=s2 > 0)
+        per[:, 3][s2 <= 0] = 0.0
+        n_died = np.count_nonzero(died, axis=1)
+        n_users = srv.shape[-1]
+        blocks: list[tuple[slice, np.ndarray, np.ndarray, np.ndarray]] = []
+        bounds = [0, *(np.flatnonzero(ep[1:] != ep[:-1]) + 1).tolist(), k]
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+            e = int(ep[a])
+            if e != self._m_episode:
+                self._m_episode = e
+                self._m_state = np.zeros(5)
+                self._m_deaths = 0
+                self._m_connected = np.zeros(n_users, dtype=np.int64)
+            if step[a] == 0:
+                a += 1
+            if a >= b:
+                continue
+            sl = slice(a, b)
+            st = self._m_state
+            cum = np.empty((b - a, 5))
+            cum[:, 0] = np.arange(st[0] + 1, st[0] + 1 + (b - a))
+            np.cumsum(per[sl], axis=0, out=cum[:, 1:])
+            cum[:, 1:] += st[1:]
+            self._m_state = cum[-1].copy()
+            deaths = np.cumsum(n_died[sl]) + self._m_deaths
+            self._m_deaths = int(deaths[-1])
+            # steps each user was connected (integers: Jain's sums are exact)
+            conn = np.cumsum(srv[sl] >= 0, axis=0, dtype=np.int64)
+            conn += self._m_connected
+            self._m_connected = conn[-1].copy()
+            q = (n_users * np.einsum("ij,ij->i", conn, conn)).astype(np.float64)
+            c1 = conn.sum(axis=1).astype(np.float64)
+            fu = np.divide(c1 * c1, q, out=np.zeros(b - a), where=q > 0)
+            blocks.append((sl, cum, deaths, fu))
+        where = np.flatnonzero(cid == self._cid_metrics).tolist()
+        if not blocks:
+            assert not where
+            return
+        sl_idx = np.concatenate([np.arange(x[0].start, x[0].stop) for x in blocks])
+        cum = np.concatenate([x[1] for x in blocks])
+        per = per[sl_idx]
+        bits, energy_j, total_bits, total_j = per[:, 0], per[:, 1], cum[:, 1], cum[:, 2]
+        m = len(sl_idx)
+        metrics = METRICS_LAYOUT.pack(
+            {
+                "episode": ep[sl_idx],
+                "step": step[sl_idx],
+                "t": t[sl_idx],
+                "coverage_pct": 100.0 * per[:, 2],
+                "coverage_pct_mean": 100.0 * cum[:, 3] / cum[:, 0],
+                "bits": bits,
+                "energy_j": energy_j,
+                "ee": np.divide(bits, energy_j, out=np.zeros(m), where=energy_j > 0),
+                "bits_total": total_bits,
+                "energy_total_j": total_j,
+                "ee_total": np.divide(total_bits, total_j, out=np.zeros(m), where=total_j > 0),
+                "fairness_users": np.concatenate([x[3] for x in blocks]),
+                "fairness_load": per[:, 3],
+                "fairness_load_mean": cum[:, 4] / cum[:, 0],
+                "alive": n_alive[sl_idx],
+                "deaths": np.concatenate([x[2] for x in blocks]),
+            }
+        )
+        assert len(where) == m, (len(where), m)
+        size = METRICS_LAYOUT.size
+        mv = memoryview(metrics.reshape(-1))
+        for r, p in enumerate(where):
+            payloads[p] = mv[r * size : (r + 1) * size]
 
     def _flush_nolock(self, wait: bool = True) -> None:
-        self._drain()
         self._finalize(wait)
         self._since_flush = 0
         self._last_flush = time.monotonic()

@@ -246,3 +246,61 @@ def test_mcap_library_reads_it_through_the_summary_and_indexes(cmad_run):
     with open(path, "rb") as f:  # every record parses, message indexes included
         kinds = Counter(type(r).__name__ for r in StreamReader(f, emit_chunks=True).records)
     assert kinds["MessageIndex"] >= kinds["Chunk"] > 1 and kinds["Footer"] == 1
+
+
+def test_world_records_hold_every_step_across_small_chunks(tmp_path):
+    """/world and /metrics are packed a chunk at a time (fixed-layout msgpack): with chunks of
+    7 steps, deaths and two episodes, every record still equals the world's StepInfo and the
+    metrics still rebuild each episode's summary."""
+    import numpy as np
+
+    from skycell.hub.recorder import Recorder
+    from skycell.tools.local_swarm import run_local
+
+    scenario = sc.load(
+        "paper-gmm",
+        ["steps=30", "method=random", "uavs.count=5", "episodes=2", "uavs.battery_mah=20"],
+    )
+    path = tmp_path / "small-chunks.mcap"
+    rec = Recorder(path, scenario.to_dict(), {"transport": "local"}, flush_steps=7)
+    seen = []
+
+    def keep(hub, info):
+        seen.append(
+            (
+                hub.episode,
+                {k: np.array(v[0]) for k, v in vars(info).items() if isinstance(v, np.ndarray)},
+                int(info.step),
+            )
+        )
+
+    run = run_local(scenario, recorder=rec, on_step=keep)
+    rec.close()
+    worlds = [w for _, w in open_recording(path).decoded(["/world"])]
+    assert len(worlds) == len(seen) == 2 * 31
+    for w, (ep, info, step) in zip(worlds, seen, strict=True):
+        assert (w["episode"], w["step"]) == (ep, step)
+        np.testing.assert_allclose(w["pos"], info["pos"], rtol=1e-6)
+        assert w["alive"] == info["alive"].tolist()
+        assert w["executed"] == info["executed"].tolist()
+        assert w["score"] == info["score"].tolist()
+        assert w["neighbours"] == info["neighbours"].tolist()
+        np.testing.assert_allclose(w["energy_left"], info["energy_left"], rtol=1e-6)
+        np.testing.assert_array_equal(np.frombuffer(w["serving"], "<i2"), info["serving"])
+        np.testing.assert_allclose(
+            np.frombuffer(w["user_pos"], "<f4").reshape(-1, 2), info["user_pos"], rtol=1e-6
+        )
+    rec_ = open_recording(path)
+    deaths = [e for _, e in rec_.decoded(["/events"]) if e["kind"] == "death"]
+    assert deaths, "the small battery should kill some UAVs"
+    for ep, expected in enumerate(run.hub.counters.episode_summaries):
+        rebuilt = episode_figures(rec_.metrics(ep))
+        for key in (
+            "energy_efficiency_bits_per_joule",
+            "coverage_pct",
+            "total_energy_j",
+            "fairness_users",
+            "fairness_load",
+            "deaths",
+        ):
+            assert rebuilt[key] == pytest.approx(expected[key], rel=1e-9, abs=1e-12), key

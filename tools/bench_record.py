@@ -5,7 +5,8 @@
    interleaved (the order rotates each repeat), each recording run is paired with the
    no-recording run next to it, and the figure is the median over repeats of the paired
    slowdown. Beside it, the recorder's own time per step, measured directly (the time spent
-   inside its calls: message, on_step, event, telemetry) and as a share of the step time
+   inside its calls: message, on_step, event, and the accounting hook `tap` puts on the
+   ledger, less the ledger's own time) and as a share of the step time
    without recording: the less noisy of the two figures. Target: <= 10 %.
 2. File size per step, read-back time and replay conversion (`skycell replay --save`) of a
    1500-step, 8-UAV, 400-user episode.
@@ -69,10 +70,29 @@ def timed(cls: type) -> type:
             super().event(*a, **k)
             self.busy_s += clock() - t0
 
-        def telemetry(self, *a: Any, **k: Any) -> None:
-            t0 = clock()
-            super().telemetry(*a, **k)
-            self.busy_s += clock() - t0
+        def tap(self, ledger: Any) -> Any:
+            # the accounting hook: its whole time less the ledger's own (the recorder's
+            # telemetry() is called from it, or replaced by it)
+            original = ledger.record
+            inner = [0.0]
+
+            def ledger_record(*a: Any, **k: Any) -> None:
+                t0 = clock()
+                original(*a, **k)
+                inner[0] += clock() - t0
+
+            ledger.record = ledger_record
+            super().tap(ledger)
+            tapped = ledger.record
+
+            def record(*a: Any, **k: Any) -> None:
+                t0 = clock()
+                before = inner[0]
+                tapped(*a, **k)
+                self.busy_s += clock() - t0 - (inner[0] - before)
+
+            ledger.record = record
+            return ledger
 
     Timed.__name__ = f"Timed{cls.__name__}"
     return Timed
@@ -86,10 +106,16 @@ def one_run(scenario, cls: type | None, path: Path | None) -> dict[str, float]:
     rec = None
     if cls is not None:
         rec = timed(cls)(path, scenario.to_dict(), {"transport": "local"}, dt=scenario.world.dt)
+    cpu0 = time.thread_time()
     run = run_local(scenario, recorder=rec)
+    cpu = time.thread_time() - cpu0  # the swarm's thread: robust to being descheduled
     steps = run.hub.counters.world_steps
     records = steps + run.hub.counters.episodes_done  # on_step calls: resets included
-    out = {"rate": steps / run.wall_s, "step_us": 1e6 * run.wall_s / records}
+    out = {
+        "rate": steps / run.wall_s,
+        "step_us": 1e6 * run.wall_s / records,
+        "cpu_us": 1e6 * cpu / records,
+    }
     if rec is not None:
         t0 = time.perf_counter()
         rec.close({"bench": True})
@@ -119,10 +145,13 @@ def compare(
         row: dict[str, Any] = {
             "rate": statistics.median(x["rate"] for x in rs),
             "step_us": statistics.median(x["step_us"] for x in rs),
+            "cpu_us": statistics.median(x["cpu_us"] for x in rs),
         }
         if variants[name] is not None:
             paired = [100.0 * (o["rate"] / x["rate"] - 1.0) for o, x in zip(off, rs, strict=True)]
             row["slowdown_pct"] = statistics.median(paired)
+            cpu = [100.0 * (x["cpu_us"] / o["cpu_us"] - 1.0) for o, x in zip(off, rs, strict=True)]
+            row["cpu_slowdown_pct"] = statistics.median(cpu)
             row["slowdown_range"] = (min(paired), max(paired))
             row["rec_us"] = statistics.median(x["rec_us"] for x in rs)
             # the recorder's own time against the step without it (a direct, quieter figure)
@@ -182,23 +211,28 @@ def run(
         for name, r in res.items():
             if "rec_us" not in r:
                 rows.append(
-                    f"| {method} | {name} | {r['rate']:,.0f} | {r['step_us']:,.0f} | | | | |"
+                    f"| {method} | {name} | {r['rate']:,.0f} | {r['step_us']:,.0f} | "
+                    f"{r['cpu_us']:,.0f} | | | | | |"
                 )
                 continue
             lo, hi = r["slowdown_range"]
             rows.append(
                 f"| {method} | {name} | {r['rate']:,.0f} | {r['step_us']:,.0f} | "
-                f"{r['slowdown_pct']:+.1f} % ({lo:+.1f} .. {hi:+.1f}) | {r['rec_us']:.1f} | "
+                f"{r['cpu_us']:,.0f} | {r['slowdown_pct']:+.1f} % ({lo:+.1f} .. {hi:+.1f}) | "
+                f"{r['cpu_slowdown_pct']:+.1f} % | {r['rec_us']:.1f} | "
                 f"{r['rec_share_pct']:.1f} % | {r['bytes_per_step'] / 1024:.2f} |"
             )
     lines += [
         f"In-process swarm, 8 agents, 400 users, {steps} steps (cmad: fewer), {reps} interleaved "
         "repeats, medians. Slowdown: median over repeats of the paired steps/s ratio (range in "
-        "brackets). Recorder us/step: time inside the recorder's calls, measured directly; "
-        "share: that over the step time without recording. Target: recording costs <= 10 %.",
+        "brackets). CPU us/step: the swarm thread's CPU time per step (thread_time: not "
+        "inflated when other processes take the cores) and its paired median slowdown. "
+        "Recorder us/step: time inside the recorder's calls, measured directly; share: that "
+        "over the step time without recording. Target: recording costs <= 10 %.",
         "",
-        "| method | run | steps/s | us/step | slowdown | recorder us/step | share | KiB/step |",
-        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| method | run | steps/s | us/step | CPU us/step | slowdown | CPU slowdown "
+        "| recorder us/step | share | KiB/step |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
         *rows,
         "",
     ]
