@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+
 from skycell.protocol.accounting import wire_bytes
 from skycell.protocol.bus import LocalBus, Transport, key_matches
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from skycell.protocol import codec
 from skycell.protocol.codec import SCHEMA_VERSION, TAGS, decode, encode, encoded_size
 from skycell.protocol.errors import ProtocolError

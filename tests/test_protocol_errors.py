@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 
 import msgpack
+
 from skycell.protocol.codec import encode
 from skycell.protocol.errors import ProtocolError, RejectLog
 from skycell.protocol.messages import Action, Telemetry

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+
 from skycell.protocol import keys
 from skycell.protocol.keys import Keys
 

@@ -112,6 +112,7 @@ def run_local(
         def hub_send(key: str, payload: bytes) -> None:
             recorder.message(key, payload)
             hub_ep.publish(key, payload)
+
     world = World(scenario.world, seeds=[scenario.seed])
     if n_episodes is None:
         n_episodes = scenario.episodes - first_episode

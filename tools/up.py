@@ -115,9 +115,7 @@ def default_log_path(root: str | Path = "runs") -> Path:
     return folder / "run.mcap"
 
 
-def open_recorder(
-    scenario: Scenario, log: str | Path | None, transport: str, signals: bool = True
-):
+def open_recorder(scenario: Scenario, log: str | Path | None, transport: str, signals: bool = True):
     """The run's MCAP Recorder (hub/recorder.py), or None when `log` is None (--no-log).
 
     `log` "auto" records to default_log_path(). SIGTERM/SIGINT then close the file properly.
