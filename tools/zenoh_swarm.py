@@ -347,15 +347,19 @@ def run_zenoh(
 
     swarm = Swarm(scenario, learn=learn, checkpoint=checkpoint, log=log, mode=mode, progress=True)
     old_term = signal.getsignal(signal.SIGTERM)
+    old_int = signal.getsignal(signal.SIGINT)
 
     def on_term(signum: int, _frame: Any) -> None:
         raise KeyboardInterrupt  # run the same clean-up as Ctrl-C
 
-    if hasattr(signal, "SIGTERM"):
-        try:
-            signal.signal(signal.SIGTERM, on_term)
-        except ValueError:  # not the main thread
-            old_term = None
+    try:
+        signal.signal(signal.SIGTERM, on_term)
+        # Ctrl-C must stop the swarm even where the parent started us with SIGINT ignored
+        # (a background job of a non-interactive shell, as CI runs are): Python then leaves
+        # it ignored and the run would go on to its last step.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    except ValueError:  # not the main thread
+        old_term = old_int = None
     bar = tqdm(
         total=scenario.episodes * (scenario.world.steps + 1),
         desc=f"up zenoh {scenario.method} x{swarm.n}",
@@ -387,3 +391,4 @@ def run_zenoh(
         swarm.close()
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
+            signal.signal(signal.SIGINT, old_int)
