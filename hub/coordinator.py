@@ -72,7 +72,6 @@ class Coordinator:
         self.pending: set[int] = set()
         self.finished = False
         self.known = range(world.U)
-        self.last_moves = np.zeros((1, world.U, 3))
         # Agents the transport reports gone (liveliness token lost): their UAVs hover without
         # being waited for and drop out of the others' neighbour lists until they rejoin. The
         # in-process swarm never marks anyone absent.
@@ -236,7 +235,6 @@ class Coordinator:
             self.start_episode()
             return
         moves = self.moves()
-        self.last_moves = moves
         self.info = self.world.step(moves)
         self.counters.world_steps += 1
         self._publish()
