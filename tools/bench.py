@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import importlib
 import platform
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -39,6 +39,19 @@ def machine() -> str:
     )
 
 
+def run_section(module: str, quick: bool) -> str:
+    """One section in a fresh interpreter, so no section inherits another's threads, caches
+    or heap (a learner benchmark run after the world's measured 20 % slower in-process)."""
+    code = (
+        "import importlib, sys; "
+        f"sys.stdout.write(importlib.import_module({module!r}).run(quick={quick!r}))"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    if res.returncode != 0:
+        raise RuntimeError(f"{module} failed:\n{res.stderr[-3000:]}")
+    return res.stdout
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--only", default=",".join(SECTIONS), help="comma-separated sections")
@@ -62,8 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in names:
         t0 = time.perf_counter()
         print(f"bench: {name} ...", flush=True)
-        module = importlib.import_module(SECTIONS[name])
-        parts.append(module.run(quick=args.quick).rstrip() + "\n")
+        parts.append(run_section(SECTIONS[name], args.quick).rstrip() + "\n")
         print(f"bench: {name} done in {time.perf_counter() - t0:.0f} s", flush=True)
     Path(args.out).write_text("\n".join(parts))
     print(f"bench: wrote {args.out}")
