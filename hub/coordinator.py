@@ -76,6 +76,10 @@ class Coordinator:
         # being waited for and drop out of the others' neighbour lists until they rejoin. The
         # in-process swarm never marks anyone absent.
         self.absent: set[int] = set()
+        # Every message the hub sends or receives, as (key, bytes) in order, while a recorder
+        # wants them (None: not kept). The recorder takes them a step at a time, which costs
+        # a list append per message instead of a call chain.
+        self.log: list[tuple[str, bytes]] | None = None
         self._obs_cache: tuple | None = None  # (info, absent, observations) of this step
 
     # -- publishing -------------------------------------------------------------------------
@@ -164,15 +168,20 @@ class Coordinator:
         self.actions = {}
         self.pending = set(self.known) - self.absent
         self.counters.absent_actions += len(self.absent)
-        send, prefix = self.send, self.prefix
+        send, prefix, log = self.send, self.prefix, self.log
         self._obs_cache = None  # always from the step's arrays as they are now
         for j, obs in zip(self.known, self.observations(), strict=True):
-            send(keys.obs(j, prefix), encode(obs))
+            key, data = keys.obs(j, prefix), encode(obs)
+            send(key, data)
+            if log is not None:
+                log.append((key, data))
         if self.on_step is not None and self.info is not None:
             self.on_step(self, self.info)
 
     # -- collecting -------------------------------------------------------------------------
     def on_action(self, key: str, payload: bytes) -> None:
+        if self.log is not None:
+            self.log.append((key, payload))
         act = self.rejects.safe_decode(payload, expect=Action, known_agents=self.known)
         if act is None:
             return
@@ -230,7 +239,10 @@ class Coordinator:
             )
             if self.episode + 1 >= self.episodes:
                 self.finished = True
-                self.send(keys.end(self.prefix), encode(End(reason="done")))
+                key, data = keys.end(self.prefix), encode(End(reason="done"))
+                self.send(key, data)
+                if self.log is not None:
+                    self.log.append((key, data))
                 return
             self.start_episode()
             return

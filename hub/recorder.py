@@ -78,7 +78,7 @@ from mcap.records import (
 from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from skycell.protocol import messages as pm
-from skycell.protocol.accounting import LONG_PAYLOAD, Ledger, wire_bytes
+from skycell.protocol.accounting import Ledger, wire_bytes
 from skycell.protocol.codec import SCHEMA_VERSION, TAGS
 
 RECORDING_VERSION = 1
@@ -663,7 +663,6 @@ class Recorder:
         self._rejects_total = 0
         self._tel_rows: list[tuple[int, int, int, int, int, int]] = []  # telemetry() calls
         self._tel: dict[tuple[int, int], list[tuple[int, int, int, int]]] = {}
-        self._wire_frame: dict[str, int] = {}
         # the chunk's world arrays (allocated at the first step) and the metrics' running state
         self._sig: tuple | None = None
         self._bufs: list[np.ndarray] = []
@@ -976,6 +975,22 @@ class Recorder:
                 finally:
                     self._leave()
 
+    def messages(self, items: list[tuple[str, bytes]], log_time_ns: int | None = None) -> None:
+        """`message()` for a whole batch (the hub's step: the actions it got, then the
+        observations it sent), stamped with one wall time: one call instead of one per
+        message. The hub's Coordinator keeps such a batch in `Coordinator.log`."""
+        if self.closed or not items:
+            return
+        t = time.time_ns() if log_time_ns is None else int(log_time_ns)
+        g = self._global
+        self._pending.extend([(k, p, t, g) for k, p in items])
+        if len(self._pending) >= _MAX_PENDING:
+            if self._enter():
+                try:
+                    self._flush_nolock(wait=False)
+                finally:
+                    self._leave()
+
     def telemetry(
         self,
         episode: int,
@@ -1070,24 +1085,9 @@ class Recorder:
         self.close()
 
     def tap(self, ledger: Ledger) -> Ledger:
-        """Makes `ledger.record` (agent runtime's accounting) also report to this recorder."""
-        original = ledger.record
-        rows = self._tel_rows
-        frames = self._wire_frame
-        rec = self
-
-        def record(episode, step, sender, receiver, payload_bytes, key, attachment_len=0):
-            original(episode, step, sender, receiver, payload_bytes, key, attachment_len)
-            frame = frames.get(key)
-            if frame is None:
-                frame = frames[key] = wire_bytes(0, key)
-            wire = payload_bytes + frame + (1 if payload_bytes >= LONG_PAYLOAD else 0)
-            if attachment_len:
-                wire += attachment_len + 2
-            if not rec.closed:
-                rows.append((episode, step, sender, receiver, payload_bytes, wire))
-
-        ledger.record = record  # type: ignore[method-assign]
+        """Makes every `ledger.record` (the agent runtime's accounting) also land in this
+        recording, as a row of its step (Ledger.rows: an append, no call per message)."""
+        ledger.rows = self._tel_rows
         return ledger
 
     # -- signals ----------------------------------------------------------------------------

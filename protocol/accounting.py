@@ -79,6 +79,10 @@ class Ledger:
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
+        # When a list, every record() also appends its message as (episode, step, sender,
+        # receiver, payload bytes, wire bytes): how a recorder sees each message without a
+        # wrapper call per message.
+        self.rows: list[tuple[int, int, int, int, int, int]] | None = None
         self._links: dict[tuple[int, int], _Cell] = {}
         self._sent: dict[int, _Cell] = {}
         self._recv: dict[int, _Cell] = {}
@@ -117,6 +121,8 @@ class Ledger:
         wire = payload_bytes + frame + (1 if payload_bytes >= LONG_PAYLOAD else 0)
         if attachment_len:
             wire += attachment_len + 2
+        if self.rows is not None:
+            self.rows.append((episode, step, sender, receiver, payload_bytes, wire))
         with self._lock:
             cells = self._cells.get((sender, receiver))
             if cells is None:

@@ -101,39 +101,30 @@ def run_local(
         if on_step is not None:
             on_step(hub, info)
         if recorder is not None:
+            recorder.messages(hub.log)
+            hub.log.clear()
             recorder.on_step(hub, info)
 
     hub_ep = bus.endpoint("hub")
-    hub_send = hub_ep.publish
     if recorder is not None:
         for j in range(n):
             recorder.event("join", agent=j, method=scenario.method, transport="local")
-
-        def hub_send(key: str, payload: bytes) -> None:
-            recorder.message(key, payload)
-            hub_ep.publish(key, payload)
-
     world = World(scenario.world, seeds=[scenario.seed])
     if n_episodes is None:
         n_episodes = scenario.episodes - first_episode
     hub = Coordinator(
         world,
         first_episode + n_episodes,
-        hub_send,
+        hub_ep.publish,
         topology_for(policies[0]),
         prefix=prefix,
         rejects=rejects,
         on_step=step_hook,
     )
-    world.episode = hub.episode = first_episode - 1
-    on_action = hub.on_action
     if recorder is not None:
-
-        def on_action(key: str, payload: bytes) -> None:
-            recorder.message(key, payload)
-            hub.on_action(key, payload)
-
-    hub_ep.subscribe(keys.Keys(prefix).all_actions(), on_action)
+        hub.log = []  # the hub's messages, handed to the recorder a step at a time
+    world.episode = hub.episode = first_episode - 1
+    hub_ep.subscribe(keys.Keys(prefix).all_actions(), hub.on_action)
     t0 = time.perf_counter()
     hub.start_episode()
     while not hub.finished:
@@ -146,4 +137,7 @@ def run_local(
             hub.on_deadline()
         hub.advance()
     bus.pump()
+    if recorder is not None:  # what came after the last step: its actions and End
+        recorder.messages(hub.log)
+        hub.log.clear()
     return SwarmRun(scenario, hub, agents, ledger, rejects, time.perf_counter() - t0, trajectory)
