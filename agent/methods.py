@@ -177,13 +177,8 @@ class MaddpgPolicy(Policy):
     def telemetry(self, obs: Observation) -> Telemetry | None:
         if not obs.alive:
             return None  # a dead UAV transmits nothing (SPEC 1.1)
-        return Telemetry(
-            sender=self.agent_id,
-            episode=obs.episode,
-            step=obs.step,
-            pos=obs.pos,
-            score=obs.score,
-            energy=obs.energy,
+        return self.own_telemetry(
+            obs,
             last_action=self._last_action if self._last_action is not None else (),
             score_free=obs.score_free,
         )

@@ -36,9 +36,15 @@ class Policy(ABC):
         self.learning = False
 
     def telemetry(self, obs: Observation) -> Telemetry | None:
-        """What this agent tells its audience this step (None: nothing is sent)."""
-        if self.sends == "none":
+        """What this agent tells its audience this step (None: nothing is sent). A dead UAV
+        transmits nothing (SPEC 1.1)."""
+        if self.sends == "none" or not obs.alive:
             return None
+        return self.own_telemetry(obs)
+
+    def own_telemetry(self, obs: Observation, **extra) -> Telemetry:
+        """SPEC 2's telemetry from this agent's own observation; `extra` adds a method's own
+        fields (MADDPG: last_action, score_free)."""
         return Telemetry(
             sender=self.agent_id,
             episode=obs.episode,
@@ -46,6 +52,7 @@ class Policy(ABC):
             pos=obs.pos,
             score=obs.score,
             energy=obs.energy,
+            **extra,
         )
 
     @abstractmethod
