@@ -17,6 +17,10 @@ if [ "$(id -u)" != "0" ]; then
         exit 0
     fi
 fi
-$SUDO apt-get update -qq
-DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends \
-    mesa-vulkan-drivers libvulkan1 >/dev/null
+# A failed install must not fail `make test`: the screenshot test then skips, saying why.
+if ! { $SUDO apt-get update -qq \
+    && DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends \
+        mesa-vulkan-drivers libvulkan1 >/dev/null; }; then
+    echo "viewer-deps: could not install mesa-vulkan-drivers; replay --screenshot will not work" >&2
+fi
+exit 0
