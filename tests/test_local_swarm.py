@@ -14,6 +14,7 @@ from skycell.protocol.codec import encode
 from skycell.protocol.messages import Action, Telemetry
 from skycell.tools import scenario as sc
 from skycell.tools.local_swarm import run_local
+from skycell.tools.summary import UP_SUMMARY_KEYS
 from skycell.tools.up import run_up
 
 SMALL = ["steps=25", "episodes=1", "users.0.count=60", "users.1.count=60"]
@@ -96,22 +97,7 @@ def test_methods_without_messages_have_zero_overhead(method):
 
 def test_summary_has_the_promised_keys_and_sane_values():
     out = run_up(small("cmad"), transport="local", progress=False)
-    for key in (
-        "energy_efficiency_bits_per_joule",
-        "coverage_pct",
-        "total_energy_j",
-        "fairness_users",
-        "fairness_load",
-        "overhead_payload_bits",
-        "overhead_wire_bits",
-        "deaths",
-        "steps",
-        "steps_per_second",
-        "agents",
-        "method",
-        "missed_actions",
-        "missed_telemetry",
-    ):
+    for key in UP_SUMMARY_KEYS:
         assert key in out, key
     assert out["overhead_wire_bits"] > out["overhead_payload_bits"] > 0
     # 8 UAVs for 25 steps spend at least the hover energy of 25 steps each... minus nothing

@@ -19,6 +19,7 @@ import yaml
 
 from skycell.tools import scenario as sc
 from skycell.tools.cli import build_parser
+from skycell.tools.summary import UP_SUMMARY_KEYS
 from skycell.tools.zenoh_swarm import Swarm
 
 pytestmark = pytest.mark.slow
@@ -76,22 +77,7 @@ def test_up_finishes_and_leaves_nothing(tmp_path):
     out, _ = p.communicate(timeout=120)
     assert p.returncode == 0, out
     s = json.loads((tmp_path / "summary.json").read_text())
-    for key in (
-        "energy_efficiency_bits_per_joule",
-        "coverage_pct",
-        "total_energy_j",
-        "fairness_users",
-        "fairness_load",
-        "overhead_payload_bits",
-        "overhead_wire_bits",
-        "deaths",
-        "steps",
-        "steps_per_second",
-        "agents",
-        "method",
-        "missed_actions",
-        "missed_telemetry",
-    ):
+    for key in UP_SUMMARY_KEYS:
         assert key in s, key
     assert s["steps"] == 20 and s["agents"] == 3 and s["transport"] == "zenoh"
     assert (tmp_path / "run.mcap").stat().st_size > 0

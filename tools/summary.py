@@ -22,6 +22,18 @@ METRIC_KEYS = (
     "fairness_load",
     "deaths",
 )
+# What every `up` summary holds, on either transport (the JSON contract of --summary-json).
+UP_SUMMARY_KEYS = (
+    *METRIC_KEYS,
+    "overhead_payload_bits",
+    "overhead_wire_bits",
+    "steps",
+    "steps_per_second",
+    "agents",
+    "method",
+    "missed_actions",
+    "missed_telemetry",
+)
 
 
 def mean_ci95(values: Sequence[float] | np.ndarray) -> tuple[float, float]:
