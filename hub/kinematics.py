@@ -70,15 +70,29 @@ def resolve_moves(
     return new, executed
 
 
+def clear_separation(cfg: WorldConfig) -> float:
+    """A separation of alive UAVs beyond which no move can be contested: every target is
+    within max_step of its UAV, so two UAVs more than d_col + 2 max_step apart can neither
+    aim within d_col of each other nor of each other's position (1 m of margin absorbs any
+    rounding of the distance it is compared with)."""
+    return cfg.uavs.d_col + 2.0 * max_step(cfg) + 1.0
+
+
 def resolve_moves_n2(
     pos: np.ndarray,
     moves: np.ndarray,
     alive: np.ndarray,
     cfg: WorldConfig,
     all_alive: bool | None = None,
+    min_separation: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """resolve_moves, plus the (R, U) squared norms of the desired moves (the executed
-    displacement of UAV j is its move when executed, else 0: speed = sqrt(norm2 executed))."""
+    displacement of UAV j is its move when executed, else 0: speed = sqrt(norm2 executed)).
+
+    `min_separation`: a lower bound on the distance between any two alive UAVs of every
+    run at `pos`, when the caller knows one (the world has it from the neighbour lists);
+    above clear_separation(cfg) nothing can be contested and the contest check is skipped
+    (the same result, fewer numpy calls)."""
     moves = np.asarray(moves, dtype=np.float64)
     if moves.shape != pos.shape:
         raise ValueError(f"moves must have shape {pos.shape}, got {moves.shape}")
@@ -97,7 +111,7 @@ def resolve_moves_n2(
         ok &= alive
     d2col = cfg.uavs.d_col * cfg.uavs.d_col
     R, U, _ = pos.shape
-    if U == 1 or d2col == 0.0:
+    if U == 1 or d2col == 0.0 or min_separation > clear_separation(cfg):
         return np.where(ok[..., None], target, pos), ok, norm2
     # Contested: j's target within d_col of another alive k's current or target position.
     both = np.concatenate((pos, target), axis=1)  # (R, 2U, 3)

@@ -41,6 +41,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import operator
 import os
 import platform
 import queue
@@ -95,6 +96,10 @@ _MAX_PENDING = 1 << 15  # queued messages: the chunk is finished even without a 
 _COUNTERS = ("missed_actions", "stale_actions", "impostor_actions", "duplicate_actions")
 _COUNTER_EVENTS = ("missed_action", "stale_action", "impostor_action", "duplicate_action")
 PROFILE = "skycell"
+# telemetry rows (episode, step, sender, receiver, payload bytes, wire bytes) and links
+# (sender, receiver, payload bytes, wire bytes), taken apart in C
+_EP_STEP, _LINK = operator.itemgetter(0, 1), operator.itemgetter(2, 3, 4, 5)
+_PAYLOAD, _WIRE = operator.itemgetter(2), operator.itemgetter(3)
 
 # ---------------------------------------------------------------------------------------------
 # JSON Schemas of the hub's own channels (docs/RECORDING.md prints them).
@@ -604,7 +609,7 @@ class Recorder:
         self._n_msgs = 0
         self._t_first = 0
         # the chunk in progress: (topic, bytes or None, wall time ns, world index), call order
-        self._pending: list[tuple[str, Any, int, int]] = []
+        self._pending: list[tuple[str | None, Any, int, int]] = []
         self._pack64 = msgpack.Packer(default=_plain).pack
         self._pack = msgpack.Packer(use_single_float=True, default=_plain).pack
         self._schemas: list[Schema] = []
@@ -613,6 +618,8 @@ class Recorder:
         self._chans: dict[str, _Chan] = {}  # topic -> channel
         self._cid_of: dict[str, int] = {}
         self._chan_list: list[_Chan] = []
+        self._one_cid: list[np.ndarray] = [np.zeros(1, dtype=np.int64)]  # cid -> [cid]
+        self._batch_cids: dict[tuple[str, ...], np.ndarray] = {}  # a batch's keys -> cids
         self._seq = np.zeros(1, dtype=np.int64)  # next sequence number per channel id
         self._ahead = np.zeros(1, dtype=np.int64)
         self._chunk_indexes: list[ChunkIndex] = []
@@ -696,7 +703,11 @@ class Recorder:
         with self._lock:
             out = {c.topic: int(self._seq[c.cid]) for c in self._chan_list}
             for entry in self._pending[:]:
-                out[entry[0]] = out.get(entry[0], 0) + 1
+                if entry[0] is None:  # a batch from messages()
+                    for k, _ in entry[1]:
+                        out[k] = out.get(k, 0) + 1
+                else:
+                    out[entry[0]] = out.get(entry[0], 0) + 1
             return {k: n for k, n in out.items() if n}
 
     def _put(self, data: bytes | bytearray) -> None:
@@ -727,6 +738,7 @@ class Recorder:
         self._cid_of[topic] = cid
         self._seq = np.append(self._seq, 0)
         self._ahead = np.append(self._ahead, ahead)
+        self._one_cid.append(np.array([cid], dtype=np.int64))
         return ch
 
     def _write(self, topic: str, data: Any, world: int | None = None) -> None:
@@ -756,24 +768,44 @@ class Recorder:
             return None
         items = pending[:n]
         del pending[:n]  # what other threads appended meanwhile goes in the next chunk
-        keys, data, times, worlds = zip(*items, strict=True)
-        get = self._cid_of.get
-        cids = list(map(get, keys))
-        if None in cids:
-            for key in dict.fromkeys(k for k, c in zip(keys, cids, strict=True) if c is None):
-                self._raw_channel(key)
-            cids = list(map(get, keys))
-        cid = np.frombuffer(array("q", cids), dtype=np.int64)
-        payloads = list(data)
+        # per entry: its channel ids (a batch's from a cache keyed by its keys: the hub's
+        # step sends the same keys every time), its payloads, wall time and world index
+        get, batch_cids, one = self._cid_of.get, self._batch_cids, self._one_cid
+        cids: list[np.ndarray] = []
+        payloads: list[Any] = []
+        counts: list[int] = []
+        for key, data, _t, _g in items:
+            if key is None:  # a batch from messages(): (key, payload) pairs
+                ks, ps = zip(*data, strict=True)
+                c = batch_cids.get(ks)
+                if c is None:
+                    if len(batch_cids) > 256:
+                        batch_cids.clear()
+                    c = batch_cids[ks] = np.array(
+                        [get(k) or self._raw_channel(k).cid for k in ks], dtype=np.int64
+                    )
+                cids.append(c)
+                payloads += ps
+                counts.append(len(ps))
+            else:
+                c = get(key)
+                cids.append(one[c if c is not None else self._raw_channel(key).cid])
+                payloads.append(data)
+                counts.append(1)
+        n = len(payloads)
+        cid = np.concatenate(cids)
+        reps = np.frombuffer(array("q", counts), dtype=np.int64)
         if self._rows:
             self._hub_records(cid, payloads)
         lens = np.fromiter(map(len, payloads), dtype=np.int64, count=n)
         # publish time: the world record the message belongs to (observations: the next one)
-        g = np.frombuffer(array("q", worlds), dtype=np.int64) + self._ahead[cid]
+        worlds = np.fromiter((e[3] for e in items), dtype=np.int64, count=len(items))
+        g = np.repeat(worlds, reps) + self._ahead[cid]
         pub = np.rint(np.maximum(g, 0) * self.dt * 1e9).astype(np.uint64)
         # log time: wall clock, made strictly increasing in file order
         ar = np.arange(n, dtype=np.int64)
-        log = np.frombuffer(array("q", times), dtype=np.int64) - ar
+        times = np.fromiter((e[2] for e in items), dtype=np.int64, count=len(items))
+        log = np.repeat(times, reps) - ar
         log[0] = max(log[0], self._last_ns + 1)
         np.maximum.accumulate(log, out=log)
         log += ar
@@ -978,12 +1010,12 @@ class Recorder:
     def messages(self, items: list[tuple[str, bytes]], log_time_ns: int | None = None) -> None:
         """`message()` for a whole batch (the hub's step: the actions it got, then the
         observations it sent), stamped with one wall time: one call instead of one per
-        message. The hub's Coordinator keeps such a batch in `Coordinator.log`."""
+        message. The hub's Coordinator keeps such a batch in `Coordinator.log`. Queued as
+        one entry (a copy of the list), expanded when its chunk is built."""
         if self.closed or not items:
             return
         t = time.time_ns() if log_time_ns is None else int(log_time_ns)
-        g = self._global
-        self._pending.extend([(k, p, t, g) for k, p in items])
+        self._pending.append((None, list(items), t, self._global))
         if len(self._pending) >= _MAX_PENDING:
             if self._enter():
                 try:
@@ -1181,18 +1213,19 @@ class Recorder:
             return
         got = rows[:n]
         del rows[:n]
-        eps, sts, snd, rcv, pay, wire = zip(*got, strict=True)
-        if eps.count(eps[0]) == n and sts.count(sts[0]) == n:  # the usual: one step
-            self._tel.setdefault((eps[0], sts[0]), []).extend(zip(snd, rcv, pay, wire, strict=True))
-            return
         tel = self._tel
+        if len(set(map(_EP_STEP, got))) == 1:  # the usual: all of one step
+            tel.setdefault(got[0][:2], []).extend(map(_LINK, got))
+            return
         for r in got:
             tel.setdefault((r[0], r[1]), []).append(r[2:])
 
     def _flush_telemetry(self, before: tuple[int, int] | None) -> None:
         if not self._tel:
             return
-        done = sorted(k for k in self._tel if before is None or k < before)
+        done = [k for k in self._tel if before is None or k < before]
+        if len(done) > 1:
+            done.sort()
         for ep, st in done:
             links = self._tel.pop((ep, st))
             rec = {
@@ -1200,8 +1233,8 @@ class Recorder:
                 "step": st,
                 "links": links,
                 "messages": len(links),
-                "payload_bits": 8 * sum(r[2] for r in links),
-                "wire_bits": 8 * sum(r[3] for r in links),
+                "payload_bits": 8 * sum(map(_PAYLOAD, links)),
+                "wire_bits": 8 * sum(map(_WIRE, links)),
             }
             self._write(
                 "/telemetry", self._pack(rec), max(self._global - max(0, self._step - st), 0)

@@ -33,7 +33,7 @@ import numpy as np
 from skycell.hub import channel as ch
 from skycell.hub.config import WorldConfig
 from skycell.hub.energy import StepEnergy, propulsion_power
-from skycell.hub.kinematics import resolve_moves_n2
+from skycell.hub.kinematics import clear_separation, resolve_moves_n2
 from skycell.hub.metrics import EpisodeMetrics, jain
 from skycell.hub.mobility import MODELS, Mobility
 from skycell.hub.neighbours import neighbour_lists, neighbourhood_score
@@ -114,6 +114,7 @@ class World:
         self.timings = dict.fromkeys(PHASES, 0.0)
         self._step_energy = StepEnergy(cfg.dt, cfg.energy)
         self._all_alive = True
+        self._min_separation = 0.0  # see _observe
         # Mobility runs in shards of runs, each with the RNG of its runs' seeds (the same
         # numbers: they depend on the run's seed only), on threads for big batches.
         mobile = sum(g.count for g in cfg.users if g.mobility != "static")
@@ -241,7 +242,7 @@ class World:
         if prof:
             t0 = time.perf_counter()
         new_pos, executed, norm2 = resolve_moves_n2(
-            self.pos, moves, self.alive, cfg, self._all_alive
+            self.pos, moves, self.alive, cfg, self._all_alive, self._min_separation
         )
         self.pos = new_pos
         if prof:
@@ -312,6 +313,12 @@ class World:
             self.pos, self.alive, cfg.comms.range_m, self.K, None, self._all_alive
         )
         nscore = neighbourhood_score(score, nb)
+        # the nearest alive pair of any run, when the lists tell (every pair beyond range_m
+        # is further apart): lets the next step's kinematics skip its contest check
+        if self.K and cfg.comms.range_m >= clear_separation(cfg):
+            self._min_separation = float(nd[..., 0].min())
+        else:
+            self._min_separation = 0.0
         if prof:
             t2 = time.perf_counter()
         connected = res.connected if res.connected is not None else res.serving >= 0

@@ -115,6 +115,22 @@ def test_screenshot_is_a_real_render(replayed):
     assert len(np.unique(left.reshape(-1, 3) // 16, axis=0)) > 20
 
 
+@pytest.mark.skipif(not HAVE_VULKAN, reason="no Vulkan driver: run `make viewer-deps`")
+def test_screenshot_leaves_no_viewer_running(replayed):
+    """The headless viewer (a launcher and the viewer binary it starts) is gone once
+    `replay --screenshot` returns: no process is still serving this test's .rrd."""
+    rrd = str(replayed[3])
+    left = []
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            args = cmdline.read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"--headless" in args and rrd.encode() in args:
+            left.append(cmdline.parent.name)
+    assert not left, f"viewer processes still running: {left}"
+
+
 def test_overhead_report_equals_the_summary(replayed, tmp_path):
     _, summary, path, _, _ = replayed
     r = report(path)

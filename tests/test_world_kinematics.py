@@ -93,3 +93,30 @@ def test_fast_path_equals_sequential_rule(seed, uavs):
     ref_pos, ref_ex = _sequential(info.pos, target, ok, alive, cfg.uavs.d_col**2)
     np.testing.assert_array_equal(new, ref_pos)
     np.testing.assert_array_equal(ex, ref_ex)
+
+
+def test_separation_shortcut_changes_nothing():
+    """World.step skips the contest check while its UAVs are further apart than
+    clear_separation (known from the neighbour lists); a world that never skips gives the
+    same positions and executed flags, step for step, through crowded and sparse phases."""
+    from skycell.hub.kinematics import clear_separation
+
+    cfg = small_cfg(uavs=6, users=20)
+    cfg.area.width = cfg.area.height = 300.0
+    cfg.area.h_min, cfg.area.h_max = 50.0, 120.0
+    cfg.uavs.initial_altitude = 80.0
+    fast, full = World(cfg, [7, 8]), World(cfg, [7, 8])
+    fast.reset(), full.reset()
+    rng = np.random.default_rng(3)
+    skipped = checked = 0
+    for _ in range(300):
+        moves = World.discrete_moves(rng.integers(0, 7, (2, 6)), cfg)
+        if fast._min_separation > clear_separation(cfg):
+            skipped += 1
+        else:
+            checked += 1
+        full._min_separation = 0.0  # always the whole contest check
+        a, b = fast.step(moves), full.step(moves)
+        np.testing.assert_array_equal(a.pos, b.pos)
+        np.testing.assert_array_equal(a.executed, b.executed)
+    assert skipped > 20 and checked > 20, (skipped, checked)

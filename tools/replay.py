@@ -407,6 +407,9 @@ def screenshot(
         stdout=log,
         stderr=subprocess.STDOUT,
         env=env,
+        # its own process group: `rerun` is a Python launcher that starts the viewer binary
+        # as a child, and terminating the launcher alone would leave the viewer running
+        start_new_session=hasattr(os, "killpg"),
     )
     try:
         client = None
@@ -436,11 +439,37 @@ def screenshot(
             time.sleep(1.0)
         raise RuntimeError(f"no screenshot from the viewer: {last}")
     finally:
-        proc.terminate()
+        _stop_group(proc)
+
+
+def _stop_group(proc: subprocess.Popen) -> None:
+    """SIGTERM to the viewer's whole process group, SIGKILL if it lingers."""
+    import signal
+
+    def send(sig: int) -> None:
         try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+            if hasattr(os, "killpg"):
+                os.killpg(proc.pid, sig)
+            else:  # pragma: no cover - Windows: no process groups of this kind
+                proc.send_signal(sig)
+        except ProcessLookupError:
+            pass
+
+    send(signal.SIGTERM)
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        send(signal.SIGKILL)
+        proc.wait(timeout=10)
+    # the launcher may be gone while its child still winds down: wait for the group
+    t0 = time.monotonic()
+    while hasattr(os, "killpg") and time.monotonic() - t0 < 10:
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.1)
+    send(signal.SIGKILL)
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
