@@ -18,20 +18,27 @@ All messages are msgpack (`MessageEncoding.MessagePack`) with a JSON Schema per 
 are zstd-compressed. The scenario is the attachment `scenario.json`, the run's identity the
 metadata record `skycell.run`.
 
-Crash safety: the chunk in progress is finished every `flush_steps` steps or `flush_s`
-seconds and handed to the writer thread, which compresses it, writes it and flushes the file,
-so a SIGKILLed hub leaves a file whose every written chunk is readable (tools/mcap_read.py;
-`rerun mcap check --recover`).
+Where the work is done: the hub's thread only queues. `message()`/`messages()` append an
+entry (key, bytes, wall time; a step's batch as one entry with its payloads joined), and
+`on_step` copies the world's arrays into one of two sets of per-chunk buffers in shared
+memory and queues placeholders for the step's /world and /metrics records (and a marker for
+its telemetry rows). Every `flush_steps` steps, `flush_s` seconds or about `chunk_size`
+bytes the chunk is handed to the writer: a child process (`python -m skycell.hub.recorder
+--writer`) that reads the buffers from shared memory while the hub fills the other set,
+builds the chunk's records (world and metrics packed for all its steps at once, fixed-layout
+msgpack filled by numpy; Message heads, sequence numbers, log times and indexes as numpy
+arrays), compresses, writes and flushes it. A thread would not do: the build is Python and
+holds the GIL, and a writer thread taking it in turns with the swarm cost the swarm more than
+building in the hub itself (tools/bench_record.py measures what recording costs).
+`writer="inline"` builds and writes in the hub's own thread instead.
 
-Cost: `message()` only queues (key, bytes, wall time); per step `on_step` copies the world's
-arrays into per-chunk numpy buffers and queues placeholders for the step's /world and
-/metrics records. When a chunk is finished (every `flush_steps` steps, `flush_s` seconds or
-about `chunk_size` bytes) its world and metrics records are packed for all its steps at once
-(fixed-layout msgpack filled by numpy, metrics vectorised over the steps) and its Message
-records' heads, sequence numbers, log times and indexes are numpy arrays: Python work per
-chunk, not per value or per message (tools/bench_record.py measures what it all costs the
-swarm). A signal arriving in the middle of a write is acted on once that write is done, so the
-file is never closed half-way through a record.
+Crash safety: every chunk handed over is written and flushed by the writer. If the hub is
+SIGKILLed, the writer sees its input end, records a `hub_lost` event and finishes the file
+(summary section and footer), so nothing handed over is lost; if the writer is killed too
+(the whole process group), every chunk written is still readable (tools/mcap_read.py;
+`rerun mcap check --recover`). SIGTERM/SIGINT reach the hub, which closes the file; the
+writer ignores them and finishes when the hub tells it. A signal arriving in the middle of a
+hand-over is acted on once it is done.
 
 The hub knows no learning: nothing here depends on agent/.
 """
@@ -41,19 +48,24 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import math
+import mmap
 import operator
 import os
+import pickle
 import platform
-import queue
 import signal
 import struct
 import subprocess
 import sys
+import tempfile
 import threading
 import time
+import traceback
 import zlib
 from array import array
 from collections.abc import Iterable, Mapping
+from itertools import chain
 from pathlib import Path
 from typing import Any
 
@@ -96,10 +108,11 @@ _MAX_PENDING = 1 << 15  # queued messages: the chunk is finished even without a 
 _COUNTERS = ("missed_actions", "stale_actions", "impostor_actions", "duplicate_actions")
 _COUNTER_EVENTS = ("missed_action", "stale_action", "impostor_action", "duplicate_action")
 PROFILE = "skycell"
-# telemetry rows (episode, step, sender, receiver, payload bytes, wire bytes) and links
-# (sender, receiver, payload bytes, wire bytes), taken apart in C
-_EP_STEP, _LINK = operator.itemgetter(0, 1), operator.itemgetter(2, 3, 4, 5)
+# telemetry links (sender, receiver, payload bytes, wire bytes), summed in C
 _PAYLOAD, _WIRE = operator.itemgetter(2), operator.itemgetter(3)
+# the pending entry that stands for the /telemetry records of the rows queued since the last
+# one: (first row, end row, flush the steps before this (episode, step) or all, hub's step)
+_TEL = "\0telemetry"
 
 # ---------------------------------------------------------------------------------------------
 # JSON Schemas of the hub's own channels (docs/RECORDING.md prints them).
@@ -203,7 +216,8 @@ SCHEMAS: dict[str, dict] = {
         "skycell.Event",
         "Something that happened: run_start, episode_start, episode_end, join, leave, death, "
         "missed_action, stale_action, impostor_action, duplicate_action, rejected, signal, "
-        "run_end, and whatever the hub adds. Extra fields depend on the kind.",
+        "run_end, hub_lost (written by the writer process when the hub died without closing "
+        "the file), and whatever the hub adds. Extra fields depend on the kind.",
         {
             "kind": {"type": "string"},
             **_STEP,
@@ -460,6 +474,7 @@ class _Layout:
         return out
 
 
+@functools.lru_cache(maxsize=8)
 def world_layout(u: int, k: int, n: int) -> _Layout:
     return _Layout(
         [
@@ -561,57 +576,37 @@ def _record(rec: Any) -> bytes:
     return b.end()
 
 
-class Recorder:
-    """Writes one run to `path` (see the module docstring for the calls and what they add).
+class _MCAPFile:
+    """The MCAP file of one run, its records written here rather than by mcap's Writer
+    (about 15 us a message in Python). It lives in the writer process (`Recorder`'s default)
+    or, with `writer="inline"`, in the hub's own process.
 
-    The MCAP writing is done here rather than by mcap's Writer (about 15 us a message in
-    Python). Every message of the chunk in progress, raw or the hub's own, is one entry
-    (topic, bytes, wall time, world index) of a list, in call order; per step the world's
-    arrays are copied into per-chunk numpy buffers and a placeholder entry stands for the
-    step's /world and /metrics records. When the chunk is finished they are built for the
-    whole chunk at once (fixed-layout msgpack filled by numpy, metrics vectorised over the
-    chunk's steps), and the Message records' heads, sequence numbers, strictly increasing log
-    times and message indexes are numpy arrays: Python work per chunk, not per message. The
-    rare records (schemas, channels, metadata, attachment, indexes, statistics, footer) are
-    mcap's own classes, so the file is what mcap's Writer would write for the same calls."""
+    A chunk arrives as the Recorder's queued entries in call order (topic, bytes or a
+    placeholder, wall time, world index; or a batch of (key, bytes) pairs) and the chunk's
+    world rows (numpy arrays, one row per step). Its /world and /metrics records are built
+    for the whole chunk at once (fixed-layout msgpack filled by numpy, metrics vectorised
+    over the chunk's steps), and the Message records' heads, sequence numbers, strictly
+    increasing log times and message indexes are numpy arrays: Python work per chunk, not
+    per message. The rare records (schemas, channels, metadata, attachment, indexes,
+    statistics, footer) are mcap's own classes, so the file is what mcap's Writer would
+    write for the same calls. Every chunk is flushed to the OS as soon as it is written."""
 
     def __init__(
         self,
         path: str | Path,
-        scenario: Mapping[str, Any] | None = None,
-        metadata: Mapping[str, Any] | None = None,
-        *,
-        flush_steps: int = 200,
-        flush_s: float = 2.0,
-        chunk_size: int = 1 << 20,
-        dt: float | None = None,
+        identity: Mapping[str, str],
+        scenario_json: bytes,
+        dt: float,
         level: int = 3,
-        threaded: bool = True,
     ):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.scenario = dict(scenario or {})
-        world = self.scenario.get("world", {}) or {}
-        self.dt = float(dt if dt is not None else world.get("dt", 1.0))
-        self.steps_per_episode = int(world.get("steps", 0) or 0)
-        self.flush_steps = max(1, int(flush_steps))
-        self.flush_s = float(flush_s)
-        self._lock = threading.RLock()  # Zenoh callbacks may call message()/telemetry()
-        self._busy = False
-        self._owner = 0
-        self._signalled: int | None = None
-        self.closed = False
-        self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        self.dt = float(dt)
+        self._file = open(self.path, "wb")  # noqa: SIM115 - closed in finish()
         self._fpos = 0
-        self._chunk_size = int(chunk_size)
         self._cctx = zstandard.ZstdCompressor(level=level)
         self._buf = bytearray()  # schema/channel records for the next chunk
         self._n_msgs = 0
         self._t_first = 0
-        # the chunk in progress: (topic, bytes or None, wall time ns, world index), call order
-        self._pending: list[tuple[str | None, Any, int, int]] = []
-        self._pack64 = msgpack.Packer(default=_plain).pack
-        self._pack = msgpack.Packer(use_single_float=True, default=_plain).pack
         self._schemas: list[Schema] = []
         self._schema_ids: dict[str, int] = {}
         self._channel_recs: list[Channel] = []
@@ -625,8 +620,12 @@ class Recorder:
         self._chunk_indexes: list[ChunkIndex] = []
         self._attachment_indexes: list[AttachmentIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
-        self._jobs: queue.Queue | None = None  # chunks for the writer thread
-        self._writer_error: BaseException | None = None
+        self._last_world = -1  # the last world index seen (for a record of the writer's own)
+        self._last_ep_step = (-1, 0)  # and its (episode, step)
+        self._slots: list[list[np.ndarray]] = []
+        # telemetry rows grouped by (episode, step) until their step is over
+        self._tel: dict[tuple[int, int], list[list[int]]] = {}
+        self._pack = msgpack.Packer(use_single_float=True, default=_plain).pack
         self._put(_MAGIC)
         self._put(_record(Header(PROFILE, f"skycell-recorder/{RECORDING_VERSION}")))
         for name, schema in SCHEMAS.items():
@@ -635,80 +634,31 @@ class Recorder:
             self._register_channel(topic, self._schema_ids[schema_name], {"kind": "hub"}, 0)
         self._cid_world = self._cid_of["/world"]
         self._cid_metrics = self._cid_of["/metrics"]
-        ident = run_identity(self.scenario, **dict(metadata or {}))
-        self.identity = ident
-        rec = _record(Metadata(name="skycell.run", metadata=ident))
+        rec = _record(Metadata(name="skycell.run", metadata=dict(identity)))
         self._metadata_indexes.append(
             MetadataIndex(offset=self._fpos, length=len(rec), name="skycell.run")
         )
         self._put(rec)
         now = time.time_ns()
-        data = json.dumps(self.scenario, indent=1, default=_plain).encode()
-        rec = _record(Attachment(now, now, "scenario.json", "application/json", data))
+        rec = _record(Attachment(now, now, "scenario.json", "application/json", scenario_json))
         self._attachment_indexes.append(
             AttachmentIndex(
                 offset=self._fpos,
                 length=len(rec),
                 log_time=now,
                 create_time=now,
-                data_size=len(data),
+                data_size=len(scenario_json),
                 name="scenario.json",
                 media_type="application/json",
             )
         )
         self._put(rec)
         self._last_ns = now
-        # step state
-        self._hub: Any = None
-        self._episode = -1
-        self._step = 0
-        self._global = -1  # world records written, across episodes (sim-time axis)
-        self._episodes_seen = 0
-        self._counters_seen: dict[str, int] = {}
-        self._counters_key: tuple[int, ...] = (0, 0, 0, 0)
-        self._rejects_seen: dict[tuple[str, str], int] = {}
-        self._rejects_total = 0
-        self._tel_rows: list[tuple[int, int, int, int, int, int]] = []  # telemetry() calls
-        self._tel: dict[tuple[int, int], list[tuple[int, int, int, int]]] = {}
-        # the chunk's world arrays (allocated at the first step) and the metrics' running state
-        self._sig: tuple | None = None
-        self._bufs: list[np.ndarray] = []
-        self._b_ep = np.zeros(0, dtype=np.int64)
-        self._b_step = np.zeros(0, dtype=np.int64)
-        self._rows = 0
-        self._cap = 0
-        self._layout: _Layout | None = None
-        self._has_died = True
-        self._prev_alive: np.ndarray | None = None
+        # metrics' running state across chunks (steps, bits, energy, coverage, load sums)
         self._m_episode = -1
-        self._m_state = np.zeros(5)  # steps, bits, energy, coverage, load sums
+        self._m_state = np.zeros(5)
         self._m_deaths = 0
         self._m_connected = np.zeros(0, dtype=np.int64)
-        self._since_flush = 0
-        self._last_flush = time.monotonic()
-        self._event_nolock("run_start", path=str(self.path))
-        self._flush_nolock()  # header, schemas, identity and scenario are on disk at once
-        # from here on the file is written by one thread only, the writer
-        self._jobs = queue.Queue() if threaded else None
-        if self._jobs is not None:
-            self._thread = threading.Thread(
-                target=self._writer_loop, name="skycell-recorder-writer", daemon=True
-            )
-            self._thread.start()
-
-    # -- low level: the MCAP file ---------------------------------------------------------
-    @property
-    def counts(self) -> dict[str, int]:
-        """Messages written so far per topic (the chunk in progress included)."""
-        with self._lock:
-            out = {c.topic: int(self._seq[c.cid]) for c in self._chan_list}
-            for entry in self._pending[:]:
-                if entry[0] is None:  # a batch from messages()
-                    for k, _ in entry[1]:
-                        out[k] = out.get(k, 0) + 1
-                else:
-                    out[entry[0]] = out.get(entry[0], 0) + 1
-            return {k: n for k, n in out.items() if n}
 
     def _put(self, data: bytes | bytearray) -> None:
         self._file.write(data)
@@ -741,143 +691,42 @@ class Recorder:
         self._one_cid.append(np.array([cid], dtype=np.int64))
         return ch
 
-    def _write(self, topic: str, data: Any, world: int | None = None) -> None:
-        """One message of the hub's own channels, queued in call order."""
-        self._pending.append(
-            (topic, data, time.time_ns(), self._global if world is None else world)
-        )
+    def _raw_channel(self, key: str) -> _Chan:
+        parts = key.split("/")
+        letter = parts[-2] if len(parts) >= 2 and parts[-1].isdigit() else parts[-1]
+        if len(parts) >= 2 and parts[-2] == "w":
+            letter = "w"
+        cls, direction = RAW_KINDS.get(letter, (None, "unknown"))
+        name = f"skycell.protocol.{cls.__name__}" if cls else "skycell.protocol.Any"
+        if name not in self._schema_ids:
+            schema = message_schema(cls) if cls else {"description": "undecoded bytes"}
+            self._register_schema(name, json.dumps(schema).encode())
+        meta = {"kind": "raw", "key": key, "direction": direction}
+        if parts[-1].isdigit():
+            meta["agent"] = parts[-1]
+        # an observation is sent just before the on_step of the step it belongs to
+        return self._register_channel(key, self._schema_ids[name], meta, 1 if letter == "o" else 0)
 
-    def _finalize(self, wait: bool = False) -> None:
-        """Builds the chunk in progress and hands it to the writer thread, which compresses
-        and writes it: zstd and the file write release the GIL, so the swarm goes on
-        meanwhile. `wait`: return once it is written and flushed to the OS."""
-        job = self._build_chunk()
-        if job is not None:
-            if self._jobs is None:
-                self._write_chunk(job)
-            else:
-                self._jobs.put(job)
-        if wait:
-            self._wait_writer()
+    def counts(self) -> dict[str, int]:
+        """Messages written per topic."""
+        return {c.topic: int(self._seq[c.cid]) for c in self._chan_list if self._seq[c.cid]}
 
-    def _build_chunk(self) -> tuple[bytes, int, int, list[tuple[int, bytes]]] | None:
-        """The chunk in progress as (records, first and last log time, message indexes)."""
-        pending = self._pending
-        n = len(pending)
-        if not n:
-            return None
-        items = pending[:n]
-        del pending[:n]  # what other threads appended meanwhile goes in the next chunk
-        # per entry: its channel ids (a batch's from a cache keyed by its keys: the hub's
-        # step sends the same keys every time), its payloads, wall time and world index
-        get, batch_cids, one = self._cid_of.get, self._batch_cids, self._one_cid
-        cids: list[np.ndarray] = []
-        payloads: list[Any] = []
-        counts: list[int] = []
-        for key, data, _t, _g in items:
-            if key is None:  # a batch from messages(): (key, payload) pairs
-                ks, ps = zip(*data, strict=True)
-                c = batch_cids.get(ks)
-                if c is None:
-                    if len(batch_cids) > 256:
-                        batch_cids.clear()
-                    c = batch_cids[ks] = np.array(
-                        [get(k) or self._raw_channel(k).cid for k in ks], dtype=np.int64
-                    )
-                cids.append(c)
-                payloads += ps
-                counts.append(len(ps))
-            else:
-                c = get(key)
-                cids.append(one[c if c is not None else self._raw_channel(key).cid])
-                payloads.append(data)
-                counts.append(1)
-        n = len(payloads)
-        cid = np.concatenate(cids)
-        reps = np.frombuffer(array("q", counts), dtype=np.int64)
-        if self._rows:
-            self._hub_records(cid, payloads)
-        lens = np.fromiter(map(len, payloads), dtype=np.int64, count=n)
-        # publish time: the world record the message belongs to (observations: the next one)
-        worlds = np.fromiter((e[3] for e in items), dtype=np.int64, count=len(items))
-        g = np.repeat(worlds, reps) + self._ahead[cid]
-        pub = np.rint(np.maximum(g, 0) * self.dt * 1e9).astype(np.uint64)
-        # log time: wall clock, made strictly increasing in file order
-        ar = np.arange(n, dtype=np.int64)
-        times = np.fromiter((e[2] for e in items), dtype=np.int64, count=len(items))
-        log = np.repeat(times, reps) - ar
-        log[0] = max(log[0], self._last_ns + 1)
-        np.maximum.accumulate(log, out=log)
-        log += ar
-        # sequence numbers per channel
-        counts = np.bincount(cid, minlength=len(self._seq))
-        order = np.argsort(cid, kind="stable")
-        starts = np.cumsum(counts) - counts
-        seq = np.empty(n, dtype=np.int64)
-        csorted = cid[order]
-        seq[order] = self._seq[csorted] + (ar - starts[csorted])
-        self._seq += counts
-        head = np.empty(n, dtype=_HEAD_DT)
-        head["op"] = _OP_MESSAGE
-        head["len"] = lens + 22
-        head["ch"] = cid
-        head["seq"] = seq
-        head["log"] = log
-        head["pub"] = pub
-        prefix = bytes(self._buf)  # schemas and channels first
-        self._buf = bytearray()
-        parts: list[Any] = [None] * (2 * n + 1)
-        parts[0] = prefix
-        parts[1::2] = _splitter(n).unpack(head.tobytes())
-        parts[2::2] = payloads
-        raw = b"".join(parts)
-        off = np.empty(n, dtype=np.int64)
-        off[0] = len(prefix)
-        np.cumsum(lens[:-1] + 31, out=off[1:])
-        off[1:] += len(prefix)
-        pairs = np.empty((n, 2), dtype="<u8")
-        pairs[:, 0] = log[order]
-        pairs[:, 1] = off[order]
-        flat = pairs.tobytes()
-        idx = [
-            (c, flat[16 * int(starts[c]) : 16 * int(starts[c] + counts[c])])
-            for c in np.flatnonzero(counts).tolist()
-        ]
-        t0, t1 = int(log[0]), int(log[-1])
-        if self._n_msgs == 0:
-            self._t_first = t0
-        self._n_msgs += n
-        self._last_ns = t1
-        return raw, t0, t1, idx
+    def arena(self, fields: list[tuple[str, tuple[int, ...]]], buf: Any) -> list[list[np.ndarray]]:
+        """The world buffers of the Recorder's two slots as arrays over `buf` (shared
+        memory, or the hub's own), in `fields` order: (dtype, shape) each."""
+        self._slots = _slot_views(fields, buf)
+        return self._slots
 
-    def _wait_writer(self) -> None:
-        if self._jobs is not None:
-            self._jobs.join()
-        if self._writer_error is not None:
-            err, self._writer_error = self._writer_error, None
-            raise OSError(f"recorder: writing {self.path} failed") from err
-        self._file.flush()
-
-    def _writer_loop(self) -> None:
-        jobs = self._jobs
-        assert jobs is not None
-        while True:
-            job = jobs.get()
-            try:
-                if job is None:
-                    return
-                if self._writer_error is None:
-                    self._write_chunk(job)
-                    if jobs.empty():
-                        self._file.flush()  # each chunk reaches the OS as soon as it is done
-            except BaseException as exc:  # noqa: BLE001 - reported by the next flush/close
-                self._writer_error = exc
-            finally:
-                jobs.task_done()
-
-    def _write_chunk(self, job: tuple[bytes, int, int, list[tuple[int, bytes]]]) -> None:
-        """Compresses one chunk and writes it and its message indexes (writer thread)."""
-        raw, t0, t1, idx = job
+    def write_chunk(self, job: tuple[list, tuple | None]) -> None:
+        """Builds, compresses and writes one chunk and its message indexes."""
+        items, world, tel = job
+        if world is not None:  # (slot, rows) of the arena
+            slot, k = world
+            *bufs, ep, step = (b[:k] for b in self._slots[slot])
+            world = (bufs, ep, step)
+        raw, t0, t1, idx = self._build_chunk(items, world, tel)
+        if not raw:  # nothing to write (telemetry of a step still in progress)
+            return
         comp = self._cctx.compress(raw)
         start = self._fpos
         self._put(
@@ -905,15 +754,271 @@ class Recorder:
                 uncompressed_size=len(raw),
             )
         )
+        self._file.flush()  # each chunk reaches the OS as soon as it is written
 
-    def _finish(self) -> None:
-        """The end of the file: last chunk, data end, summary section, footer (as mcap's
-        Writer.finish writes them)."""
-        self._finalize(wait=True)
-        if self._jobs is not None:
-            self._jobs.put(None)
-            self._thread.join()
-            self._jobs = None
+    def _telemetry(
+        self, rows: np.ndarray, before: tuple[int, int] | None, cur: int, g: int
+    ) -> list[tuple[bytes, int]]:
+        """A _TEL entry: its rows grouped by (episode, step), then a /telemetry record (and
+        its world index) for every step before `before` (None: all)."""
+        tel = self._tel
+        if len(rows):
+            got = rows.tolist()
+            if (rows[:, :2] == rows[0, :2]).all():  # the usual: all of one step
+                tel.setdefault((got[0][0], got[0][1]), []).extend(r[2:] for r in got)
+            else:
+                for r in got:
+                    tel.setdefault((r[0], r[1]), []).append(r[2:])
+        done = [k for k in tel if before is None or k < before]
+        done.sort()
+        out = []
+        for ep, st in done:
+            links = tel.pop((ep, st))
+            rec = {
+                "episode": ep,
+                "step": st,
+                "links": links,
+                "messages": len(links),
+                "payload_bits": 8 * sum(map(_PAYLOAD, links)),
+                "wire_bits": 8 * sum(map(_WIRE, links)),
+            }
+            out.append((self._pack(rec), max(g - max(0, cur - st), 0)))
+        return out
+
+    def _build_chunk(
+        self,
+        items: list[tuple[str | None, Any, int, int]],
+        world: tuple | None,
+        tel: np.ndarray | None = None,
+    ) -> tuple[bytes, int, int, list[tuple[int, bytes]]]:
+        """The chunk's records as (records, first and last log time, message indexes)."""
+        # per entry: its channel ids (a batch's from a cache keyed by its keys: the hub's
+        # step sends the same keys every time), its payloads, wall time and world index
+        get, batch_cids, one = self._cid_of.get, self._batch_cids, self._one_cid
+        cids: list[np.ndarray] = []
+        payloads: list[Any] = []
+        counts: list[int] = []
+        e_time: list[int] = []
+        e_world: list[int] = []
+        for key, data, t_, g_ in items:
+            if key == _TEL:  # telemetry: 0, 1 or more /telemetry records
+                start, end, before, cur = data
+                rows = tel[start:end] if tel is not None else np.zeros((0, 6), np.int64)
+                for packed, gw in self._telemetry(rows, before, cur, g_):
+                    cids.append(one[self._cid_of["/telemetry"]])
+                    payloads.append(packed)
+                    counts.append(1)
+                    e_time.append(t_)
+                    e_world.append(gw)
+                continue
+            e_time.append(t_)
+            e_world.append(g_)
+            if key is None:  # a batch from Recorder.messages(): keys, joined payloads, lengths
+                ks, blob, lens_b = data
+                ends = np.cumsum(np.frombuffer(lens_b, dtype=np.uint32)).tolist()
+                mv = memoryview(blob)
+                ps = [mv[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
+                c = batch_cids.get(ks)
+                if c is None:
+                    if len(batch_cids) > 256:
+                        batch_cids.clear()
+                    c = batch_cids[ks] = np.array(
+                        [get(k) or self._raw_channel(k).cid for k in ks], dtype=np.int64
+                    )
+                cids.append(c)
+                payloads += ps
+                counts.append(len(ps))
+            else:
+                c = get(key)
+                cids.append(one[c if c is not None else self._raw_channel(key).cid])
+                payloads.append(data)
+                counts.append(1)
+        n = len(payloads)
+        if not n:
+            return b"", 0, 0, []
+        cid = np.concatenate(cids)
+        reps = np.frombuffer(array("q", counts), dtype=np.int64)
+        if world is not None:
+            self._hub_records(cid, payloads, world)
+        lens = np.fromiter(map(len, payloads), dtype=np.int64, count=n)
+        # publish time: the world record the message belongs to (observations: the next one)
+        worlds = np.frombuffer(array("q", e_world), dtype=np.int64)
+        self._last_world = max(self._last_world, int(worlds.max()))
+        g = np.repeat(worlds, reps) + self._ahead[cid]
+        pub = np.rint(np.maximum(g, 0) * self.dt * 1e9).astype(np.uint64)
+        # log time: wall clock, made strictly increasing in file order
+        ar = np.arange(n, dtype=np.int64)
+        times = np.frombuffer(array("q", e_time), dtype=np.int64)
+        log = np.repeat(times, reps) - ar
+        log[0] = max(log[0], self._last_ns + 1)
+        np.maximum.accumulate(log, out=log)
+        log += ar
+        # sequence numbers per channel
+        counts_c = np.bincount(cid, minlength=len(self._seq))
+        order = np.argsort(cid, kind="stable")
+        starts = np.cumsum(counts_c) - counts_c
+        seq = np.empty(n, dtype=np.int64)
+        csorted = cid[order]
+        seq[order] = self._seq[csorted] + (ar - starts[csorted])
+        self._seq += counts_c
+        head = np.empty(n, dtype=_HEAD_DT)
+        head["op"] = _OP_MESSAGE
+        head["len"] = lens + 22
+        head["ch"] = cid
+        head["seq"] = seq
+        head["log"] = log
+        head["pub"] = pub
+        prefix = bytes(self._buf)  # schemas and channels first
+        self._buf = bytearray()
+        parts: list[Any] = [None] * (2 * n + 1)
+        parts[0] = prefix
+        parts[1::2] = _splitter(n).unpack(head.tobytes())
+        parts[2::2] = payloads
+        raw = b"".join(parts)
+        off = np.empty(n, dtype=np.int64)
+        off[0] = len(prefix)
+        np.cumsum(lens[:-1] + 31, out=off[1:])
+        off[1:] += len(prefix)
+        pairs = np.empty((n, 2), dtype="<u8")
+        pairs[:, 0] = log[order]
+        pairs[:, 1] = off[order]
+        flat = pairs.tobytes()
+        idx = [
+            (c, flat[16 * int(starts[c]) : 16 * int(starts[c] + counts_c[c])])
+            for c in np.flatnonzero(counts_c).tolist()
+        ]
+        t0, t1 = int(log[0]), int(log[-1])
+        if self._n_msgs == 0:
+            self._t_first = t0
+        self._n_msgs += n
+        self._last_ns = t1
+        return raw, t0, t1, idx
+
+    def _hub_records(self, cid: np.ndarray, payloads: list[Any], world: tuple) -> None:
+        """The /world and /metrics records of the chunk's steps, in place of their
+        placeholders in `payloads`."""
+        bufs, ep, step = world
+        k = len(ep)
+        self._last_ep_step = (int(ep[-1]), int(step[-1]))
+        (pos, alive, exe, score, rate, en, used, left, nb, up, srv, died, cov) = (
+            b[:, 0] for b in bufs
+        )
+        t = step * self.dt
+        layout = world_layout(pos.shape[1], nb.shape[-1], srv.shape[-1])
+        packed = layout.pack(
+            {
+                "episode": ep,
+                "step": step,
+                "t": t,
+                "pos": pos,
+                "alive": alive,
+                "executed": exe,
+                "score": score,
+                "rate": rate,
+                "energy": en,
+                "energy_used": used,
+                "energy_left": left,
+                "neighbours": nb,
+                "user_pos": up,
+                "serving": srv,
+            }
+        )
+        where = np.flatnonzero(cid == self._cid_world).tolist()
+        assert len(where) == k, (len(where), k)
+        size = layout.size
+        mv = memoryview(packed.reshape(-1))
+        for r, p in enumerate(where):
+            payloads[p] = mv[r * size : (r + 1) * size]
+        # metrics of the steps >= 1, vectorised over each episode's run of rows (a step 0,
+        # the reset snapshot, can only open a run)
+        live = score * alive
+        n_alive = np.count_nonzero(alive, axis=1)
+        s1 = live.sum(axis=1)
+        s2 = n_alive * np.einsum("ij,ij->i", live, live)  # Jain over alive UAVs, exact ints
+        per = np.empty((k, 4))  # bits, energy, coverage, load of each step
+        np.multiply(rate.sum(axis=1), self.dt, out=per[:, 0])
+        en.sum(axis=1, out=per[:, 1])
+        per[:, 2] = cov
+        np.divide(s1 * s1, s2, out=per[:, 3], where=s2 > 0)
+        per[:, 3][s2 <= 0] = 0.0
+        n_died = np.count_nonzero(died, axis=1)
+        n_users = srv.shape[-1]
+        blocks: list[tuple[slice, np.ndarray, np.ndarray, np.ndarray]] = []
+        bounds = [0, *(np.flatnonzero(ep[1:] != ep[:-1]) + 1).tolist(), k]
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+            e = int(ep[a])
+            if e != self._m_episode:
+                self._m_episode = e
+                self._m_state = np.zeros(5)
+                self._m_deaths = 0
+                self._m_connected = np.zeros(n_users, dtype=np.int64)
+            if step[a] == 0:
+                a += 1
+            if a >= b:
+                continue
+            sl = slice(a, b)
+            st = self._m_state
+            cum = np.empty((b - a, 5))
+            cum[:, 0] = np.arange(st[0] + 1, st[0] + 1 + (b - a))
+            np.cumsum(per[sl], axis=0, out=cum[:, 1:])
+            cum[:, 1:] += st[1:]
+            self._m_state = cum[-1].copy()
+            deaths = np.cumsum(n_died[sl]) + self._m_deaths
+            self._m_deaths = int(deaths[-1])
+            # steps each user was connected (integers: Jain's sums are exact)
+            conn = np.cumsum(srv[sl] >= 0, axis=0, dtype=np.int64)
+            conn += self._m_connected
+            self._m_connected = conn[-1].copy()
+            q = (n_users * np.einsum("ij,ij->i", conn, conn)).astype(np.float64)
+            c1 = conn.sum(axis=1).astype(np.float64)
+            fu = np.divide(c1 * c1, q, out=np.zeros(b - a), where=q > 0)
+            blocks.append((sl, cum, deaths, fu))
+        where = np.flatnonzero(cid == self._cid_metrics).tolist()
+        if not blocks:
+            assert not where
+            return
+        sl_idx = np.concatenate([np.arange(x[0].start, x[0].stop) for x in blocks])
+        cum = np.concatenate([x[1] for x in blocks])
+        per = per[sl_idx]
+        bits, energy_j, total_bits, total_j = per[:, 0], per[:, 1], cum[:, 1], cum[:, 2]
+        m = len(sl_idx)
+        metrics = METRICS_LAYOUT.pack(
+            {
+                "episode": ep[sl_idx],
+                "step": step[sl_idx],
+                "t": t[sl_idx],
+                "coverage_pct": 100.0 * per[:, 2],
+                "coverage_pct_mean": 100.0 * cum[:, 3] / cum[:, 0],
+                "bits": bits,
+                "energy_j": energy_j,
+                "ee": np.divide(bits, energy_j, out=np.zeros(m), where=energy_j > 0),
+                "bits_total": total_bits,
+                "energy_total_j": total_j,
+                "ee_total": np.divide(total_bits, total_j, out=np.zeros(m), where=total_j > 0),
+                "fairness_users": np.concatenate([x[3] for x in blocks]),
+                "fairness_load": per[:, 3],
+                "fairness_load_mean": cum[:, 4] / cum[:, 0],
+                "alive": n_alive[sl_idx],
+                "deaths": np.concatenate([x[2] for x in blocks]),
+            }
+        )
+        assert len(where) == m, (len(where), m)
+        size = METRICS_LAYOUT.size
+        mv = memoryview(metrics.reshape(-1))
+        for r, p in enumerate(where):
+            payloads[p] = mv[r * size : (r + 1) * size]
+
+    def event(self, kind: str, **fields: Any) -> None:
+        """An event of the writer's own (the hub never saw it), as a chunk of its own."""
+        episode, step = self._last_ep_step
+        rec = {"kind": kind, "episode": episode, "step": step, "wall_time": time.time(), **fields}
+        data = msgpack.packb(rec, default=_plain)
+        entry = ("/events", data, time.time_ns(), max(self._last_world, 0))
+        self.write_chunk(([entry], None, None))
+
+    def finish(self) -> None:
+        """The end of the file: data end, summary section, footer (as mcap's Writer.finish
+        writes them), then flushed, synced and closed."""
         self._put(_record(DataEnd(0)))
         summary_start = self._fpos
         sb = RecordBuilder()
@@ -952,22 +1057,397 @@ class Recorder:
         self._put(summary)
         self._put(_record(Footer(summary_start, offset_start, crc)))
         self._put(_MAGIC)
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
 
-    def _raw_channel(self, key: str) -> _Chan:
-        parts = key.split("/")
-        letter = parts[-2] if len(parts) >= 2 and parts[-1].isdigit() else parts[-1]
-        if len(parts) >= 2 and parts[-2] == "w":
-            letter = "w"
-        cls, direction = RAW_KINDS.get(letter, (None, "unknown"))
-        name = f"skycell.protocol.{cls.__name__}" if cls else "skycell.protocol.Any"
-        if name not in self._schema_ids:
-            schema = message_schema(cls) if cls else {"description": "undecoded bytes"}
-            self._register_schema(name, json.dumps(schema).encode())
-        meta = {"kind": "raw", "key": key, "direction": direction}
-        if parts[-1].isdigit():
-            meta["agent"] = parts[-1]
-        # an observation is sent just before the on_step of the step it belongs to
-        return self._register_channel(key, self._schema_ids[name], meta, 1 if letter == "o" else 0)
+    def abandon(self) -> None:
+        """Closed as it is (no footer): what was written stays readable up to its last chunk."""
+        if not self._file.closed:
+            self._file.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Where the hub's chunks go: a writer process (the default) or the hub's own process
+
+
+def _slot_views(fields: list[tuple[str, tuple[int, ...]]], buf: Any) -> list[list[np.ndarray]]:
+    """Two slots of arrays (dtype, shape) laid out one after another over `buf`."""
+    out, off = [], 0
+    for _ in range(2):
+        views = []
+        for dt, shape in fields:
+            a = np.ndarray(shape, dtype=dt, buffer=buf, offset=off)
+            views.append(a)
+            off += (a.nbytes + 63) // 64 * 64
+        out.append(views)
+    return out
+
+
+def _arena_size(fields: list[tuple[str, tuple[int, ...]]]) -> int:
+    one = sum((np.dtype(dt).itemsize * math.prod(shape) + 63) // 64 * 64 for dt, shape in fields)
+    return 2 * one
+
+
+def _frame(obj: Any) -> bytes:
+    data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    return struct.pack("<Q", len(data)) + data
+
+
+def _read_frame(f: Any) -> Any:
+    """The next pickled frame from the binary stream `f`; None at its end (or a frame cut off
+    by a writer that was killed)."""
+    head = f.read(8)
+    if len(head) < 8:
+        return None
+    (n,) = struct.unpack("<Q", head)
+    data = f.read(n)
+    if len(data) < n:
+        return None
+    return pickle.loads(data)
+
+
+class _InlineSink:
+    """The file written in the hub's own thread, each chunk as it is handed over."""
+
+    def __init__(self, init: dict[str, Any]):
+        self.file = _MCAPFile(**init)
+
+    def arena(self, fields: list[tuple[str, tuple[int, ...]]]) -> list[list[np.ndarray]]:
+        return self.file.arena(fields, bytearray(_arena_size(fields)))
+
+    def wait_free(self, slot: int) -> None:
+        pass
+
+    def send(self, job: tuple) -> None:
+        self.file.write_chunk(job)
+
+    def sync(self) -> None:
+        pass
+
+    def counts(self) -> dict[str, int]:
+        return self.file.counts()
+
+    def finish(self) -> float:
+        self.file.finish()
+        return 0.0  # its work was the hub's own, inside the recorder's calls
+
+    def abandon(self) -> None:
+        self.file.abandon()
+
+
+class _ProcessSink:
+    """The file written by a child process (`python -m skycell.hub.recorder --writer`):
+    building, compressing and writing a chunk then cost the hub nothing but pickling it onto
+    a pipe, and take no GIL from the swarm. The child ignores SIGINT and SIGTERM (the hub
+    closes it), and if the hub dies without closing it (SIGKILL), it sees its input end,
+    records a `hub_lost` event and finishes the file: every chunk the hub had handed over is
+    in it. Killed itself, it leaves a file readable up to its last chunk."""
+
+    def __init__(self, init: dict[str, Any]):
+        self.path = init["path"]
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "skycell.hub.recorder", "--writer"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            close_fds=True,
+        )
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self._w, self._r = self.proc.stdin, self.proc.stdout
+        if hasattr(fcntl_mod := _fcntl(), "F_SETPIPE_SZ"):
+            try:  # a chunk's worth in one write, where the kernel allows it
+                fcntl_mod.fcntl(self._w.fileno(), fcntl_mod.F_SETPIPE_SZ, 1 << 20)
+            except OSError:
+                pass
+        self._put(init)
+        self._busy_slots: set[int] = set()
+        self._mem: Any = None
+
+    def arena(self, fields: list[tuple[str, tuple[int, ...]]]) -> list[list[np.ndarray]]:
+        """The two slots in shared memory: a file in /dev/shm (else the temp directory) that
+        both processes map, removed once the writer has mapped it."""
+        self.wait_free(0)
+        self.wait_free(1)
+        size = _arena_size(fields)
+        shm = "/dev/shm" if os.path.isdir("/dev/shm") else None
+        fd, name = tempfile.mkstemp(prefix="skycell-recorder-", dir=shm)
+        try:
+            os.ftruncate(fd, size)
+            mem = mmap.mmap(fd, size)
+        finally:
+            os.close(fd)
+        mem.write(bytes(size))  # every page in place now, not on a step's first touch
+        try:
+            self._ask("arena", name, fields)
+        finally:
+            os.unlink(name)
+        self._mem = mem  # the previous arena is unmapped once nothing refers to it
+        return _slot_views(fields, mem)
+
+    def wait_free(self, slot: int) -> None:
+        """Until the writer is done with `slot` (its chunk built): normally at once."""
+        while slot in self._busy_slots:
+            self._reply()
+
+    def _reply(self) -> Any:
+        """The writer's next frame; a slot it has finished with is noted as free."""
+        reply = _read_frame(self._r)
+        if reply is None:
+            raise OSError(f"recorder: the writer of {self.path} is gone ({self._status()})")
+        if reply[0] == "free":
+            self._busy_slots.discard(reply[1])
+        return reply
+
+    def _put(self, obj: Any) -> None:
+        try:
+            self._w.write(_frame(obj))
+            self._w.flush()
+        except (BrokenPipeError, OSError) as exc:
+            gone = f"recorder: the writer of {self.path} is gone ({self._status()})"
+            raise OSError(gone) from exc
+
+    def _status(self) -> str:
+        rc = self.proc.poll()
+        return "still running" if rc is None else f"exit status {rc}"
+
+    def _ask(self, kind: str, *args: Any) -> Any:
+        self._put((kind, *args))
+        reply = self._reply()
+        while reply[0] == "free":
+            reply = self._reply()
+        if reply[0] == "error":
+            raise OSError(f"recorder: writing {self.path} failed:\n{reply[1]}")
+        return reply[1]
+
+    def send(self, job: tuple) -> None:
+        if job[1] is not None:
+            self._busy_slots.add(job[1][0])
+        self._put(("chunk", job))
+
+    def sync(self) -> None:
+        self._ask("sync")
+
+    def counts(self) -> dict[str, int]:
+        return self._ask("counts")
+
+    def finish(self) -> float:
+        """Finish the file; the writer's CPU seconds (start-up aside)."""
+        try:
+            return float(self._ask("finish"))
+        finally:
+            self._close()
+
+    def abandon(self) -> None:
+        """Stop without a footer (closing after a failure): the writer is told nothing more
+        and its input is closed, so it finishes what it was sent."""
+        self._close()
+
+    def _close(self) -> None:
+        for f in (self._w, self._r):
+            try:
+                f.close()
+            except OSError:
+                pass
+        try:
+            self.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def _fcntl() -> Any:
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        return None
+    return fcntl
+
+
+def _writer_main() -> int:
+    """The writer process: frames from stdin (the file's init, then chunks and requests),
+    replies on stdout."""
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
+    rin, out = sys.stdin.buffer, sys.stdout.buffer
+    init = _read_frame(rin)
+    if init is None:
+        return 1
+    f = _MCAPFile(**init)
+    error: str | None = None
+    cpu0 = time.process_time()  # the writer's own work, its start-up (imports) left out
+
+    def reply(obj: Any) -> None:
+        out.write(_frame(obj))
+        out.flush()
+
+    while True:
+        msg = _read_frame(rin)
+        if msg is None:  # the hub is gone without closing the file: finish what it sent
+            try:
+                f.event("hub_lost", detail="the hub stopped without closing the recording")
+                f.finish()
+            except Exception:  # noqa: BLE001 - nobody left to tell
+                f.abandon()
+                return 1
+            return 0
+        kind = msg[0]
+        if kind == "chunk":
+            if error is None:
+                try:
+                    f.write_chunk(msg[1])
+                except Exception:  # noqa: BLE001 - reported at the next request
+                    error = traceback.format_exc()
+            if msg[1][1] is not None:
+                reply(("free", msg[1][1][0]))
+        elif kind == "arena":
+            _, name, fields = msg
+            with open(name, "r+b") as fh:
+                mem = mmap.mmap(fh.fileno(), _arena_size(fields))
+            f.arena(fields, mem)
+            reply(("ok", None))
+        elif kind == "sync":
+            reply(("ok", None) if error is None else ("error", error))
+        elif kind == "counts":
+            reply(("ok", f.counts()))
+        elif kind == "finish":
+            if error is None:
+                try:
+                    f.finish()
+                except Exception:  # noqa: BLE001 - reported
+                    error = traceback.format_exc()
+            else:
+                f.abandon()
+            reply(("ok", time.process_time() - cpu0) if error is None else ("error", error))
+            return 0
+
+
+class Recorder:
+    """Records one run to `path` (see the module docstring for the calls and what they add).
+
+    The hub's side of the recording: every message of the chunk in progress, raw or the
+    hub's own, is one entry (topic, bytes, wall time, world index) of a list in call order
+    (a step's batch of messages is one entry); per step the world's arrays are copied into
+    per-chunk numpy buffers and a placeholder entry stands for the step's /world and
+    /metrics records. A finished chunk is handed to the file's writer (`_MCAPFile`), in a
+    process of its own by default (`writer="process"`) or in this thread
+    (`writer="inline"`)."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        scenario: Mapping[str, Any] | None = None,
+        metadata: Mapping[str, Any] | None = None,
+        *,
+        flush_steps: int = 200,
+        flush_s: float = 2.0,
+        chunk_size: int = 1 << 20,
+        dt: float | None = None,
+        level: int = 3,
+        writer: str = "process",
+    ):
+        if writer not in ("process", "inline"):
+            raise ValueError(f"recorder: writer={writer!r}; allowed: 'process', 'inline'")
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.scenario = dict(scenario or {})
+        world = self.scenario.get("world", {}) or {}
+        self.dt = float(dt if dt is not None else world.get("dt", 1.0))
+        self.steps_per_episode = int(world.get("steps", 0) or 0)
+        self.flush_steps = max(1, int(flush_steps))
+        self.flush_s = float(flush_s)
+        self._lock = threading.RLock()  # Zenoh callbacks may call message()/telemetry()
+        self._busy = False
+        self._owner = 0
+        self._signalled: int | None = None
+        self.closed = False
+        self.writer_cpu_s = 0.0  # the writer process's CPU, known once closed
+        self._chunk_size = int(chunk_size)
+        # the chunk in progress: (topic, bytes or None, wall time ns, world index), call order
+        self._pending: list[tuple[str | None, Any, int, int]] = []
+        self._pack64 = msgpack.Packer(default=_plain).pack
+        self._pack = msgpack.Packer(use_single_float=True, default=_plain).pack
+        self._key_sets: dict[tuple[str, ...], tuple[str, ...]] = {}
+        ident = run_identity(self.scenario, **dict(metadata or {}))
+        self.identity = ident
+        init = {
+            "path": str(self.path),
+            "identity": ident,
+            "scenario_json": json.dumps(self.scenario, indent=1, default=_plain).encode(),
+            "dt": self.dt,
+            "level": int(level),
+        }
+        self._sink: _InlineSink | _ProcessSink = (
+            _ProcessSink(init) if writer == "process" else _InlineSink(init)
+        )
+        # step state
+        self._hub: Any = None
+        self._episode = -1
+        self._step = 0
+        self._global = -1  # world records written, across episodes (sim-time axis)
+        self._episodes_seen = 0
+        self._counters_seen: dict[str, int] = {}
+        self._counters_key: tuple[int, ...] = (0, 0, 0, 0)
+        self._rejects_seen: dict[tuple[str, str], int] = {}
+        self._rejects_total = 0
+        self._tel_rows: list[tuple[int, int, int, int, int, int]] = []  # telemetry() calls
+        self._tel_taken = 0  # rows of the chunk in progress that a _TEL entry stands for
+        self._tel_any = False
+        # the chunk's world arrays (allocated at the first step)
+        self._sig: tuple | None = None
+        self._bufs: list[np.ndarray] = []
+        self._slots: list[list[np.ndarray]] = []
+        self._slot = 0
+        self._b_ep = np.zeros(0, dtype=np.int64)
+        self._b_step = np.zeros(0, dtype=np.int64)
+        self._rows = 0
+        self._cap = 0
+        self._has_died = True
+        self._prev_alive: np.ndarray | None = None
+        self._since_flush = 0
+        self._last_flush = time.monotonic()
+        self._event_nolock("run_start", path=str(self.path))
+        self._flush_nolock()  # header, schemas, identity and scenario are on disk at once
+
+    # -- handing chunks over ----------------------------------------------------------------
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages recorded so far per topic: the chunk in progress is handed over first,
+        so the writer's counts are exact (telemetry records are made by the writer)."""
+        with self._lock:
+            if self.closed:
+                return {}
+            self._finalize(wait=True)
+            return self._sink.counts()
+
+    def _write(self, topic: str, data: Any, world: int | None = None) -> None:
+        """One message of the hub's own channels, queued in call order."""
+        self._pending.append(
+            (topic, data, time.time_ns(), self._global if world is None else world)
+        )
+
+    def _finalize(self, wait: bool = False) -> None:
+        """Hands the chunk in progress to the writer. `wait`: return once it is written and
+        flushed to the OS."""
+        pending = self._pending
+        n = len(pending)
+        if n:
+            items = pending[:n]
+            del pending[:n]  # what other threads appended meanwhile goes in the next chunk
+            tel = None
+            m = self._tel_taken
+            if m:
+                rows = self._tel_rows[:m]
+                del self._tel_rows[:m]  # rows appended meanwhile go in the next chunk
+                self._tel_taken = 0
+                tel = np.fromiter(chain.from_iterable(rows), np.int64, 6 * m).reshape(m, 6)
+            k = self._rows
+            slot = self._slot if k else -1
+            self._rows = 0
+            self._sink.send((items, (slot, k) if k else None, tel))
+            if k:
+                self._use_slot(1 - slot)
+        if wait:
+            self._sink.sync()
 
     def _enter(self) -> bool:
         self._lock.acquire()
@@ -1015,7 +1495,13 @@ class Recorder:
         if self.closed or not items:
             return
         t = time.time_ns() if log_time_ns is None else int(log_time_ns)
-        self._pending.append((None, list(items), t, self._global))
+        ks, ps = zip(*items, strict=True)
+        # the same keys every step: one tuple object, which pickle sends once per chunk
+        ks = self._key_sets.setdefault(ks, ks)
+        if len(self._key_sets) > 256:
+            self._key_sets.clear()
+        lens = array("I", map(len, ps)).tobytes()
+        self._pending.append((None, (ks, b"".join(ps), lens), t, self._global))
         if len(self._pending) >= _MAX_PENDING:
             if self._enter():
                 try:
@@ -1089,24 +1575,21 @@ class Recorder:
                 return
             self._busy = True
             self._owner = threading.get_ident()
+            done = False
             try:
                 self._catch_up(self._hub)
-                self._take_telemetry()
-                self._flush_telemetry(None)
+                self._tel_mark(None)
                 if summary is not None:
                     self._write("/summary", self._pack64(dict(summary)))
                 reason = "signal" if self._signalled is not None else "closed"
                 self._event_nolock("run_end", reason=reason, counts=self.counts)
                 self.closed = True  # message() drops from here on
-                self._finish()
-                self._file.flush()
-                os.fsync(self._file.fileno())
+                self._finalize()
+                self.writer_cpu_s = self._sink.finish()
+                done = True
             finally:
-                if self._jobs is not None:  # closing after a failure: stop the writer first
-                    self._jobs.put(None)
-                    self._thread.join(timeout=10)
-                    self._jobs = None
-                self._file.close()
+                if not done:  # closing after a failure: what was written stays readable
+                    self._sink.abandon()
                 self.closed = True
                 self._busy = False
 
@@ -1205,40 +1688,16 @@ class Recorder:
             self._event_nolock("episode_end", ended=ep, **figs)
             self._episodes_seen += 1
 
-    def _take_telemetry(self) -> None:
-        """Groups the queued telemetry() rows by (episode, step)."""
-        rows = self._tel_rows
-        n = len(rows)
-        if not n:
-            return
-        got = rows[:n]
-        del rows[:n]
-        tel = self._tel
-        if len(set(map(_EP_STEP, got))) == 1:  # the usual: all of one step
-            tel.setdefault(got[0][:2], []).extend(map(_LINK, got))
-            return
-        for r in got:
-            tel.setdefault((r[0], r[1]), []).append(r[2:])
-
-    def _flush_telemetry(self, before: tuple[int, int] | None) -> None:
-        if not self._tel:
-            return
-        done = [k for k in self._tel if before is None or k < before]
-        if len(done) > 1:
-            done.sort()
-        for ep, st in done:
-            links = self._tel.pop((ep, st))
-            rec = {
-                "episode": ep,
-                "step": st,
-                "links": links,
-                "messages": len(links),
-                "payload_bits": 8 * sum(map(_PAYLOAD, links)),
-                "wire_bits": 8 * sum(map(_WIRE, links)),
-            }
-            self._write(
-                "/telemetry", self._pack(rec), max(self._global - max(0, self._step - st), 0)
+    def _tel_mark(self, before: tuple[int, int] | None) -> None:
+        """A _TEL entry for the telemetry rows queued since the last one: the writer groups
+        them by step and writes each step's /telemetry record once the step is over."""
+        n = len(self._tel_rows)
+        if n > self._tel_taken or self._tel_any:
+            self._tel_any = True
+            self._pending.append(
+                (_TEL, (self._tel_taken, n, before, self._step), time.time_ns(), self._global)
             )
+            self._tel_taken = n
 
     def _alloc(self, info: Any) -> None:
         """Per-chunk buffers for the StepInfo arrays (the chunk in progress is finished first
@@ -1261,18 +1720,25 @@ class Recorder:
         self._layout = world_layout(u, k, n)
         cap = max(1, min(self.flush_steps, self._chunk_size // self._layout.size))
         self._cap = cap
-        bufs = []
+        fields = []
         for a in _STEP_ARRAYS:
             v = getattr(info, a, None)
             if v is None:  # died: from alive
                 v = info.alive
             # user positions and serving UAVs as the world record holds them (cast on copy)
-            dtype = {"user_pos": "<f4", "serving": "<i2"}.get(a, v.dtype)
-            bufs.append(np.zeros((cap, *v.shape), dtype=dtype))
-        self._bufs = bufs
-        self._b_ep = np.zeros(cap, dtype=np.int64)
-        self._b_step = np.zeros(cap, dtype=np.int64)
-        self._m_connected = np.zeros(n, dtype=np.int64)
+            dtype = {"user_pos": "<f4", "serving": "<i2"}.get(a, v.dtype.str)
+            fields.append((np.dtype(dtype).str, (cap, *v.shape)))
+        fields += [("<i8", (cap,)), ("<i8", (cap,))]  # episode, step
+        self._slots = self._sink.arena(fields)
+        self._slot = 0
+        self._use_slot(0)
+
+    def _use_slot(self, slot: int) -> None:
+        """Fill the world buffers of `slot` (two sets: the writer reads one while the hub
+        fills the other)."""
+        self._slot = slot
+        self._sink.wait_free(slot)
+        *self._bufs, self._b_ep, self._b_step = self._slots[slot]
 
     def _on_step(self, hub: Any, info: Any) -> None:
         self._hub = hub
@@ -1280,10 +1746,7 @@ class Recorder:
         step = int(info.step)
         self._global += 1
         self._catch_up(hub)
-        if self._tel_rows:
-            self._take_telemetry()
-        if self._tel:
-            self._flush_telemetry((episode, step))
+        self._tel_mark((episode, step))
         if episode != self._episode:
             self._episode, self._step = episode, step
             self._alloc(info)
@@ -1335,123 +1798,13 @@ class Recorder:
             or self._rows >= self._cap
             or time.monotonic() - self._last_flush >= self.flush_s
         ):
-            self._flush_nolock(wait=False)  # the writer thread flushes when it is done
-
-    def _hub_records(self, cid: np.ndarray, payloads: list[Any]) -> None:
-        """The /world and /metrics records of the chunk's steps, in place of their
-        placeholders in `payloads`."""
-        k = self._rows
-        self._rows = 0
-        (pos, alive, exe, score, rate, en, used, left, nb, up, srv, died, cov) = (
-            b[:k, 0] for b in self._bufs
-        )
-        ep, step = self._b_ep[:k], self._b_step[:k]
-        t = step * self.dt
-        assert self._layout is not None
-        world = self._layout.pack(
-            {
-                "episode": ep,
-                "step": step,
-                "t": t,
-                "pos": pos,
-                "alive": alive,
-                "executed": exe,
-                "score": score,
-                "rate": rate,
-                "energy": en,
-                "energy_used": used,
-                "energy_left": left,
-                "neighbours": nb,
-                "user_pos": up,
-                "serving": srv,
-            }
-        )
-        where = np.flatnonzero(cid == self._cid_world).tolist()
-        assert len(where) == k, (len(where), k)
-        size = self._layout.size
-        mv = memoryview(world.reshape(-1))
-        for r, p in enumerate(where):
-            payloads[p] = mv[r * size : (r + 1) * size]
-        # metrics of the steps >= 1, vectorised over each episode's run of rows (a step 0,
-        # the reset snapshot, can only open a run)
-        live = score * alive
-        n_alive = np.count_nonzero(alive, axis=1)
-        s1 = live.sum(axis=1)
-        s2 = n_alive * np.einsum("ij,ij->i", live, live)  # Jain over alive UAVs, exact ints
-        per = np.empty((k, 4))  # bits, energy, coverage, load of each step
-        np.multiply(rate.sum(axis=1), self.dt, out=per[:, 0])
-        en.sum(axis=1, out=per[:, 1])
-        per[:, 2] = cov
-        np.divide(s1 * s1, s2, out=per[:, 3], where=s2 > 0)
-        per[:, 3][s2 <= 0] = 0.0
-        n_died = np.count_nonzero(died, axis=1)
-        n_users = srv.shape[-1]
-        blocks: list[tuple[slice, np.ndarray, np.ndarray, np.ndarray]] = []
-        bounds = [0, *(np.flatnonzero(ep[1:] != ep[:-1]) + 1).tolist(), k]
-        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-            e = int(ep[a])
-            if e != self._m_episode:
-                self._m_episode = e
-                self._m_state = np.zeros(5)
-                self._m_deaths = 0
-                self._m_connected = np.zeros(n_users, dtype=np.int64)
-            if step[a] == 0:
-                a += 1
-            if a >= b:
-                continue
-            sl = slice(a, b)
-            st = self._m_state
-            cum = np.empty((b - a, 5))
-            cum[:, 0] = np.arange(st[0] + 1, st[0] + 1 + (b - a))
-            np.cumsum(per[sl], axis=0, out=cum[:, 1:])
-            cum[:, 1:] += st[1:]
-            self._m_state = cum[-1].copy()
-            deaths = np.cumsum(n_died[sl]) + self._m_deaths
-            self._m_deaths = int(deaths[-1])
-            # steps each user was connected (integers: Jain's sums are exact)
-            conn = np.cumsum(srv[sl] >= 0, axis=0, dtype=np.int64)
-            conn += self._m_connected
-            self._m_connected = conn[-1].copy()
-            q = (n_users * np.einsum("ij,ij->i", conn, conn)).astype(np.float64)
-            c1 = conn.sum(axis=1).astype(np.float64)
-            fu = np.divide(c1 * c1, q, out=np.zeros(b - a), where=q > 0)
-            blocks.append((sl, cum, deaths, fu))
-        where = np.flatnonzero(cid == self._cid_metrics).tolist()
-        if not blocks:
-            assert not where
-            return
-        sl_idx = np.concatenate([np.arange(x[0].start, x[0].stop) for x in blocks])
-        cum = np.concatenate([x[1] for x in blocks])
-        per = per[sl_idx]
-        bits, energy_j, total_bits, total_j = per[:, 0], per[:, 1], cum[:, 1], cum[:, 2]
-        m = len(sl_idx)
-        metrics = METRICS_LAYOUT.pack(
-            {
-                "episode": ep[sl_idx],
-                "step": step[sl_idx],
-                "t": t[sl_idx],
-                "coverage_pct": 100.0 * per[:, 2],
-                "coverage_pct_mean": 100.0 * cum[:, 3] / cum[:, 0],
-                "bits": bits,
-                "energy_j": energy_j,
-                "ee": np.divide(bits, energy_j, out=np.zeros(m), where=energy_j > 0),
-                "bits_total": total_bits,
-                "energy_total_j": total_j,
-                "ee_total": np.divide(total_bits, total_j, out=np.zeros(m), where=total_j > 0),
-                "fairness_users": np.concatenate([x[3] for x in blocks]),
-                "fairness_load": per[:, 3],
-                "fairness_load_mean": cum[:, 4] / cum[:, 0],
-                "alive": n_alive[sl_idx],
-                "deaths": np.concatenate([x[2] for x in blocks]),
-            }
-        )
-        assert len(where) == m, (len(where), m)
-        size = METRICS_LAYOUT.size
-        mv = memoryview(metrics.reshape(-1))
-        for r, p in enumerate(where):
-            payloads[p] = mv[r * size : (r + 1) * size]
+            self._flush_nolock(wait=False)  # the writer flushes it to the OS when written
 
     def _flush_nolock(self, wait: bool = True) -> None:
         self._finalize(wait)
         self._since_flush = 0
         self._last_flush = time.monotonic()
+
+
+if __name__ == "__main__" and sys.argv[1:] == ["--writer"]:
+    sys.exit(_writer_main())

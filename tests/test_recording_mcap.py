@@ -134,7 +134,7 @@ def test_rerun_cli_accepts_the_file(cmad_run):
     assert info.returncode == 0 and "zstd" in info.stdout
 
 
-def _start_hub(path: Path) -> subprocess.Popen:
+def _start_hub(path: Path, new_session: bool = False) -> subprocess.Popen:
     cmd = [
         sys.executable,
         "-m",
@@ -152,7 +152,13 @@ def _start_hub(path: Path) -> subprocess.Popen:
         str(path),
         "--quiet",
     ]
-    return subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    return subprocess.Popen(
+        cmd,
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        start_new_session=new_session,
+    )
 
 
 def _wait_for_steps(proc: subprocess.Popen, path: Path, steps: int, timeout: float = 40.0):
@@ -167,7 +173,32 @@ def _wait_for_steps(proc: subprocess.Popen, path: Path, steps: int, timeout: flo
     raise AssertionError(f"no {steps} steps recorded in {timeout} s")
 
 
-def test_sigkill_leaves_a_readable_file(tmp_path):
+def _rerun_check(path: Path, recover: bool = False) -> None:
+    """`rerun mcap check` accepts the file (with --recover: rebuilds a missing summary)."""
+    cmd = [str(RERUN), "mcap", "check", *(["--recover"] if recover else []), str(path)]
+    check = subprocess.run(cmd, capture_output=True, text=True, env=ENV, timeout=60)
+    assert check.returncode == 0, check.stdout + check.stderr
+    if recover:
+        assert "/world" in check.stdout, check.stderr
+    else:
+        assert "Error" not in check.stdout + check.stderr
+
+
+def _check_partial(path: Path, min_steps: int):
+    rec = open_recording(path)
+    steps = [w["step"] for _, w in rec.decoded(["/world"])]
+    assert steps == list(range(len(steps))) and len(steps) > min_steps
+    metrics = rec.metrics(0)
+    assert [m["step"] for m in metrics] == list(range(1, len(metrics) + 1))
+    assert rec.identity["method"] == "random" and rec.scenario
+    obs = rec.counts()["sc/o/0"]
+    assert obs >= len(steps)  # each recorded step's observations came before it
+    return rec
+
+
+def test_sigkill_of_the_hub_leaves_a_finished_file(tmp_path):
+    """The writer process outlives a SIGKILLed hub: it sees its input end, records
+    `hub_lost` and finishes the file with every chunk the hub had handed over."""
     path = tmp_path / "killed.mcap"
     proc = _start_hub(path)
     try:
@@ -177,23 +208,31 @@ def test_sigkill_leaves_a_readable_file(tmp_path):
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)
     assert proc.returncode == -signal.SIGKILL
-    rec = open_recording(path)
-    steps = [w["step"] for _, w in rec.decoded(["/world"])]
+    t0 = time.monotonic()
+    while open_recording(path).truncated and time.monotonic() - t0 < 20:
+        time.sleep(0.2)
+    rec = _check_partial(path, 120)
+    assert not rec.truncated
+    events = [e["kind"] for _, e in rec.decoded(["/events"])]
+    assert events[-1] == "hub_lost" and "run_end" not in events
+    _rerun_check(path)
+
+
+def test_sigkill_of_hub_and_writer_leaves_a_readable_file(tmp_path):
+    """Both killed at once (the process group): no footer, yet everything up to the last
+    chunk written is readable, by the project's reader and by `rerun mcap check --recover`."""
+    path = tmp_path / "killed.mcap"
+    proc = _start_hub(path, new_session=True)
+    try:
+        _wait_for_steps(proc, path, 120)
+        time.sleep(0.5)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    assert proc.returncode == -signal.SIGKILL
+    rec = _check_partial(path, 120)
     assert rec.truncated  # no footer: the writer never finished
-    assert steps == list(range(len(steps))) and len(steps) > 120
-    metrics = rec.metrics(0)
-    assert [m["step"] for m in metrics] == list(range(1, len(metrics) + 1))
-    assert rec.identity["method"] == "random" and rec.scenario
-    obs = rec.counts()["sc/o/0"]
-    assert obs >= len(steps)  # each recorded step's observations came before it
-    check = subprocess.run(
-        [str(RERUN), "mcap", "check", "--recover", str(path)],
-        capture_output=True,
-        text=True,
-        env=ENV,
-        timeout=60,
-    )
-    assert check.returncode == 0 and "/world" in check.stdout, check.stderr
+    _rerun_check(path, recover=True)
 
 
 def test_sigterm_finishes_the_file(tmp_path):
@@ -210,14 +249,7 @@ def test_sigterm_finishes_the_file(tmp_path):
     assert not rec.truncated
     assert events[-1]["kind"] == "run_end" and events[-1]["reason"] == "signal"
     assert any(e["kind"] == "signal" and e["signal"] == "SIGTERM" for e in events)
-    check = subprocess.run(
-        [str(RERUN), "mcap", "check", str(path)],
-        capture_output=True,
-        text=True,
-        env=ENV,
-        timeout=60,
-    )
-    assert check.returncode == 0 and "Error" not in check.stdout + check.stderr
+    _rerun_check(path)
 
 
 def test_mcap_library_reads_it_through_the_summary_and_indexes(cmad_run):
@@ -304,3 +336,17 @@ def test_world_records_hold_every_step_across_small_chunks(tmp_path):
             "deaths",
         ):
             assert rebuilt[key] == pytest.approx(expected[key], rel=1e-9, abs=1e-12), key
+
+
+def test_docs_print_the_schemas_the_recorder_writes():
+    """docs/RECORDING.md shows every hub channel's JSON Schema: each equals the code's."""
+    import json
+    import re
+
+    from skycell.hub.recorder import SCHEMAS
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "RECORDING.md").read_text()
+    for name, schema in SCHEMAS.items():
+        m = re.search(r"`" + re.escape(name) + r"`\n\n```json\n(.*?)\n```", doc, re.S)
+        assert m, f"docs/RECORDING.md lacks the schema of {name}"
+        assert json.loads(m.group(1)) == schema, f"docs/RECORDING.md: {name} differs"

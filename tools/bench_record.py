@@ -120,6 +120,8 @@ def one_run(scenario, cls: type | None, path: Path | None) -> dict[str, float]:
         t0 = time.perf_counter()
         rec.close({"bench": True})
         out["close_ms"] = 1e3 * (time.perf_counter() - t0)
+        # the writer process's CPU (its build, compression and writes; start-up aside)
+        out["writer_us"] = 1e6 * getattr(rec, "writer_cpu_s", 0.0) / records
         out["rec_us"] = 1e6 * rec.busy_s / records
         out["bytes_per_step"] = path.stat().st_size / records
     return out
@@ -159,6 +161,7 @@ def compare(
                 100.0 * row["rec_us"] / statistics.median(o["step_us"] for o in off)
             )
             row["close_ms"] = statistics.median(x["close_ms"] for x in rs)
+            row["writer_us"] = statistics.median(x["writer_us"] for x in rs)
             row["bytes_per_step"] = statistics.median(x["bytes_per_step"] for x in rs)
         out[name] = row
     return out
@@ -199,7 +202,7 @@ def run(
 ) -> str:
     tmp = Path(tempfile.mkdtemp(prefix="skycell-bench-record-"))
     steps = steps or (300 if quick else 1500)
-    reps = reps or (3 if quick else 7)
+    reps = reps or (3 if quick else 9)
     variants: dict[str, type | None] = {"no recording": None, "recording": Recorder}
     if baseline is not None:
         variants["baseline recording"] = load_recorder(baseline)
@@ -212,7 +215,7 @@ def run(
             if "rec_us" not in r:
                 rows.append(
                     f"| {method} | {name} | {r['rate']:,.0f} | {r['step_us']:,.0f} | "
-                    f"{r['cpu_us']:,.0f} | | | | | |"
+                    f"{r['cpu_us']:,.0f} | | | | | | |"
                 )
                 continue
             lo, hi = r["slowdown_range"]
@@ -220,19 +223,22 @@ def run(
                 f"| {method} | {name} | {r['rate']:,.0f} | {r['step_us']:,.0f} | "
                 f"{r['cpu_us']:,.0f} | {r['slowdown_pct']:+.1f} % ({lo:+.1f} .. {hi:+.1f}) | "
                 f"{r['cpu_slowdown_pct']:+.1f} % | {r['rec_us']:.1f} | "
-                f"{r['rec_share_pct']:.1f} % | {r['bytes_per_step'] / 1024:.2f} |"
+                f"{r['rec_share_pct']:.1f} % | {r['writer_us']:.1f} | "
+                f"{r['bytes_per_step'] / 1024:.2f} |"
             )
     lines += [
         f"In-process swarm, 8 agents, 400 users, {steps} steps (cmad: fewer), {reps} interleaved "
         "repeats, medians. Slowdown: median over repeats of the paired steps/s ratio (range in "
         "brackets). CPU us/step: the swarm thread's CPU time per step (thread_time: not "
         "inflated when other processes take the cores) and its paired median slowdown. "
-        "Recorder us/step: time inside the recorder's calls, measured directly; share: that "
-        "over the step time without recording. Target: recording costs <= 10 %.",
+        "Recorder us/step: time inside the recorder's calls in the swarm's thread, measured "
+        "directly; share: that over the step time without recording. Writer CPU us/step: the "
+        "writer process (it builds, compresses and writes the chunks on the other core; its "
+        "process_time, start-up aside). Target: recording costs <= 10 %.",
         "",
         "| method | run | steps/s | us/step | CPU us/step | slowdown | CPU slowdown "
-        "| recorder us/step | share | KiB/step |",
-        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| recorder us/step | share | writer CPU us/step | KiB/step |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
         *rows,
         "",
     ]
