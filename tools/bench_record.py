@@ -202,14 +202,14 @@ def run(
 ) -> str:
     tmp = Path(tempfile.mkdtemp(prefix="skycell-bench-record-"))
     steps = steps or (300 if quick else 1500)
-    reps = reps or (3 if quick else 9)
+    reps = reps or (3 if quick else 15)
     variants: dict[str, type | None] = {"no recording": None, "recording": Recorder}
     if baseline is not None:
         variants["baseline recording"] = load_recorder(baseline)
     lines = ["## Recording and replay", ""]
     rows = []
     for method in ("random",) if quick else ("random", "cmad"):
-        sc = _scenario(method, steps if method == "random" else max(steps // 5, 100))
+        sc = _scenario(method, steps if method == "random" else max(steps * 2 // 3, 100))
         res = compare(sc, variants, reps, tmp)
         for name, r in res.items():
             if "rec_us" not in r:
@@ -227,14 +227,14 @@ def run(
                 f"{r['bytes_per_step'] / 1024:.2f} |"
             )
     lines += [
-        f"In-process swarm, 8 agents, 400 users, {steps} steps (cmad: fewer), {reps} interleaved "
-        "repeats, medians. Slowdown: median over repeats of the paired steps/s ratio (range in "
-        "brackets). CPU us/step: the swarm thread's CPU time per step (thread_time: not "
-        "inflated when other processes take the cores) and its paired median slowdown. "
-        "Recorder us/step: time inside the recorder's calls in the swarm's thread, measured "
-        "directly; share: that over the step time without recording. Writer CPU us/step: the "
-        "writer process (it builds, compresses and writes the chunks on the other core; its "
-        "process_time, start-up aside). Target: recording costs <= 10 %.",
+        f"In-process swarm, 8 agents, 400 users, {steps} steps (cmad: two thirds of them), "
+        f"{reps} interleaved repeats, medians. Slowdown: median over repeats of the paired "
+        "steps/s ratio (range in brackets). CPU us/step: the swarm thread's CPU time per "
+        "step (thread_time: not inflated when other processes take the cores) and its paired "
+        "median slowdown. Recorder us/step: time inside the recorder's calls in the swarm's "
+        "thread, measured directly; share: that over the step time without recording. Writer "
+        "CPU us/step: the writer process (it builds, compresses and writes the chunks on the "
+        "other core; its process_time, start-up aside). Target: recording costs <= 10 %.",
         "",
         "| method | run | steps/s | us/step | CPU us/step | slowdown | CPU slowdown "
         "| recorder us/step | share | writer CPU us/step | KiB/step |",
