@@ -109,7 +109,7 @@ def run(quick: bool = False) -> str:
         f"users), random discrete actions. {'Quick run: few steps, noisy.' if quick else ''}"
     )
     lines.append("")
-    s_dt, s_ph = single_run(single_steps, 3 if quick else 5)
+    s_dt, s_ph = single_run(single_steps, 3 if quick else 9)
     b_dt, b_ph = batch(R, batch_steps, 2 if quick else 3)
 
     def verdict(ok: bool) -> str:
