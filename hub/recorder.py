@@ -1349,6 +1349,7 @@ class Recorder:
             raise ValueError(f"recorder: writer={writer!r}; allowed: 'process', 'inline'")
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        open(self.path, "wb").close()  # a path that cannot be written fails here, by name
         self.scenario = dict(scenario or {})
         world = self.scenario.get("world", {}) or {}
         self.dt = float(dt if dt is not None else world.get("dt", 1.0))

@@ -280,10 +280,12 @@ def test_mcap_library_reads_it_through_the_summary_and_indexes(cmad_run):
     assert kinds["MessageIndex"] >= kinds["Chunk"] > 1 and kinds["Footer"] == 1
 
 
-def test_world_records_hold_every_step_across_small_chunks(tmp_path):
+@pytest.mark.parametrize("writer", ["process", "inline"])
+def test_world_records_hold_every_step_across_small_chunks(tmp_path, writer):
     """/world and /metrics are packed a chunk at a time (fixed-layout msgpack): with chunks of
     7 steps, deaths and two episodes, every record still equals the world's StepInfo and the
-    metrics still rebuild each episode's summary."""
+    metrics still rebuild each episode's summary, whether the writer is a process of its own
+    or the hub's thread."""
     import numpy as np
 
     from skycell.hub.recorder import Recorder
@@ -294,7 +296,7 @@ def test_world_records_hold_every_step_across_small_chunks(tmp_path):
         ["steps=30", "method=random", "uavs.count=5", "episodes=2", "uavs.battery_mah=20"],
     )
     path = tmp_path / "small-chunks.mcap"
-    rec = Recorder(path, scenario.to_dict(), {"transport": "local"}, flush_steps=7)
+    rec = Recorder(path, scenario.to_dict(), {"transport": "local"}, flush_steps=7, writer=writer)
     seen = []
 
     def keep(hub, info):
@@ -350,3 +352,16 @@ def test_docs_print_the_schemas_the_recorder_writes():
         m = re.search(r"`" + re.escape(name) + r"`\n\n```json\n(.*?)\n```", doc, re.S)
         assert m, f"docs/RECORDING.md lacks the schema of {name}"
         assert json.loads(m.group(1)) == schema, f"docs/RECORDING.md: {name} differs"
+
+
+def test_a_recording_path_that_cannot_be_written_fails_at_once(tmp_path):
+    """The file is opened in the hub before the writer starts: a bad path is an OSError that
+    names it, not a writer that dies later."""
+    from skycell.hub.recorder import Recorder
+
+    target = tmp_path / "a-directory.mcap"
+    target.mkdir()
+    with pytest.raises(OSError, match="a-directory.mcap"):
+        Recorder(target, {}, {})
+    with pytest.raises(ValueError, match="writer"):
+        Recorder(tmp_path / "x.mcap", {}, {}, writer="thread")
