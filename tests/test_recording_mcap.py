@@ -361,7 +361,7 @@ def test_a_recording_path_that_cannot_be_written_fails_at_once(tmp_path):
 
     target = tmp_path / "a-directory.mcap"
     target.mkdir()
-    with pytest.raises(OSError, match="a-directory.mcap"):
+    with pytest.raises(IsADirectoryError, match="a-directory.mcap"):
         Recorder(target, {}, {})
     with pytest.raises(ValueError, match="writer"):
         Recorder(tmp_path / "x.mcap", {}, {}, writer="thread")
