@@ -90,6 +90,11 @@ from mcap.records import (
 )
 from mcap.well_known import MessageEncoding, SchemaEncoding
 
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - not POSIX: the pipe keeps its default size
+    fcntl = None
+
 from skycell.protocol import messages as pm
 from skycell.protocol.accounting import Ledger, wire_bytes
 from skycell.protocol.codec import SCHEMA_VERSION, TAGS
@@ -359,14 +364,6 @@ def run_identity(scenario: Mapping[str, Any] | None = None, **extra: Any) -> dic
     }
     ident.update({k: str(v) for k, v in extra.items()})
     return ident
-
-
-def _jain(x: np.ndarray) -> float:
-    """Jain's index of a 1-D array, 0 for an empty or all-zero one (hub/metrics.py `jain`,
-    without its masking and broadcasting, which cost more than the index on the hot path)."""
-    s = float(x.sum())
-    d = x.size * float(np.dot(x, x))
-    return s * s / d if d > 0 else 0.0
 
 
 def _plain(o: Any) -> Any:
@@ -1154,9 +1151,9 @@ class _ProcessSink:
         )
         assert self.proc.stdin is not None and self.proc.stdout is not None
         self._w, self._r = self.proc.stdin, self.proc.stdout
-        if hasattr(fcntl_mod := _fcntl(), "F_SETPIPE_SZ"):
+        if hasattr(fcntl, "F_SETPIPE_SZ"):  # Linux
             try:  # a chunk's worth in one write, where the kernel allows it
-                fcntl_mod.fcntl(self._w.fileno(), fcntl_mod.F_SETPIPE_SZ, 1 << 20)
+                fcntl.fcntl(self._w.fileno(), fcntl.F_SETPIPE_SZ, 1 << 20)
             except OSError:
                 pass
         self._put(init)
@@ -1253,14 +1250,6 @@ class _ProcessSink:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
-
-
-def _fcntl() -> Any:
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - not POSIX
-        return None
-    return fcntl
 
 
 def _writer_main() -> int:
