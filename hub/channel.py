@@ -73,6 +73,13 @@ class ChannelConstants:
     model: str
     disk_k2: float  # (disk_factor^2 - 1)
 
+    def __post_init__(self) -> None:
+        # the float32 forms the channel compares in (built once, not per step)
+        f = CHANNEL_DTYPE
+        object.__setattr__(self, "noise32", f(self.noise_over_signal))
+        object.__setattr__(self, "threshold32", f(self.threshold))
+        object.__setattr__(self, "free_threshold32", f(self.threshold * self.noise_over_signal))
+
     @staticmethod
     def from_config(cfg: ChannelConfig) -> ChannelConstants:
         p = dbm_to_watt(cfg.tx_power_dbm)
@@ -102,9 +109,12 @@ class ChannelResult:
     uav_rate: np.ndarray
     connected: np.ndarray | None = None  # (R, N) serving >= 0, where computed anyway
     n_connected: np.ndarray | None = None  # (R,) connected users, likewise
+    flags: np.ndarray | None = None  # (2, R, N): connected and free_connected stacked, likewise
+    n_free: np.ndarray | None = None  # (R,) interference-free connected users, likewise
 
 
 _LOCAL = threading.local()
+_ONE32 = CHANNEL_DTYPE(1.0)
 DEAD_D2 = 1e30  # |p|^2 of a dead UAV (finite: no inf * 0 in the product); its gain is zeroed
 
 
@@ -127,20 +137,45 @@ def _buffers(r: int, U: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return b
 
 
+def user_columns(user_xy: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """The (R, 4, N) user side of the distance product, rows x, y, |u|^2, 1 (module
+    docstring). A caller that moves only some users keeps one and refreshes those columns
+    with set_user_columns."""
+    R, N, _ = user_xy.shape
+    if out is None:
+        out = np.empty((R, 4, N))
+        out[:, 3] = 1.0
+    out[:, :2] = user_xy.transpose(0, 2, 1)
+    c_einsum("rkn,rkn->rn", out[:, :2], out[:, :2], out=out[:, 2])
+    return out
+
+
+def set_user_columns(cols: np.ndarray, xy_planar: np.ndarray) -> None:
+    """Write (r, 2, n) planar positions into columns cols (r, 4, n) (a slice of the array
+    user_columns made), |u|^2 included, computed as user_columns computes it."""
+    cols[:, :2] = xy_planar
+    c_einsum("rkn,rkn->rn", xy_planar, xy_planar, out=cols[:, 2])
+
+
 def squared_distances(
-    user_xy: np.ndarray, pos: np.ndarray, alive: np.ndarray, all_alive: bool
+    user_xy: np.ndarray,
+    pos: np.ndarray,
+    alive: np.ndarray,
+    all_alive: bool,
+    user_cols: np.ndarray | None = None,
 ) -> np.ndarray:
     """(r, U, n) float64 squared 3D distances (DEAD_D2 for dead UAVs), as one matrix product
-    per run (module docstring), into a per-thread scratch array."""
+    per run (module docstring), into a per-thread scratch array; `user_cols`, the users'
+    columns (user_columns) when the caller keeps them."""
     r, n, _ = user_xy.shape
     rows, cols, d2, _ = _buffers(r, pos.shape[1], n)
     np.multiply(pos[..., :2], -2.0, out=rows[..., :2])
     c_einsum("ruk,ruk->ru", pos, pos, out=rows[..., 3])
     if not all_alive:  # a finite stand-in for inf: no inf * 0 inside the product
         np.copyto(rows[..., 3], DEAD_D2, where=~alive)
-    cols[:, :2] = user_xy.transpose(0, 2, 1)
-    c_einsum("rnk,rnk->rn", user_xy, user_xy, out=cols[:, 2])
-    return np.matmul(rows, cols, out=d2)
+    if user_cols is None:
+        user_cols = user_columns(user_xy, cols)
+    return np.matmul(rows, user_cols, out=d2)
 
 
 def _gains(d2: np.ndarray, alpha: float, alive: np.ndarray, all_alive: bool) -> np.ndarray:
@@ -161,9 +196,11 @@ def compute_channel(
     alive: np.ndarray,
     k: ChannelConstants,
     all_alive: bool | None = None,
+    user_cols: np.ndarray | None = None,
 ) -> ChannelResult:
     """The channel of every run; user_xy (R, N, 2), pos (R, U, 3), alive (R, U); `all_alive`,
-    when the caller knows it, spares a pass over `alive`."""
+    when the caller knows it, spares a pass over `alive`; `user_cols`, user_columns(user_xy)
+    when the caller keeps them up to date, spares building them."""
     R, N, _ = user_xy.shape
     U = pos.shape[1]
     dt = CHANNEL_DTYPE
@@ -173,7 +210,7 @@ def compute_channel(
         all_alive = bool(alive.all())
     per_run = U * N
     if FAST_PATH and k.model == "sinr" and per_run < TILE_ELEMENTS and R * per_run <= TILE_ELEMENTS:
-        return _channel_one_tile(user_xy, pos, alive, k, all_alive)
+        return _channel_one_tile(user_xy, pos, alive, k, all_alive, user_cols)
     disk = k.model == "disk"
     free_model = k.model == "interference-free"
     if disk:
@@ -203,7 +240,8 @@ def compute_channel(
         return lut.take(np.multiply(eq, weight, dtype=itype).max(axis=1))
 
     def tile(r0: int, r1: int, n0: int, n1: int) -> None:
-        d2 = squared_distances(user_xy[r0:r1, n0:n1], pos[r0:r1], alive[r0:r1], all_alive)
+        uc = None if user_cols is None else user_cols[r0:r1, :, n0:n1]
+        d2 = squared_distances(user_xy[r0:r1, n0:n1], pos[r0:r1], alive[r0:r1], all_alive, uc)
         g = _gains(d2, k.alpha, alive[r0:r1], all_alive)
         gsum = g.sum(axis=1)
         gmax = g.max(axis=1)
@@ -274,6 +312,7 @@ def _channel_one_tile(
     alive: np.ndarray,
     k: ChannelConstants,
     all_alive: bool,
+    user_cols: np.ndarray | None = None,
 ) -> ChannelResult:
     """compute_channel's "sinr" model when all runs and users fit in one tile (one run or a
     few small ones): the same operations on the same values, in fewer numpy calls (a single
@@ -285,8 +324,8 @@ def _channel_one_tile(
     clamp never acts (NaN passes either way)."""
     R, N, _ = user_xy.shape
     U = pos.shape[1]
-    f = CHANNEL_DTYPE
-    g = _gains(squared_distances(user_xy, pos, alive, all_alive), k.alpha, alive, all_alive)
+    d2 = squared_distances(user_xy, pos, alive, all_alive, user_cols)
+    g = _gains(d2, k.alpha, alive, all_alive)
     gsum = g.sum(axis=1)
     gmax = g.max(axis=1)
     # first maximum over UAVs (lowest id wins ties), as compute_channel's first_max; the
@@ -294,15 +333,17 @@ def _channel_one_tile(
     itype, weight, lut1 = _first_max_tables(U)
     eq = np.equal(g, gmax[:, None, :]).view(np.uint8)
     near1 = lut1.take(np.multiply(eq, weight, dtype=itype).max(axis=1))
-    noise = f(k.noise_over_signal)
-    free = gmax > f(k.threshold * k.noise_over_signal)
+    # connected (row 0) and interference-free connected (row 1), stacked so that the
+    # bins below and the metrics' per-user counts take both in one call
+    flags = np.empty((2, R, N), dtype=bool)
+    free = np.greater(gmax, k.free_threshold32, out=flags[1])
     gsum -= gmax
-    gsum += noise
+    gsum += k.noise32
     sinr = np.divide(gmax, gsum, out=gsum)
-    conn = sinr > f(k.threshold)
+    conn = np.greater(sinr, k.threshold32, out=flags[0])
     # bins per run: 0 collects the users nobody serves, 1 + j those of UAV j
-    idx = np.multiply(near1, conn)
-    fidx = np.multiply(near1, free)
+    both = np.multiply(near1, flags)
+    idx, fidx = both[0], both[1]
     serving = idx - 1
     m = R * (U + 1)
     if R > 1:
@@ -311,16 +352,19 @@ def _channel_one_tile(
         fidx += base
     idx = idx.ravel()
     counts = np.bincount(idx, minlength=m).reshape(R, U + 1)
-    lg = np.log2(sinr + f(1.0)).ravel()
+    lg = np.log2(sinr + _ONE32).ravel()
     ur = np.bincount(idx, weights=lg, minlength=m).reshape(R, U + 1)[:, 1:]
     ur *= k.bandwidth
-    sf = np.bincount(fidx.ravel(), minlength=m).reshape(R, U + 1)[:, 1:]
+    fcounts = np.bincount(fidx.ravel(), minlength=m).reshape(R, U + 1)
+    sf = fcounts[:, 1:]
     sc = counts[:, 1:]
     if R > 1:
         sc, ur, sf = sc.copy(), ur.copy(), sf.copy()
     res = ChannelResult(serving, sinr, near1 - 1, free, sc, sf, ur)
     res.connected = conn
     res.n_connected = N - counts[:, 0]
+    res.flags = flags
+    res.n_free = N - fcounts[:, 0]
     return res
 
 
@@ -360,5 +404,7 @@ __all__ = [
     "db_to_linear",
     "dbm_to_watt",
     "per_uav_sums",
+    "set_user_columns",
+    "user_columns",
     "gain_to_sinr_db",
 ]

@@ -26,9 +26,10 @@ def propulsion_power(speed: np.ndarray | float, cfg: EnergyConfig) -> np.ndarray
 
 
 class StepEnergy:
-    """dt * P(V) elementwise, memoised by speed value for small arrays: a step of a few UAVs
-    is otherwise ~20 numpy calls on a handful of numbers, and discrete moves give only a few
-    distinct speeds. A memo hit returns the very float the formula gave for that speed."""
+    """A step's energy dt * P(V) from the squared executed displacements |d|^2 (V = |d| / dt),
+    elementwise, with the step's largest value; memoised for small arrays: a step of a few
+    UAVs is otherwise ~20 numpy calls on a handful of numbers, and discrete moves give only a
+    few distinct displacements. A memo hit returns the very floats the formula gave."""
 
     MEMO_LIMIT = 4096
     ARRAY_MEMO_LIMIT = 8192
@@ -37,20 +38,29 @@ class StepEnergy:
     def __init__(self, dt: float, cfg: EnergyConfig):
         self.dt, self.cfg = dt, cfg
         self._memo: dict[float, float] = {}
-        self._arrays: dict[tuple, np.ndarray] = {}
+        self._arrays: dict[tuple, tuple[np.ndarray, float]] = {}
 
-    def __call__(self, speed: np.ndarray) -> np.ndarray:
-        if speed.size > self.SMALL:
-            return self.dt * propulsion_power(speed, self.cfg)
-        # whole arrays first (discrete moves repeat few speed patterns), then per value
-        key = (speed.shape, speed.tobytes())
-        e = self._arrays.get(key)
-        if e is None:
-            e = self._per_value(speed)
+    def speed(self, d2: np.ndarray) -> np.ndarray:
+        speed = np.sqrt(d2)
+        if self.dt != 1.0:
+            speed /= self.dt
+        return speed
+
+    def __call__(self, d2: np.ndarray) -> tuple[np.ndarray, float]:
+        """(energy in J, its maximum) for squared displacements `d2` (m^2)."""
+        if d2.size > self.SMALL:
+            e = self.dt * propulsion_power(self.speed(d2), self.cfg)
+            return e, float(e.max()) if e.size else 0.0
+        # whole arrays first (discrete moves repeat few patterns), then per value
+        key = (d2.shape, d2.tobytes())
+        hit = self._arrays.get(key)
+        if hit is None:
+            e = self._per_value(self.speed(d2))
+            emax = float(e.max()) if e.size else 0.0
             if len(self._arrays) < self.ARRAY_MEMO_LIMIT:
-                self._arrays[key] = e.copy()
-            return e
-        return e.copy()
+                self._arrays[key] = (e.copy(), emax)
+            return e, emax
+        return hit[0].copy(), hit[1]
 
     def _per_value(self, speed: np.ndarray) -> np.ndarray:
         memo = self._memo

@@ -17,6 +17,8 @@ ids (_sequential_contested; tests check it against the plain loop, _sequential).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from skycell.hub.config import WorldConfig
@@ -78,6 +80,25 @@ def clear_separation(cfg: WorldConfig) -> float:
     return cfg.uavs.d_col + 2.0 * max_step(cfg) + 1.0
 
 
+@dataclass(frozen=True)
+class MoveLimits:
+    """The configuration's kinematic limits in the form the step compares against (a
+    caller that steps often builds them once)."""
+
+    lo: np.ndarray  # (3,) lower corner of the box
+    hi: np.ndarray  # (3,) upper corner
+    max_step2: float  # max_step(cfg) squared
+    d2col: float  # d_col squared
+    clear: float  # clear_separation(cfg)
+
+    @staticmethod
+    def from_config(cfg: WorldConfig) -> MoveLimits:
+        lo, hi = _box(cfg)
+        ms = max_step(cfg)
+        d = cfg.uavs.d_col
+        return MoveLimits(lo, hi, ms * ms, d * d, clear_separation(cfg))
+
+
 def resolve_moves_n2(
     pos: np.ndarray,
     moves: np.ndarray,
@@ -85,6 +106,7 @@ def resolve_moves_n2(
     cfg: WorldConfig,
     all_alive: bool | None = None,
     min_separation: float = 0.0,
+    limits: MoveLimits | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """resolve_moves, plus the (R, U) squared norms of the desired moves (the executed
     displacement of UAV j is its move when executed, else 0: speed = sqrt(norm2 executed)).
@@ -92,26 +114,26 @@ def resolve_moves_n2(
     `min_separation`: a lower bound on the distance between any two alive UAVs of every
     run at `pos`, when the caller knows one (the world has it from the neighbour lists);
     above clear_separation(cfg) nothing can be contested and the contest check is skipped
-    (the same result, fewer numpy calls)."""
+    (the same result, fewer numpy calls). `limits`: MoveLimits.from_config(cfg), when the
+    caller keeps them."""
     moves = np.asarray(moves, dtype=np.float64)
     if moves.shape != pos.shape:
         raise ValueError(f"moves must have shape {pos.shape}, got {moves.shape}")
+    lim = MoveLimits.from_config(cfg) if limits is None else limits
     target = pos + moves
     norm2 = c_einsum("ruk,ruk->ru", moves, moves)
-    lo, hi = _box(cfg)
-    ms = max_step(cfg)
     if all_alive is None:
         all_alive = bool(alive.all())
     # inside the box, and norm2 <= ms^2 (which also rules out NaN and inf)
-    inside = target >= lo
-    inside &= target <= hi
-    ok = np.logical_and.reduce(inside, axis=-1)
-    ok &= norm2 <= ms * ms
+    inside = target >= lim.lo
+    inside &= target <= lim.hi
+    ok = np.logical_and.reduce(inside, 2)
+    ok &= norm2 <= lim.max_step2
     if not all_alive:
         ok &= alive
-    d2col = cfg.uavs.d_col * cfg.uavs.d_col
+    d2col = lim.d2col
     R, U, _ = pos.shape
-    if U == 1 or d2col == 0.0 or min_separation > clear_separation(cfg):
+    if U == 1 or d2col == 0.0 or min_separation > lim.clear:
         return np.where(ok[..., None], target, pos), ok, norm2
     # Contested: j's target within d_col of another alive k's current or target position.
     both = np.concatenate((pos, target), axis=1)  # (R, 2U, 3)

@@ -62,10 +62,15 @@ def jain_of_total(c: np.ndarray, total: np.ndarray) -> np.ndarray:
 
 
 class EpisodeMetrics:
-    """Running sums for R runs; `summary()` gives the per-run episode figures."""
+    """Running sums for R runs; `summary()` gives the per-run episode figures.
+
+    One run keeps its per-run totals (connected user-steps, the load-fairness sum, the
+    interference-free connected user-steps) as Python numbers: the same IEEE operations in
+    the same order as a batch's (R,) arrays, without a numpy call per figure and step."""
 
     def __init__(self, R: int, U: int, N: int):
         self.R, self.U, self.N = R, U, N
+        self._scalar = R == 1
         self.reset()
 
     def reset(self) -> None:
@@ -75,10 +80,32 @@ class EpisodeMetrics:
         # user-steps: fewer reductions per step than per-step totals
         self.rate_sum = np.zeros((R, U))
         self.energy_sum = np.zeros((R, U))
-        self.connected_sum = np.zeros(R, dtype=np.int64)
-        self.fairness_load_sum = np.zeros(R)
         self.deaths = np.zeros(R, dtype=np.int64)
-        self.connected_steps = np.zeros((R, N), dtype=np.int32)
+        # per user, steps connected (row 0) and interference-free connected (row 1); float64
+        # counts are exact, and one add takes both rows when the channel gives them together
+        self.user_steps = np.zeros((2, R, N))
+        if self._scalar:
+            self._connected, self._load, self._free = 0, 0.0, 0
+        else:
+            self._connected = np.zeros(R, dtype=np.int64)
+            self._load = np.zeros(R)
+            self._free = None
+
+    @property
+    def connected_steps(self) -> np.ndarray:
+        return self.user_steps[0]
+
+    @property
+    def free_steps(self) -> np.ndarray:
+        return self.user_steps[1]
+
+    @property
+    def connected_sum(self) -> np.ndarray:
+        return np.array(self._connected, dtype=np.int64).reshape(self.R)
+
+    @property
+    def fairness_load_sum(self) -> np.ndarray:
+        return np.array(self._load, dtype=np.float64).reshape(self.R)
 
     @property
     def total_bits(self) -> np.ndarray:
@@ -104,31 +131,68 @@ class EpisodeMetrics:
         all_alive: bool | None = None,
         any_died: bool | None = None,
         n_connected: np.ndarray | None = None,
+        free: np.ndarray | None = None,
+        flags: np.ndarray | None = None,
+        n_free: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Add one step; returns its coverage fraction (R,). `all_alive`, `any_died` and
-        `n_connected` (connected.sum(axis=1), the sum of the scores), when the caller knows
-        them, spare passes."""
+        """Add one step; returns its coverage fraction (R,). `free`: the (R, N) users
+        connected without interference (for fairness_free); `flags`: connected and free
+        stacked (2, R, N), when the caller has them so. `all_alive`, `any_died`,
+        `n_connected` (connected.sum(axis=1), the sum of the scores) and `n_free`
+        (free.sum(axis=1)), when the caller knows them, spare passes."""
         self.steps += 1
         self.rate_sum += rate if dt == 1.0 else rate * dt
         self.energy_sum += energy
-        # = connected.mean(axis=1): a float64 sum of 0/1 values is their exact count
+        us = self.user_steps
+        if flags is not None:
+            np.add(us, flags, out=us)
+        else:
+            us[0] += connected
+            if free is not None:
+                us[1] += free
         given = n_connected is not None
         if not given:
             n_connected = connected.sum(axis=1)
-        self.connected_sum += n_connected
-        cov = n_connected / connected.shape[1]
         if all_alive is None:
             all_alive = bool(alive.all())
-        if all_alive:
-            # the world's scores count its connected users: their sum is n_connected
-            total = n_connected if given else score.sum(axis=1)
-            self.fairness_load_sum += jain_of_total(score, total)
+        if self._scalar:
+            nc = int(n_connected[0])
+            self._connected += nc
+            if n_free is not None:
+                self._free += int(n_free[0])
+            elif free is not None or flags is not None:
+                self._free += int((flags[1, 0] if flags is not None else free[0]).sum())
+            if all_alive:
+                # the world's scores count its connected users: their sum is n_connected
+                v = score[0].tolist()
+                total = nc if given else sum(v)
+                q = sum(x * x for x in v) * len(v)
+                self._load += total * total / q if q > 0 else 0.0
+            else:
+                self._load += float(jain(score, alive)[0])
+            # = connected.mean(axis=1): a float64 mean of 0/1 values is their exact count / N
+            cov = np.array([nc / connected.shape[1]])
         else:
-            self.fairness_load_sum += jain(score, alive)
+            self._connected += n_connected
+            if all_alive:
+                total = n_connected if given else score.sum(axis=1)
+                self._load += jain_of_total(score, total)
+            else:
+                self._load += jain(score, alive)
+            cov = n_connected / connected.shape[1]
         if any_died is None or any_died:
             self.deaths += died.sum(axis=1)
-        self.connected_steps += connected
         return cov
+
+    def fairness_free(self) -> np.ndarray:
+        """(R,) Jain's index over users of their interference-free connected steps so far
+        (scale-free: / t changes nothing)."""
+        fs = self.user_steps[1]
+        if self._scalar:  # float64 counts: exact sums
+            s, s2 = float(self._free), float(fs[0] @ fs[0])
+            denom = self.N * s2
+            return np.array([s * s / denom if denom > 0 else 0.0])
+        return jain(fs)
 
     def fairness_users(self) -> np.ndarray:
         if self.steps == 0:

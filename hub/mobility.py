@@ -171,7 +171,8 @@ class GaussMarkov(Mobility):
     _key: tuple | None = None
 
     def _constants(self) -> None:
-        """Per-model constants from the configuration (rebuilt if it was edited)."""
+        """Per-model constants from the configuration, read at every reset (so an edit of
+        the configuration takes effect at the next episode)."""
         a, c = self.area, self.cfg
         key = (
             a.width,
@@ -205,31 +206,44 @@ class GaussMarkov(Mobility):
         self._noise_shift = np.array([(1.0 - alpha) * c.gmm_speed_mean, 0.0], dtype=_F32)[
             :, None, None
         ]
+        self._alpha, self._one_minus_alpha = _F32(alpha), _F32(1.0 - alpha)
+        self._speed_max = _F32(c.speed_max)
 
     # Normals for up to NOISE_STEPS steps are drawn at once while R x steps x n stays within
     # NOISE_ELEMENTS: counter-based draws make a block the same numbers as step-by-step ones.
     NOISE_STEPS = 64
     NOISE_ELEMENTS = 1 << 15
     HEAD_TABLE_USERS = 1 << 12
-    _block: tuple | None = None
 
     def _noise(self, rng: RunRNG, episode: int, step: int) -> np.ndarray:
         """(2, R, n) float32 of `step`: q sigma-scaled normals (heading row in turns), the
         speed row plus (1 - a) s_mean."""
-        b = self._block
-        if b is not None and b[0] == (episode, self._key, rng) and b[1] <= step < b[1] + b[2]:
-            return b[3][:, :, step - b[1]]
+        s0 = self._block_step
+        if (
+            s0 <= step < self._block_end
+            and episode == self._block_episode
+            and rng is self._block_rng
+        ):
+            return self._block[step - s0]
         R, _, n = self.p.shape
         steps = max(1, min(self.NOISE_STEPS, self.NOISE_ELEMENTS // max(1, R * n)))
         z = _normals2(rng.bits_steps(episode, self.stream, step, steps, n))  # (2, R, S, n)
         z *= self._noise_scale[..., None]
         z[0] += self._noise_shift[0, 0, 0]
-        self._block = ((episode, self._key, rng), step, steps, z)
-        return z[:, :, 0]
+        # (S, 2, R, n): each step's normals one contiguous block
+        self._block = np.ascontiguousarray(z.transpose(2, 0, 1, 3))
+        self._block_step, self._block_end = step, step + steps
+        self._block_episode, self._block_rng = episode, rng
+        return self._block[0]
+
+    def _forget_noise(self) -> None:
+        self._block = None
+        self._block_step = self._block_end = 0
+        self._block_episode = self._block_rng = None
 
     def reset(self, x, y, rng, episode):
         super().reset(x, y, rng, episode)
-        self._block = None
+        self._forget_noise()
         self._constants()
         n = self.p.shape[2]
         u1, u2 = rng.uniform_pair(episode, self.stream, 0, n)
@@ -249,17 +263,19 @@ class GaussMarkov(Mobility):
             heads[:, :, 4] = self.turn_mean
             self._heads = heads.reshape(-1)
             self._head_base = (9 * np.arange(R * n, dtype=np.int64)).reshape(R, n)
+        # scratch the step refreshes in place (the model owns it; nobody else holds it)
+        self.cs = np.empty((R, 2, n), dtype=_F32)
+        self._move = np.empty((R, 2, n), dtype=_F32)
+        self._angle = np.empty((R, n), dtype=_F32)
+        self._rep = np.empty((R, n), dtype=_F32)
+        self._t = np.empty((R, n), dtype=_F32)
         self._set_cos_sin()
 
     def _set_cos_sin(self) -> None:
-        R, n = self.sd.shape[1:]
-        cs = getattr(self, "cs", None)
-        if cs is None or cs.shape != (R, 2, n):  # else refreshed in place (the model owns it)
-            cs = np.empty((R, 2, n), dtype=_F32)
-        angle = np.multiply(self.sd[1], _F32(TWO_PI))
+        angle = np.multiply(self.sd[1], _TWO_PI32, out=self._angle)
+        cs = self.cs
         np.cos(angle, out=cs[:, 0])
         np.sin(angle, out=cs[:, 1])
-        self.cs = cs
 
     @property
     def speed(self) -> np.ndarray:
@@ -268,7 +284,7 @@ class GaussMarkov(Mobility):
     @property
     def dir(self) -> np.ndarray:
         """Heading in radians, [0, 2 pi)."""
-        return np.minimum(self.sd[1] * _F32(TWO_PI), _BELOW_2PI)
+        return np.minimum(self.sd[1] * _TWO_PI32, _BELOW_2PI)
 
     @property
     def cos(self) -> np.ndarray:
@@ -289,19 +305,17 @@ class GaussMarkov(Mobility):
             code += zone[:, 1]
             return np.where(_EDGE_NEAR.take(code), _EDGE_TURN.take(code), self.turn_mean)
         if self._bins is not None:  # same bounds on both axes: one searchsorted
-            zone = self._bins.searchsorted(p, side="right")
+            zone = self._bins.searchsorted(p, "right")
         else:
             zone = (p >= self._edge_lo).view(np.int8) + (p > self._edge_hi).view(np.int8)
         code = c_einsum("rkn,k->rn", zone, _ZONE_WEIGHTS[zone.dtype.char])
-        return np.take(self._heads, np.add(code, self._head_base), out=out)
+        code += self._head_base
+        return self._heads.take(code, out=out)
 
     def step(self, rng, episode, step):
-        self._constants()
-        c = self.cfg
-        f = _F32
         sd = self.sd  # updated in place (the model owns it; nobody else holds it)
-        d = sd[0] if self.dt == 1.0 else sd[0] * f(self.dt)
-        move = np.multiply(self.cs, d[:, None, :])
+        d = sd[0] if self.dt == 1.0 else sd[0] * _F32(self.dt)
+        move = np.multiply(self.cs, d[:, None, :], out=self._move)
         p = self.p  # in place too: the world copies the positions out every step
         p += move  # float32 step added to float64 positions
         if self._square:
@@ -313,23 +327,22 @@ class GaussMarkov(Mobility):
             ny, fy = reflect_into(p[:, 1], self.area.height)
             self.p = p = np.stack((nx, ny), axis=1)
             if fx is not None:  # pi - heading
-                sd[1] = np.where(fx, f(0.5) - sd[1], sd[1])
+                sd[1] = np.where(fx, _F32(0.5) - sd[1], sd[1])
             if fy is not None:  # - heading
                 sd[1] = np.where(fy, -sd[1], sd[1])
         turn = sd[1]
         # the mean's representative nearest to the heading: mean - rint(mean - heading)
-        rep = self._mean_turn(p, np.empty_like(turn) if self._heads is not None else None)
-        t = np.subtract(rep, turn)
+        rep = self._mean_turn(p, self._rep)
+        t = np.subtract(rep, turn, out=self._t)
         np.rint(t, out=t)
         rep -= t
-        rep *= f(1.0 - c.gmm_alpha)
+        rep *= self._one_minus_alpha
         # [s, d] <- a [s, d] + [(1 - a) s_mean, (1 - a) rep] + q sigma z
-        sd *= f(c.gmm_alpha)
+        sd *= self._alpha
         sd += self._noise(rng, episode, step) if self._q > 0.0 else self._noise_shift
         turn += rep
         s = sd[0]
-        np.maximum(s, f(0.0), out=s)
-        np.minimum(s, f(c.speed_max), out=s)
+        _clip(s, _F32(0.0), self._speed_max, out=s)
         np.floor(turn, out=t)
         turn -= t
         # a float32 rounding can land exactly on 1 turn: keep it below
@@ -387,6 +400,8 @@ _EDGE_NEAR = np.arange(9) != 4
 _ZONE_WEIGHTS = {np.dtype(t).char: np.array([3, 1], dtype=t) for t in (np.int8, np.int64, np.intp)}
 _BELOW_ONE = np.nextafter(_F32(1.0), _F32(0.0))
 _BELOW_2PI = np.nextafter(_F32(TWO_PI), _F32(0.0))
+_TWO_PI32 = _F32(TWO_PI)
+_clip = np._core.umath.clip  # the ufunc behind np.clip, without its Python wrapper
 
 
 MODELS: dict[str, type[Mobility]] = {

@@ -110,8 +110,10 @@ class RunRNG:
     def bits_steps(self, episode: int, stream: int, step0: int, steps: int, n: int) -> np.ndarray:
         """(R, steps, n) uint64: bits(episode, stream, step0 + s, n) for s < steps, in one go
         (the same values: each is a pure function of its own coordinates)."""
-        b = _salt_base(episode, stream)
-        salts = np.array([mix_int(b ^ ((step0 + s) & MASK64)) for s in range(steps)], np.uint64)
+        b = np.uint64(_salt_base(episode, stream))
+        # salt(episode, stream, step) for each step, with mix_array (the same function)
+        steps_u = np.arange(step0, step0 + steps, dtype=np.int64).astype(np.uint64)
+        salts = mix_array(np.bitwise_xor(steps_u, b))
         base = np.bitwise_xor(self.keys[:, None], salts[None, :])
         x = np.add(base[:, :, None], self._ctr(n)[None, None, :])
         return mix_array(x)

@@ -33,7 +33,7 @@ import numpy as np
 from skycell.hub import channel as ch
 from skycell.hub.config import WorldConfig
 from skycell.hub.energy import StepEnergy, propulsion_power
-from skycell.hub.kinematics import clear_separation, resolve_moves_n2
+from skycell.hub.kinematics import MoveLimits, resolve_moves_n2
 from skycell.hub.metrics import EpisodeMetrics, jain
 from skycell.hub.mobility import MODELS, Mobility
 from skycell.hub.neighbours import neighbour_lists, neighbourhood_score
@@ -113,6 +113,10 @@ class World:
         self.profile = False
         self.timings = dict.fromkeys(PHASES, 0.0)
         self._step_energy = StepEnergy(cfg.dt, cfg.energy)
+        self._limits = MoveLimits.from_config(cfg)
+        # the neighbour lists bound the nearest pair when every pair that could be
+        # contested is within range (see _observe)
+        self._lists_bound_separation = self.K > 0 and cfg.comms.range_m >= self._limits.clear
         self._all_alive = True
         self._min_separation = 0.0  # see _observe
         # Mobility runs in shards of runs, each with the RNG of its runs' seeds (the same
@@ -170,14 +174,17 @@ class World:
         self.alive = np.ones((R, U), dtype=bool)
         self._all_alive = True
         self.energy_used = np.zeros((R, U))
+        self._used_bound = 0.0  # see step
         self.user_xy = np.zeros((R, N, 2))
         for gi, ((sl, models), g) in enumerate(zip(self._slices, cfg.users, strict=True)):
             xy = place_group(g, cfg.area, self.rng, self.episode, STREAM_PLACE + gi, self.base_dir)
             self.user_xy[:, sl] = xy
             for (r0, r1, rng), model in zip(self._shards, models, strict=True):
                 model.reset(xy[r0:r1, :, 0], xy[r0:r1, :, 1], rng, self.episode)
+        # the users' side of the channel's distance product, kept up to date by step(): the
+        # static groups' columns are computed once an episode
+        self._cols = ch.user_columns(self.user_xy)
         self.metrics.reset()
-        self.free_steps = np.zeros((R, N))  # whole numbers, kept as floats
         energy = np.full((R, U), self.hover_energy)
         executed = np.ones((R, U), dtype=bool)
         died = np.zeros((R, U), dtype=bool)
@@ -228,6 +235,7 @@ class World:
         if user_pos is not None:
             xy = np.broadcast_to(np.asarray(user_pos, dtype=np.float64), (self.R, self.N, 2))
             self.user_xy = xy.copy()
+            ch.user_columns(self.user_xy, self._cols)
             for sl, models in self._slices:
                 for (r0, r1, _), model in zip(self._shards, models, strict=True):
                     model.set_xy(xy[r0:r1, sl])
@@ -242,20 +250,23 @@ class World:
         if prof:
             t0 = time.perf_counter()
         new_pos, executed, norm2 = resolve_moves_n2(
-            self.pos, moves, self.alive, cfg, self._all_alive, self._min_separation
+            self.pos, moves, self.alive, cfg, self._all_alive, self._min_separation, self._limits
         )
         self.pos = new_pos
         if prof:
             t1 = time.perf_counter()
-        # |executed displacement| / dt: the move's norm when executed, else 0
-        speed = np.sqrt(np.multiply(norm2, executed))
-        if cfg.dt != 1.0:
-            speed /= cfg.dt
-        energy = self._step_energy(speed)
+        # the executed displacement is the move when executed, else 0 (where, not a product:
+        # a rejected NaN move is a hover too)
+        energy, emax = self._step_energy(np.where(executed, norm2, 0.0))
         if not self._all_alive:
             energy = np.where(self.alive, energy, 0.0)
         used = self.energy_used = self.energy_used + energy
-        if self._all_alive and used.max() < self.battery_j:
+        # every UAV's energy so far is at most the sum of the steps' maxima (rounding is
+        # monotone), so while that sum is below the budget nobody can have run out
+        self._used_bound += emax
+        if self._all_alive and (
+            self._used_bound < self.battery_j or np.maximum.reduce(used, None) < self.battery_j
+        ):
             died = np.zeros(used.shape, dtype=bool)
             any_died = False
         else:
@@ -270,14 +281,12 @@ class World:
             t2 = time.perf_counter()
         self.t += 1
         if self._any_mobile:
-            # A fresh array each step, so a StepInfo can keep it without a copy; static
-            # groups keep their place in it.
-            xy = self.user_xy.copy()
             if len(self._shards) == 1:
-                self._move_shard(0, xy)
-            else:  # shards write disjoint rows of xy
-                list(ch.pool().map(lambda i: self._move_shard(i, xy), range(len(self._shards))))
-            self.user_xy = xy
+                self._move_shard(0)
+            else:  # shards write disjoint rows of the columns
+                list(ch.pool().map(self._move_shard, range(len(self._shards))))
+            # a fresh array each step, so a StepInfo can keep it without a copy
+            self.user_xy = self._cols[:, :2].transpose(0, 2, 1).copy()
         if prof:
             t3 = time.perf_counter()
             tm = self.timings
@@ -286,13 +295,14 @@ class World:
             tm["mobility"] += t3 - t2
         return self._observe(energy, executed, died, accumulate=True, any_died=any_died)
 
-    def _move_shard(self, i: int, xy: np.ndarray) -> None:
+    def _move_shard(self, i: int) -> None:
         r0, r1, rng = self._shards[i]
+        cols = self._cols
         for sl, models in self._slices:
             model = models[i]
             if model.moves:
                 model.step(rng, self.episode, self.t)
-                xy[r0:r1, sl] = model.xy
+                ch.set_user_columns(cols[r0:r1, :, sl], model.p)
 
     def _observe(
         self,
@@ -305,7 +315,9 @@ class World:
         cfg, prof = self.cfg, self.profile
         if prof:
             t0 = time.perf_counter()
-        res = ch.compute_channel(self.user_xy, self.pos, self.alive, self.consts, self._all_alive)
+        res = ch.compute_channel(
+            self.user_xy, self.pos, self.alive, self.consts, self._all_alive, self._cols
+        )
         score, score_free, rate = res.score, res.score_free, res.uav_rate
         if prof:
             t1 = time.perf_counter()
@@ -315,8 +327,8 @@ class World:
         nscore = neighbourhood_score(score, nb)
         # the nearest alive pair of any run, when the lists tell (every pair beyond range_m
         # is further apart): lets the next step's kinematics skip its contest check
-        if self.K and cfg.comms.range_m >= clear_separation(cfg):
-            self._min_separation = float(nd[..., 0].min())
+        if self._lists_bound_separation:
+            self._min_separation = float(np.minimum.reduce(nd[..., 0], None))
         else:
             self._min_separation = 0.0
         if prof:
@@ -334,16 +346,11 @@ class World:
                 all_alive=self._all_alive,
                 any_died=any_died,
                 n_connected=res.n_connected,
+                free=res.free_connected,
+                flags=res.flags,
+                n_free=res.n_free,
             )
-            fs = self.free_steps
-            fs += res.free_connected
-            # Jain is scale-free: / t changes nothing
-            if self.R == 1:  # float64 counts: exact sums
-                s, s2 = float(fs.sum()), float(fs[0] @ fs[0])
-                denom = self.N * s2
-                fairness_free = np.array([s * s / denom if denom > 0 else 0.0])
-            else:
-                fairness_free = jain(fs)
+            fairness_free = self.metrics.fairness_free()
         else:
             coverage = connected.mean(axis=1)
             fairness_free = jain(res.free_connected.astype(np.float64))

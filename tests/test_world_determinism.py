@@ -158,3 +158,17 @@ def test_channel_batch_equals_single_runs_paper_size(monkeypatch):
                 "n_connected",
             ):
                 np.testing.assert_array_equal(getattr(b, f)[r], getattr(singles[r], f)[0], f)
+
+
+def test_rng_blocks_of_steps_equal_step_by_step_draws():
+    """bits_steps (the mobility noise's blocks) gives each step's bits() exactly, and each
+    salt is the Python-integer SplitMix64 of its coordinates."""
+    from skycell.hub import rng as rngmod
+
+    r = rngmod.RunRNG([0, 5, 2**63 + 7])
+    block = r.bits_steps(3, 2048, 17, 9, 11)  # (R, steps, n)
+    for s in range(9):
+        np.testing.assert_array_equal(block[:, s], r.bits(3, 2048, 17 + s, 11))
+    key = rngmod.mix_int((2**63 + 7) ^ rngmod._K0)
+    first = rngmod.mix_int(((key ^ rngmod.salt(3, 2048, 20)) + rngmod.GOLDEN) & rngmod.MASK64)
+    assert int(block[2, 3, 0]) == first
