@@ -94,7 +94,7 @@ class ChannelConstants:
         )
 
 
-@dataclass
+@dataclass(slots=True)
 class ChannelResult:
     """Per user (R, N): who serves it (-1: nobody), that link's SINR (float32), the nearest
     UAV and its interference-free connectivity. Per UAV (R, U): the connectivity score, the
@@ -178,11 +178,19 @@ def squared_distances(
     return np.matmul(rows, user_cols, out=d2)
 
 
-def _gains(d2: np.ndarray, alpha: float, alive: np.ndarray, all_alive: bool) -> np.ndarray:
-    """float32 d^-alpha from float64 d^2 (a per-thread scratch array); exactly 0 for dead
-    UAVs."""
+def _gains(
+    d2: np.ndarray,
+    alpha: float,
+    alive: np.ndarray,
+    all_alive: bool,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """float32 d^-alpha from float64 d^2 (into `out` or a per-thread scratch array);
+    exactly 0 for dead UAVs."""
     if alpha == 2.0:
-        g = np.reciprocal(d2, out=_buffers(*d2.shape)[3], dtype=CHANNEL_DTYPE)
+        if out is None:
+            out = _buffers(*d2.shape)[3]
+        g = np.reciprocal(d2, out=out, dtype=CHANNEL_DTYPE)
     else:
         g = np.power(d2, -alpha / 2.0).astype(CHANNEL_DTYPE)
     if not all_alive:
@@ -325,14 +333,14 @@ def _channel_one_tile(
     R, N, _ = user_xy.shape
     U = pos.shape[1]
     d2 = squared_distances(user_xy, pos, alive, all_alive, user_cols)
-    g = _gains(d2, k.alpha, alive, all_alive)
-    gsum = g.sum(axis=1)
-    gmax = g.max(axis=1)
+    g = _gains(d2, k.alpha, alive, all_alive, _buffers(R, U, N)[3])
+    gsum = np.add.reduce(g, 1)
+    gmax = np.maximum.reduce(g, 1)
     # first maximum over UAVs (lowest id wins ties), as compute_channel's first_max; the
     # table gives id + 1 (0 for nobody is the bin of the unserved)
     itype, weight, lut1 = _first_max_tables(U)
     eq = np.equal(g, gmax[:, None, :]).view(np.uint8)
-    near1 = lut1.take(np.multiply(eq, weight, dtype=itype).max(axis=1))
+    near1 = lut1.take(np.maximum.reduce(np.multiply(eq, weight, dtype=itype), 1))
     # connected (row 0) and interference-free connected (row 1), stacked so that the
     # bins below and the metrics' per-user counts take both in one call
     flags = np.empty((2, R, N), dtype=bool)
@@ -360,12 +368,19 @@ def _channel_one_tile(
     sc = counts[:, 1:]
     if R > 1:
         sc, ur, sf = sc.copy(), ur.copy(), sf.copy()
-    res = ChannelResult(serving, sinr, near1 - 1, free, sc, sf, ur)
-    res.connected = conn
-    res.n_connected = N - counts[:, 0]
-    res.flags = flags
-    res.n_free = N - fcounts[:, 0]
-    return res
+    return ChannelResult(
+        serving,
+        sinr,
+        near1 - 1,
+        free,
+        sc,
+        sf,
+        ur,
+        conn,
+        N - counts[:, 0],
+        flags,
+        N - fcounts[:, 0],
+    )
 
 
 _TABLES: dict[int, tuple[type, np.ndarray, np.ndarray]] = {}

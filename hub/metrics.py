@@ -7,6 +7,8 @@ formula is 0/0 there, and "nobody served" should not read as perfectly fair).
 
 from __future__ import annotations
 
+from operator import mul
+
 import numpy as np
 
 from skycell.hub.kinematics import c_einsum
@@ -166,7 +168,7 @@ class EpisodeMetrics:
                 # the world's scores count its connected users: their sum is n_connected
                 v = score[0].tolist()
                 total = nc if given else sum(v)
-                q = sum(x * x for x in v) * len(v)
+                q = sum(map(mul, v, v)) * len(v)
                 self._load += total * total / q if q > 0 else 0.0
             else:
                 self._load += float(jain(score, alive)[0])

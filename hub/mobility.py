@@ -191,11 +191,13 @@ class GaussMarkov(Mobility):
         self._edge_lo = np.array([f * a.width, f * a.height])[:, None]
         self._edge_hi = np.array([(1.0 - f) * a.width, (1.0 - f) * a.height])[:, None]
         lo, hi = self._edge_lo[:, 0], self._edge_hi[:, 0]
-        self._bins = None
-        if lo[0] == lo[1] and hi[0] == hi[1] and lo[0] <= hi[0]:
-            # x >= lo plus x > hi is the count of [lo, next float above hi] that are <= x
-            self._bins = np.array([lo[0], np.nextafter(hi[0], np.inf)])
         self._square = a.width == a.height
+        self._bins = None
+        if self._square and lo[0] == lo[1] and hi[0] == hi[1] and lo[0] <= hi[0]:
+            # the count of [0, lo, next float above hi, next float above the side] that are
+            # <= x: 0 below the area, 1 low edge, 2 middle, 3 high edge, 4 beyond the side
+            up = np.nextafter(np.array([hi[0], a.width]), np.inf)
+            self._bins = np.array([0.0, lo[0], up[0], up[1]])
         alpha = c.gmm_alpha
         self._q = math.sqrt(max(0.0, 1.0 - alpha * alpha))
         # float32 scales of the (speed, heading in turns) noise rows, and the constant
@@ -261,8 +263,15 @@ class GaussMarkov(Mobility):
             heads = np.empty((R, n, 9), dtype=_F32)
             heads[:] = _EDGE_TURN
             heads[:, :, 4] = self.turn_mean
+            if self._bins is not None:
+                # 5 x 5 zones (outside, low edge, middle, high edge, outside) per axis; the
+                # outside ones hold _OUTSIDE, so the gather also tells whether anyone left
+                h25 = np.full((R, n, 5, 5), _OUTSIDE, dtype=_F32)
+                h25[:, :, 1:4, 1:4] = heads.reshape(R, n, 3, 3)
+                heads = h25
+            width = heads[0, 0].size
             self._heads = heads.reshape(-1)
-            self._head_base = (9 * np.arange(R * n, dtype=np.int64)).reshape(R, n)
+            self._head_base = (width * np.arange(R * n, dtype=np.int64)).reshape(R, n)
         # scratch the step refreshes in place (the model owns it; nobody else holds it)
         self.cs = np.empty((R, 2, n), dtype=_F32)
         self._move = np.empty((R, 2, n), dtype=_F32)
@@ -304,11 +313,12 @@ class GaussMarkov(Mobility):
             code = zone[:, 0] * np.int8(3)
             code += zone[:, 1]
             return np.where(_EDGE_NEAR.take(code), _EDGE_TURN.take(code), self.turn_mean)
-        if self._bins is not None:  # same bounds on both axes: one searchsorted
+        if self._bins is not None:  # a square: one searchsorted, 5 zones per axis
             zone = self._bins.searchsorted(p, "right")
+            code = c_einsum("rkn,k->rn", zone, _ZONE_WEIGHTS5)
         else:
             zone = (p >= self._edge_lo).view(np.int8) + (p > self._edge_hi).view(np.int8)
-        code = c_einsum("rkn,k->rn", zone, _ZONE_WEIGHTS[zone.dtype.char])
+            code = c_einsum("rkn,k->rn", zone, _ZONE_WEIGHTS[zone.dtype.char])
         code += self._head_base
         return self._heads.take(code, out=out)
 
@@ -318,11 +328,17 @@ class GaussMarkov(Mobility):
         move = np.multiply(self.cs, d[:, None, :], out=self._move)
         p = self.p  # in place too: the world copies the positions out every step
         p += move  # float32 step added to float64 positions
-        if self._square:
+        rep = None
+        if self._heads is not None and self._bins is not None:
+            # the mean headings, and whether anyone left the area, in one gather
+            rep = self._mean_turn(p, self._rep)
+            outside = np.maximum.reduce(rep, None) > 1.0
+        elif self._square:
             outside = p.min() < 0.0 or p.max() > self.area.width
         else:
             outside = ((p < 0.0) | (p > self._size)).any()
         if outside:
+            rep = None
             nx, fx = reflect_into(p[:, 0], self.area.width)
             ny, fy = reflect_into(p[:, 1], self.area.height)
             self.p = p = np.stack((nx, ny), axis=1)
@@ -332,7 +348,8 @@ class GaussMarkov(Mobility):
                 sd[1] = np.where(fy, -sd[1], sd[1])
         turn = sd[1]
         # the mean's representative nearest to the heading: mean - rint(mean - heading)
-        rep = self._mean_turn(p, self._rep)
+        if rep is None:
+            rep = self._mean_turn(p, self._rep)
         t = np.subtract(rep, turn, out=self._t)
         np.rint(t, out=t)
         rep -= t
@@ -397,6 +414,8 @@ _UNIFORM_SCALE = np.array([1.0 / 16777216.0, TWO_PI / 16777216.0], dtype=_F32)
 _EDGE_HEADING = _edge_heading()
 _EDGE_TURN = (_EDGE_HEADING.astype(np.float64) / TWO_PI).astype(_F32)
 _EDGE_NEAR = np.arange(9) != 4
+_ZONE_WEIGHTS5 = np.array([5, 1], dtype=np.intp)
+_OUTSIDE = _F32(2.0)  # a "mean heading" of 2 turns: the user is outside the area
 _ZONE_WEIGHTS = {np.dtype(t).char: np.array([3, 1], dtype=t) for t in (np.int8, np.int64, np.intp)}
 _BELOW_ONE = np.nextafter(_F32(1.0), _F32(0.0))
 _BELOW_2PI = np.nextafter(_F32(TWO_PI), _F32(0.0))

@@ -6,11 +6,14 @@ no neighbours and is nobody's neighbour: it has landed and stopped transmitting.
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 from skycell.hub.kinematics import c_einsum
 
 _NOT_SELF: dict[int, np.ndarray] = {}
+_LOCAL = threading.local()
 
 
 def _not_self(U: int) -> np.ndarray:
@@ -54,7 +57,7 @@ def neighbour_lists(
         pad = k - ids.shape[2]
         ids = np.concatenate([ids, np.full((R, U, pad), -1, dtype=ids.dtype)], axis=2)
         dist = np.concatenate([dist, np.full((R, U, pad), np.inf)], axis=2)
-    return ids.astype(np.int64, copy=False), dist
+    return (ids if ids.dtype == np.int64 else ids.astype(np.int64)), dist
 
 
 def neighbourhood_score(score: np.ndarray, neighbours: np.ndarray) -> np.ndarray:
@@ -62,7 +65,14 @@ def neighbourhood_score(score: np.ndarray, neighbours: np.ndarray) -> np.ndarray
     R, U = score.shape
     # each run's scores and a 0 for "no neighbour": id -1 of run r lands on the 0 that ends
     # run r - 1 (run 0's on the last), so padding adds nothing without a mask
-    padded = np.zeros((R, U + 1), dtype=score.dtype)
+    cache = getattr(_LOCAL, "padded", None)
+    if cache is None:
+        cache = _LOCAL.padded = {}
+    padded = cache.get((R, U, score.dtype))
+    if padded is None:  # per-thread scratch: its last column stays 0
+        if len(cache) > 8:
+            cache.clear()
+        padded = cache[(R, U, score.dtype)] = np.zeros((R, U + 1), dtype=score.dtype)
     padded[:, :U] = score
     idx = neighbours if R == 1 else neighbours + (np.arange(R) * (U + 1))[:, None, None]
-    return score + padded.take(idx).sum(axis=2)
+    return np.add(score, np.add.reduce(padded.take(idx), 2))

@@ -21,13 +21,15 @@ def run_users(cfg, steps, seeds=(0,)):
 
 
 @pytest.mark.parametrize("model", ["static", "rw", "rwp", "gmm"])
-def test_users_stay_in_area(model):
+@pytest.mark.parametrize("size", [(60.0, 40.0), (50.0, 50.0)])  # a square: GMM's 5-zone table
+def test_users_stay_in_area(model, size):
     cfg = small_cfg(uavs=1, users=60, mobility=model)
-    cfg.area.width, cfg.area.height = 60.0, 40.0  # small: borders are hit all the time
+    width, height = size
+    cfg.area.width, cfg.area.height = width, height  # small: borders are hit all the time
     cfg.area.h_min = 10.0
     tr = run_users(cfg, 300, seeds=(1, 2))
-    assert (tr[..., 0] >= 0).all() and (tr[..., 0] <= 60.0).all()
-    assert (tr[..., 1] >= 0).all() and (tr[..., 1] <= 40.0).all()
+    assert (tr[..., 0] >= 0).all() and (tr[..., 0] <= width).all()
+    assert (tr[..., 1] >= 0).all() and (tr[..., 1] <= height).all()
     step = np.linalg.norm(np.diff(tr, axis=0), axis=-1)
     assert step.max() <= cfg.mobility.speed_max * cfg.dt * (1 + 1e-6)  # float32 headings
     if model == "static":
