@@ -91,3 +91,22 @@ def test_small_battery_dies_then_serves_and_interferes_with_no_one():
             assert (info.serving[0] == -1).all()
     s = w.episode_summary()
     assert s["deaths"][0] == 2
+
+
+def test_rejected_nan_or_huge_move_costs_a_hover():
+    """A move the kinematics rejects (NaN, inf, longer than a step) is a hover: the UAV
+    stays put and spends P(0), and the episode's energy stays finite."""
+    cfg = small_cfg(uavs=3, users=5)
+    w = World(cfg, [2])
+    before = w.reset().pos
+    moves = np.zeros((1, 3, 3))
+    moves[0, 0] = (np.nan, 0.0, 0.0)
+    moves[0, 1] = (np.inf, 0.0, 0.0)
+    moves[0, 2] = (0.0, 500.0, 0.0)
+    info = w.step(moves)
+    assert not info.executed.any()
+    np.testing.assert_array_equal(info.pos, before)
+    np.testing.assert_allclose(info.energy, 168.48, atol=0.01)
+    s = w.episode_summary()
+    assert np.isfinite(s["total_energy_j"]).all()
+    assert s["total_energy_j"][0] == pytest.approx(3 * 168.48, abs=0.03)

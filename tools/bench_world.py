@@ -43,21 +43,30 @@ BATCH_TARGET = 25_000  # 2000 runs, 8 x 400: run-steps per second
 def _time_steps(
     world: World, acts: list[np.ndarray], steps: int, repeats: int = 1, phases: bool = True
 ) -> float:
-    """Median over `repeats` of the seconds per step (after one warm-up step), with phase
-    timing off; then one profiled pass of `steps` fills world.timings (per step)."""
-    world.step(acts[0])
-    world.profile = False
-    per = []
-    for _ in range(repeats):
+    """Median over `repeats` of the seconds per step, with phase timing off; then one
+    profiled pass fills world.timings (per step). Each repeat is the start of a fresh
+    episode (reset, one warm-up step, then `steps` timed steps, at most the episode's
+    length): a world stepped on past its episode flies its UAVs' batteries flat (about
+    7,000 steps with the SPEC's battery), and a swarm of dead UAVs is not what a step costs."""
+    steps = max(1, min(steps, world.cfg.steps - 1))
+
+    def episode() -> float:
+        world.reset()
+        world.step(acts[0])
         t0 = time.perf_counter()
         for t in range(steps):
             world.step(acts[t % len(acts)])
-        per.append((time.perf_counter() - t0) / steps)
+        return (time.perf_counter() - t0) / steps
+
+    world.profile = False
+    per = [episode() for _ in range(repeats)]
     if not phases:
         return float(np.median(per))
+    world.profile = True
+    world.reset()
+    world.step(acts[0])
     for k in world.timings:
         world.timings[k] = 0.0
-    world.profile = True
     for t in range(steps):
         world.step(acts[t % len(acts)])
     world.profile = False
@@ -98,7 +107,7 @@ def scale_point(uavs: int, users: int, steps: int) -> tuple[float, float]:
 
 
 def run(quick: bool = False) -> str:
-    single_steps = 300 if quick else 3000
+    single_steps = 300 if quick else 1500  # a paper episode
     R = 2000
     batch_steps = 4 if quick else 20
     scale_steps = 3 if quick else 20
