@@ -67,7 +67,7 @@ class StepInfo:
     energy_left: np.ndarray  # (R, U) J
     rate: np.ndarray  # (R, U) bit/s served by j
     serving: np.ndarray  # (R, N) serving UAV or -1
-    user_pos: np.ndarray  # (R, N, 2) m (after a step, a view of planar (R, 2, N) memory)
+    user_pos: np.ndarray  # (R, N, 2) m
     neighbours: np.ndarray  # (R, U, K) ids, -1 padded, nearest first
     neighbour_dist: np.ndarray  # (R, U, K) m, inf padded
     neighbourhood_score: np.ndarray  # (R, U) own + neighbours' scores
@@ -285,9 +285,10 @@ class World:
                 self._move_shard(0)
             else:  # shards write disjoint rows of the columns
                 list(ch.pool().map(self._move_shard, range(len(self._shards))))
-            # a fresh array each step, so a StepInfo can keep it without a copy (planar,
-            # as the columns hold it: a plain copy, not a transposing one)
-            self.user_xy = self._cols[:, :2].copy().transpose(0, 2, 1)
+            # a fresh array each step, so a StepInfo can keep it without a copy (C-ordered:
+            # a planar view would save the world a microsecond and cost the recorder's cast
+            # to float32 more)
+            self.user_xy = self._cols[:, :2].transpose(0, 2, 1).copy()
         if prof:
             t3 = time.perf_counter()
             tm = self.timings

@@ -135,9 +135,11 @@ def run(quick: bool = False) -> str:
     )
     lines += [
         "",
-        "Times are medians of a few repeats with phase timing off. Phase breakdown (time "
-        "per step, from a separate pass with `World.profile = True`, whose clock reads add "
-        "about 1 us per phase):",
+        f"Times are medians over repeats with phase timing off; each repeat is a fresh "
+        f"episode (a reset, one warm-up step, then {min(single_steps, 1499)} timed steps for "
+        f"the single run, {batch_steps} for the batch), so every UAV is flying, as in the "
+        f"paper's 1,500-step episodes. Phase breakdown (time per step, from a separate "
+        f"pass with `World.profile = True`, whose clock reads add about 1 us per phase):",
         "",
     ]
     lines += ["| phase | 1 run (us) | 2000 runs (ms) |", "| --- | ---: | ---: |"]
