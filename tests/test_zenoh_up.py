@@ -44,11 +44,13 @@ def tagged(tag: str) -> list[int]:
 
 
 def up(tag: str, args: list[str], tmp: Path) -> subprocess.Popen:
+    """`skycell up` run from `tmp`, so its default recording (runs/<time>/run.mcap) lands
+    there and not in the checkout."""
     env = dict(os.environ, SKYCELL_TEST_TAG=tag)
     return subprocess.Popen(
         [sys.executable, "-m", "skycell.tools.cli", "up", "--quiet", *SMALL, *args,
          "--summary-json", str(tmp / "summary.json")],
-        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        env=env, cwd=tmp, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
 
 
