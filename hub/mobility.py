@@ -168,24 +168,10 @@ class GaussMarkov(Mobility):
     or a rint. The heading's (cos, sin) is one planar (R, 2, n) float32 array `cs`, so x and
     y move in one numpy call. `dir` gives the heading in radians."""
 
-    _key: tuple | None = None
-
     def _constants(self) -> None:
         """Per-model constants from the configuration, read at every reset (so an edit of
         the configuration takes effect at the next episode)."""
         a, c = self.area, self.cfg
-        key = (
-            a.width,
-            a.height,
-            c.gmm_edge_fraction,
-            c.gmm_alpha,
-            c.gmm_sigma_speed,
-            c.gmm_sigma_dir,
-            c.gmm_speed_mean,
-        )
-        if key == self._key:
-            return
-        self._key = key
         f = c.gmm_edge_fraction
         self._size = np.array([a.width, a.height])[:, None]
         self._edge_lo = np.array([f * a.width, f * a.height])[:, None]
