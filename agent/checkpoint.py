@@ -5,7 +5,9 @@ holds what resumes or evaluates a learner bit-for-bit: weights, target weights, 
 state, counters (env steps, gradient steps, episode, epsilon / noise) and RNG states, but not
 the replay buffer (10,000 transitions x 8 agents would dwarf the weights, and evaluation
 never needs it). Alongside: method, state size, number of agents, the agent's seed, the
-learners' hyperparameters, the scenario and the command line that trained it, so a checkpoint
+learners' hyperparameters, the scenario and the command line that trained it, and the world
+model's fingerprint (the SPEC version, channel and energy models it was trained on; a plain
+dict the scenario loader computes, so `agent/` never imports the hub), so a checkpoint
 explains itself and a mismatched one is refused with the reason.
 """
 
@@ -37,7 +39,9 @@ def agent_file(directory: str | Path, agent_id: int) -> Path:
     return Path(directory) / f"agent-{agent_id:03d}.pt"
 
 
-def policy_state(policy: Policy, scenario: dict, command: str) -> dict[str, Any]:
+def policy_state(
+    policy: Policy, scenario: dict, command: str, world_model: dict | None = None
+) -> dict[str, Any]:
     learner = getattr(policy, "learner", None)
     cfg = getattr(policy, "cfg", None)
     return {
@@ -51,13 +55,18 @@ def policy_state(policy: Policy, scenario: dict, command: str) -> dict[str, Any]
         "learner": learner.learner_state() if learner is not None else {},
         "hyperparameters": to_mapping(cfg) if cfg is not None else {},
         "scenario": scenario,
+        "world_model": world_model or {},
         "command": command,
         "torch": str(torch.__version__),
     }
 
 
 def save_checkpoint(
-    directory: str | Path, policies: Sequence[Policy], scenario: dict, command: str
+    directory: str | Path,
+    policies: Sequence[Policy],
+    scenario: dict,
+    command: str,
+    world_model: dict | None = None,
 ) -> list[Path]:
     """Write one file per policy (written to a temporary name, then renamed, so a crash never
     leaves a half-written checkpoint that loads)."""
@@ -67,7 +76,7 @@ def save_checkpoint(
     for p in policies:
         path = agent_file(d, p.agent_id)
         tmp = path.with_suffix(".pt.tmp")
-        torch.save(policy_state(p, scenario, command), tmp)
+        torch.save(policy_state(p, scenario, command, world_model), tmp)
         tmp.replace(path)
         paths.append(path)
     return paths
@@ -88,6 +97,25 @@ class Checkpoint:
     @property
     def command(self) -> str:
         return next(iter(self.agents.values()))["command"]
+
+    @property
+    def world_model(self) -> dict:
+        """The world model it was trained on; {"world_model": 1} for a checkpoint written
+        before fingerprints existed (world v1 had none)."""
+        return next(iter(self.agents.values())).get("world_model") or {"world_model": 1}
+
+    def check_world_model(self, world_model: dict, allow_mismatch: bool = False) -> list[str]:
+        """The differences between the world model it was trained on and `world_model`
+        (dotted key: checkpoint value, this run's value); a CheckpointError naming them
+        unless `allow_mismatch`, in which case the caller warns with the list."""
+        diffs = _diff(self.world_model, world_model)
+        if diffs and not allow_mismatch:
+            raise CheckpointError(
+                f"{self.directory}: trained on another world model: "
+                + "; ".join(diffs)
+                + " (retrain on this one, or pass --allow-model-mismatch to run it anyway)"
+            )
+        return diffs
 
     def config(self) -> AgentConfig:
         hyper = next(iter(self.agents.values()))["hyperparameters"]
@@ -116,6 +144,18 @@ class Checkpoint:
         return [self.policy(j, cfg) for j in sorted(self.agents)]
 
 
+def _diff(have: dict, want: dict, prefix: str = "") -> list[str]:
+    out = []
+    for key in sorted(set(have) | set(want)):
+        a, b = have.get(key), want.get(key)
+        name = f"{prefix}{key}"
+        if isinstance(a, dict) and isinstance(b, dict):
+            out.extend(_diff(a, b, name + "."))
+        elif a != b:
+            out.append(f"{name}: checkpoint {a!r}, this run {b!r}")
+    return out
+
+
 def _read(path: Path) -> dict[str, Any]:
     try:
         st = torch.load(path, map_location="cpu", weights_only=True)
@@ -134,13 +174,19 @@ def load_checkpoint(
     n_agents: int | None = None,
     state_size: int | None = None,
     agents: Sequence[int] | None = None,
+    world_model: dict | None = None,
+    allow_model_mismatch: bool = False,
 ) -> Checkpoint:
     """Read the files in `directory` (all of them, or only `agents`: an agent process reads
-    its own) and refuse, naming what differs, a method, fleet size or state size other than
-    expected, or a set of files that disagree among themselves."""
+    its own) and refuse, naming what differs, a method, fleet size, state size or world model
+    (unless `allow_model_mismatch`) other than expected, or a set of files that disagree
+    among themselves. A directory that holds a `checkpoint/` folder (what `skycell train
+    --out` writes) stands for that folder."""
     d = Path(directory)
     if not d.is_dir():
         raise CheckpointError(f"{d}: no such checkpoint directory")
+    if (d / "checkpoint").is_dir() and not any(_NAME.match(p.name) for p in d.iterdir()):
+        d = d / "checkpoint"
     if agents is None:
         files = sorted(p for p in d.iterdir() if _NAME.match(p.name))
     else:
@@ -172,6 +218,8 @@ def load_checkpoint(
         problems.append(f"state size: checkpoint has {ck.state_size}, expected {state_size}")
     if problems:
         raise CheckpointError(f"{d}: checkpoint does not fit: " + "; ".join(problems))
+    if world_model is not None:
+        ck.check_world_model(world_model, allow_model_mismatch)
     if agents is None and sorted(states) != list(range(ck.n_agents)):
         have = sorted(states)
         raise CheckpointError(f"{d}: {ck.n_agents} agents expected, files for agents {have}")

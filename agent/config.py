@@ -16,8 +16,9 @@ from skycell.protocol.config import ConfigError, check
 
 @dataclass
 class StateConfig:
-    """What the state builders scale by (SPEC 3). `e_ref` = dt * P(max speed): 176.35 J is
-    zeng2019 at 20 m/s with dt = 1 s; the scenario loader recomputes it from the world."""
+    """What the state builders scale by (SPEC 3). `e_ref`, the largest energy one move can
+    cost in a step: 1738.08 J, a 10 m climb under zeng2019 with dt = 1 s (dt P(0) + m g zs);
+    the scenario loader recomputes it from the world."""
 
     width: float = 1000.0
     height: float = 1000.0
@@ -25,7 +26,7 @@ class StateConfig:
     h_max: float = 300.0
     range_m: float = 500.0
     max_neighbours: int = 6
-    e_ref: float = 176.35
+    e_ref: float = 1738.08
 
     def validate(self) -> None:
         check(self.width > 0, "width", self.width, "must be > 0 (metres)")

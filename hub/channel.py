@@ -1,19 +1,35 @@
-"""LoS channel, SINR and association (SPEC 1.1), vectorised over runs, UAVs and users.
+"""Path loss, SINR and association (SPEC 1.1 v2), vectorised over runs, UAVs and users.
 
-Why it is shaped this way: with equal transmit powers and LoS the strongest UAV is the nearest
-(3D) one, so a user needs only two reductions over UAVs, the sum and the maximum of the path
-gains g_ij = d_ij^-alpha; then SINR = g_max / (sum g - g_max + N0 / (beta P)) and only the
-serving link needs a log2. The common factor beta*P is divided out once.
+Models: "a2g" (Al-Hourani et al. 2014, the default), "los" (the paper's Eq. 1 as printed),
+"disk" (the authors' coverage disk), each with or without interference.
+
+Why it is shaped this way: a user is served by the UAV of the strongest received power, so a
+user needs only two reductions over UAVs, the sum and the maximum of the link gains g_ij; then
+SINR = g_max / (sum g - g_max + N0 / (beta P K)) and only the serving link needs a log2. The
+common factor beta P K is divided out once: beta = (c / 4 pi f)^2 the free-space gain at 1 m,
+K = 1 for los and disk, K = 10^(-eta_NLoS / 10) for a2g. So the gains are
+
+- los, disk: g = d^-alpha;
+- a2g: g = d^-2 exp(D p_los(theta)), D = (eta_NLoS - eta_LoS) ln(10) / 10, i.e. the mean
+  excess loss eta_NLoS + p_los (eta_LoS - eta_NLoS) in dB with eta_NLoS folded into K;
+  p_los = 1 / (1 + a exp(-b (theta - a))) with the elevation angle theta in *degrees*
+  (Al-Hourani's fit is in degrees), computed as 90 - atan(r / h). With sample_los a link is
+  LoS when the world's counter-based uniform for (run, step, UAV, user) is below p_los:
+  g = d^-2 exp(D) if LoS, d^-2 if not.
+
+Under los the strongest UAV is the nearest (3D) one; under a2g it need not be (a higher
+elevation can beat a shorter distance), so `nearest` below means "strongest link".
 
 Squared distances come from one matrix product per run, in float64:
 d_ij^2 = |p_j|^2 - 2 p_j.u_i + |u_i|^2 with p_j = (x, y, h) and u_i = (x, y, 0), i.e. rows
 (-2x_j, -2y_j, 1, |p_j|^2) times columns (x_i, y_i, |u_i|^2, 1). The cancellation costs
-about 1e-12 relative (d^2 >= h_min^2); the gains d^-alpha are then float32. The heavy
+about 1e-12 relative (d^2 >= h_min^2); the gains are then float32 (numpy's float32 atan and
+exp are vectorised: the a2g terms cost about 15 us for 8 x 400 links). The heavy
 (runs x UAVs x users) part is computed in tiles of a few runs by a block of users, small enough
 to stay in the CPU cache, optionally on two threads. Every per-user number depends only on
 that run's UAVs and that user (one matrix product of the same shape per run, reductions over
-UAVs in a fixed order), so tiling and threading never change a result: a batch equals its
-single runs bit for bit.
+UAVs in a fixed order, elementwise float32 functions), so tiling and threading never change a
+result: a batch equals its single runs bit for bit.
 
 Dead UAVs get |p|^2 = DEAD_D2 (finite, so no inf * 0 inside the product) and their gains are
 then set to exactly 0 (no service, no interference).
@@ -22,13 +38,15 @@ Per-UAV rates are B * sum of log2(1 + SINR) over the users each UAV serves (floa
 float32 logs); the per-user rate is not kept.
 
 Coverage-disk model: a user is covered by an alive UAV whose horizontal distance is at most
-h * sqrt(disk_factor^2 - 1); among covering UAVs the nearest (3D) serves it, with rate
-B log2(1 + SINR) of that link, interference included. The interference-free figures always use
-the nearest UAV and SINR = g_max / noise.
+h * sqrt(disk_factor^2 - 1); among covering UAVs the strongest (nearest) serves it, with rate
+B log2(1 + SINR) of that link, interference included; its interference-free connectivity is
+the coverage itself. For the other models the interference-free figures use the strongest
+UAV and SINR = g_max / noise (MADDPG's blind spot is interference, not path loss).
 """
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -42,7 +60,7 @@ from skycell.hub.kinematics import c_einsum
 CHANNEL_DTYPE = np.float32
 TILE_ELEMENTS = 1 << 16  # runs x UAVs x users per tile, ~0.5 MB per float32 temporary
 THREADS = max(1, min(2, os.cpu_count() or 1))
-FAST_PATH = True  # one-tile shortcut for the "sinr" model (tests compare it with the tiles)
+FAST_PATH = True  # one-tile shortcut for a2g and los with interference (tests compare it)
 _POOL: ThreadPoolExecutor | None = None
 
 
@@ -66,12 +84,17 @@ def dbm_to_watt(dbm: float) -> float:
 class ChannelConstants:
     """The channel's dB figures converted once to linear units."""
 
-    noise_over_signal: float  # N0 / (beta * P), in units of the path gain d^-alpha
+    noise_over_signal: float  # N0 / (beta P K), in units of the link gain g
     threshold: float  # linear SINR threshold
     alpha: float
     bandwidth: float
     model: str
     disk_k2: float  # (disk_factor^2 - 1)
+    interference: bool = True
+    sample_los: bool = False
+    a2g_a: float = 0.0
+    a2g_b: float = 0.0
+    a2g_d: float = 0.0  # D = (eta_NLoS - eta_LoS) ln(10) / 10
 
     def __post_init__(self) -> None:
         # the float32 forms the channel compares in (built once, not per step)
@@ -79,25 +102,53 @@ class ChannelConstants:
         object.__setattr__(self, "noise32", f(self.noise_over_signal))
         object.__setattr__(self, "threshold32", f(self.threshold))
         object.__setattr__(self, "free_threshold32", f(self.threshold * self.noise_over_signal))
+        # a2g in float32 (see _a2g_excess): -b (theta - a) = m atan(r / h) + c
+        object.__setattr__(self, "a2g_m32", f(self.a2g_b * 180.0 / math.pi))
+        object.__setattr__(self, "a2g_c32", f(self.a2g_b * (self.a2g_a - 90.0)))
+        object.__setattr__(self, "a2g_a32", f(self.a2g_a))
+        object.__setattr__(self, "a2g_d32", f(self.a2g_d))
+        object.__setattr__(self, "a2g_los32", f(math.exp(self.a2g_d)))
+
+    @property
+    def a2g(self) -> bool:
+        return self.model == "a2g"
 
     @staticmethod
     def from_config(cfg: ChannelConfig) -> ChannelConstants:
         p = dbm_to_watt(cfg.tx_power_dbm)
         n0 = dbm_to_watt(cfg.noise_dbm)
+        a = b = d = 0.0
+        k = 1.0
+        if cfg.model == "a2g":
+            a, b, eta_los, eta_nlos = cfg.a2g
+            k = db_to_linear(-eta_nlos)
+            d = (eta_nlos - eta_los) * math.log(10.0) / 10.0
         return ChannelConstants(
-            noise_over_signal=n0 / (cfg.beta * p),
+            noise_over_signal=n0 / (cfg.beta * p * k),
             threshold=db_to_linear(cfg.sinr_threshold_db),
             alpha=cfg.path_loss_exponent,
             bandwidth=cfg.bandwidth_hz,
             model=cfg.model,
             disk_k2=cfg.disk_factor * cfg.disk_factor - 1.0,
+            interference=cfg.interference,
+            sample_los=cfg.sample_los,
+            a2g_a=a,
+            a2g_b=b,
+            a2g_d=d,
         )
+
+
+def p_los(theta_deg: np.ndarray | float, a: float, b: float) -> np.ndarray:
+    """Al-Hourani's LoS probability at elevation theta (degrees), in float64 (reference)."""
+    t = np.asarray(theta_deg, dtype=np.float64)
+    return 1.0 / (1.0 + a * np.exp(-b * (t - a)))
 
 
 @dataclass(slots=True)
 class ChannelResult:
-    """Per user (R, N): who serves it (-1: nobody), that link's SINR (float32), the nearest
-    UAV and its interference-free connectivity. Per UAV (R, U): the connectivity score, the
+    """Per user (R, N): who serves it (-1: nobody), that link's SINR (float32), the UAV of
+    the strongest link (`nearest`: the nearest one under los) and its interference-free
+    connectivity. Per UAV (R, U): the connectivity score, the
     interference-free score and the served rate (bit/s)."""
 
     serving: np.ndarray
@@ -115,6 +166,7 @@ class ChannelResult:
 
 _LOCAL = threading.local()
 _ONE32 = CHANNEL_DTYPE(1.0)
+_ZERO32 = CHANNEL_DTYPE(0.0)
 DEAD_D2 = 1e30  # |p|^2 of a dead UAV (finite: no inf * 0 in the product); its gain is zeroed
 
 
@@ -180,22 +232,82 @@ def squared_distances(
 
 def _gains(
     d2: np.ndarray,
-    alpha: float,
+    k: ChannelConstants,
+    pos: np.ndarray,
     alive: np.ndarray,
     all_alive: bool,
+    los_u: np.ndarray | None = None,
     out: np.ndarray | None = None,
 ) -> np.ndarray:
-    """float32 d^-alpha from float64 d^2 (into `out` or a per-thread scratch array);
-    exactly 0 for dead UAVs."""
-    if alpha == 2.0:
+    """float32 link gains g (module docstring) from float64 d^2 (into `out` or a per-thread
+    scratch array); exactly 0 for dead UAVs. `pos` (r, U, 3) gives the altitudes a2g needs,
+    `los_u` (r, U, n) the uniforms of sample_los."""
+    if k.alpha == 2.0:
         if out is None:
             out = _buffers(*d2.shape)[3]
         g = np.reciprocal(d2, out=out, dtype=CHANNEL_DTYPE)
     else:
-        g = np.power(d2, -alpha / 2.0).astype(CHANNEL_DTYPE)
+        g = np.power(d2, -k.alpha / 2.0).astype(CHANNEL_DTYPE)
+    if k.a2g:
+        _a2g_excess(g, d2, pos, k, los_u)
     if not all_alive:
         g *= alive[:, :, None]
     return g
+
+
+def _a2g_excess(g: np.ndarray, d2: np.ndarray, pos: np.ndarray, k: ChannelConstants, los_u) -> None:
+    """Multiply the free-space gains g = d^-2 (float32, in place) by exp(D p_los(theta)), or
+    by exp(D) / 1 for a drawn LoS / NLoS link.
+
+    The elevation comes as theta = 90 - atan(r / h) degrees with r^2 = d^2 - h^2 in float64:
+    asin(h / d) is ill-conditioned next to the vertical (a user right below a UAV), atan of
+    the cotangent is well-conditioned everywhere. So -b (theta - a) = m atan(r / h) + c with
+    m = b 180 / pi and c = b (a - 90)."""
+    h = pos[..., 2:3]  # (r, U, 1) float64
+    q = np.subtract(d2, h * h)
+    q = np.multiply(q, 1.0 / (h * h), dtype=CHANNEL_DTYPE)  # (r / h)^2
+    np.maximum(q, _ZERO32, out=q)  # d^2 from the product can round a hair below h^2
+    np.sqrt(q, out=q)
+    t = np.arctan(q, out=q)
+    t *= k.a2g_m32
+    t += k.a2g_c32
+    np.exp(t, out=t)
+    t *= k.a2g_a32
+    t += _ONE32  # 1 / p_los
+    if los_u is None:
+        np.divide(k.a2g_d32, t, out=t)
+        np.exp(t, out=t)
+    else:  # LoS when u < p_los, i.e. u (1 / p_los) < 1
+        t *= los_u
+        t = np.where(t < _ONE32, k.a2g_los32, _ONE32)
+    g *= t
+
+
+def path_loss_db(
+    h: np.ndarray | float,
+    r: np.ndarray | float,
+    cfg: ChannelConfig,
+    los_u: np.ndarray | None = None,
+) -> np.ndarray:
+    """Path loss in dB of links at altitude h and horizontal distance r (metres, broadcast
+    together), through the very gain code the channel uses (float32): for a2g the mean
+    FSPL(d) + p_los eta_LoS + (1 - p_los) eta_NLoS, for los and disk FSPL with exponent
+    alpha. For tests, pictures and docs; the world never needs dB."""
+    k = ChannelConstants.from_config(cfg)
+    h, r = np.broadcast_arrays(np.asarray(h, np.float64), np.asarray(r, np.float64))
+    shape = h.shape
+    d2 = (h * h + r * r).reshape(1, 1, -1)
+    pos = np.zeros((1, 1, 3))
+    flat_h = h.reshape(-1)
+    # one "UAV" per link: the a2g term reads each link's altitude from pos
+    pos = np.zeros((1, flat_h.size, 3))
+    pos[0, :, 2] = flat_h
+    d2 = d2.reshape(1, -1, 1)
+    lu = None if los_u is None else np.asarray(los_u, CHANNEL_DTYPE).reshape(1, -1, 1)
+    g = _gains(d2, k, pos, np.ones((1, flat_h.size), bool), True, lu, out=None)
+    scale = cfg.beta * (1.0 if not k.a2g else db_to_linear(-cfg.a2g[3]))
+    with np.errstate(divide="ignore"):
+        return (-10.0 * np.log10(g.astype(np.float64) * scale)).reshape(shape)
 
 
 def compute_channel(
@@ -205,22 +317,42 @@ def compute_channel(
     k: ChannelConstants,
     all_alive: bool | None = None,
     user_cols: np.ndarray | None = None,
+    los_u: np.ndarray | None = None,
 ) -> ChannelResult:
     """The channel of every run; user_xy (R, N, 2), pos (R, U, 3), alive (R, U); `all_alive`,
     when the caller knows it, spares a pass over `alive`; `user_cols`, user_columns(user_xy)
-    when the caller keeps them up to date, spares building them."""
+    when the caller keeps them up to date, spares building them; `los_u` (R, U, N) float32
+    uniforms in (0, 1), one per link, which sample_los needs (the world draws them from its
+    runs' counter-based RNG, so a batch still equals its single runs)."""
     R, N, _ = user_xy.shape
     U = pos.shape[1]
     dt = CHANNEL_DTYPE
+    if k.sample_los:
+        if los_u is None:
+            raise ValueError(
+                "channel.sample_los = true draws LoS per link from a run's seeded RNG: "
+                "compute the channel through a World, or set channel.sample_los = false "
+                "(the mean path loss)"
+            )
+        if los_u.shape != (R, U, N):
+            raise ValueError(f"los_u must have shape {(R, U, N)}, got {los_u.shape}")
+    else:
+        los_u = None
     user_xy = np.asarray(user_xy, dtype=np.float64)
     pos = np.ascontiguousarray(pos, dtype=np.float64)
     if all_alive is None:
         all_alive = bool(alive.all())
     per_run = U * N
-    if FAST_PATH and k.model == "sinr" and per_run < TILE_ELEMENTS and R * per_run <= TILE_ELEMENTS:
-        return _channel_one_tile(user_xy, pos, alive, k, all_alive, user_cols)
+    if (
+        FAST_PATH
+        and k.model != "disk"
+        and k.interference
+        and per_run < TILE_ELEMENTS
+        and R * per_run <= TILE_ELEMENTS
+    ):
+        return _channel_one_tile(user_xy, pos, alive, k, all_alive, user_cols, los_u)
     disk = k.model == "disk"
-    free_model = k.model == "interference-free"
+    free_model = not k.interference
     if disk:
         h2 = (pos[..., 2] * pos[..., 2])[:, :, None]
         rad2 = np.where(alive, pos[..., 2] * pos[..., 2] * k.disk_k2, -1.0)[:, :, None]
@@ -250,13 +382,12 @@ def compute_channel(
     def tile(r0: int, r1: int, n0: int, n1: int) -> None:
         uc = None if user_cols is None else user_cols[r0:r1, :, n0:n1]
         d2 = squared_distances(user_xy[r0:r1, n0:n1], pos[r0:r1], alive[r0:r1], all_alive, uc)
-        g = _gains(d2, k.alpha, alive[r0:r1], all_alive)
+        lu = None if los_u is None else los_u[r0:r1, :, n0:n1]
+        g = _gains(d2, k, pos[r0:r1], alive[r0:r1], all_alive, lu)
         gsum = g.sum(axis=1)
         gmax = g.max(axis=1)
         near = first_max(g, gmax)
         nearest[r0:r1, n0:n1] = near
-        free = gmax > free_thr
-        free_out[r0:r1, n0:n1] = free
         if disk:
             hd = np.subtract(d2, h2[r0:r1], out=d2)
             cov = np.less_equal(hd, rad2[r0:r1])
@@ -264,9 +395,15 @@ def compute_channel(
             gserv = cand.max(axis=1)
             conn = gserv > 0
             who = first_max(cand, gserv)
-            sinr = gserv / (np.maximum(gsum - gserv, dt(0.0)) + noise)
+            if free_model:
+                sinr = gserv / noise
+            else:
+                sinr = gserv / (np.maximum(gsum - gserv, dt(0.0)) + noise)
             sinr *= conn
+            # the disk ignores interference: its interference-free coverage is itself
+            free, free_who = conn, who
         else:
+            free, free_who = gmax > free_thr, near
             who = near
             if free_model:
                 sinr = gmax / noise
@@ -282,7 +419,8 @@ def compute_channel(
         base = (np.arange(nr) * (U + 1))[:, None]
         # bin U of each run collects the users nobody serves (index -1 -> U)
         idx = (np.where(conn, who, U) + base).ravel()
-        fidx = (np.where(free, near, U) + base).ravel()
+        free_out[r0:r1, n0:n1] = free
+        fidx = (np.where(free, free_who, U) + base).ravel()
         m = nr * (U + 1)
         counts = np.bincount(idx, minlength=m).reshape(nr, U + 1)
         sc = counts[:, :U]
@@ -321,10 +459,11 @@ def _channel_one_tile(
     k: ChannelConstants,
     all_alive: bool,
     user_cols: np.ndarray | None = None,
+    los_u: np.ndarray | None = None,
 ) -> ChannelResult:
-    """compute_channel's "sinr" model when all runs and users fit in one tile (one run or a
-    few small ones): the same operations on the same values, in fewer numpy calls (a single
-    small run is dominated by per-call overhead).
+    """compute_channel's a2g and los models with interference when all runs and users fit in
+    one tile (one run or a few small ones): the same operations on the same values, in fewer
+    numpy calls (a single small run is dominated by per-call overhead).
 
     Equal bit for bit to the tiled path (tests/test_world_determinism.py): every array is
     the tile the general path would compute; max(gsum - gmax, 0) is dropped because a float
@@ -333,7 +472,7 @@ def _channel_one_tile(
     R, N, _ = user_xy.shape
     U = pos.shape[1]
     d2 = squared_distances(user_xy, pos, alive, all_alive, user_cols)
-    g = _gains(d2, k.alpha, alive, all_alive, _buffers(R, U, N)[3])
+    g = _gains(d2, k, pos, alive, all_alive, los_u, _buffers(R, U, N)[3])
     gsum = np.add.reduce(g, 1)
     gmax = np.maximum.reduce(g, 1)
     # first maximum over UAVs (lowest id wins ties), as compute_channel's first_max; the

@@ -12,6 +12,11 @@ from typing import Literal
 
 from skycell.protocol.config import check
 
+# The version of SPEC.md's equations this code implements: 2 brought the a2g channel, the
+# level-flight-plus-climb energy, GMM's persistent edge heading and e_ref = largest step
+# energy (docs/MODEL.md). A checkpoint records it (WorldConfig.model_fingerprint).
+WORLD_MODEL_VERSION = 2
+
 Placement = Literal["uniform", "clusters", "blocks", "csv"]
 Mobility = Literal["static", "rw", "rwp", "gmm"]
 
@@ -58,11 +63,31 @@ class UAVConfig:
         check(self.battery_voltage > 0, "battery_voltage", self.battery_voltage, "must be > 0")
 
 
+# Al-Hourani, Kandeepan, Lardner (IEEE WCL 2014), Table I at 2 GHz: the S-curve's a, b and
+# the mean excess losses eta_LoS, eta_NLoS (dB) per environment (SPEC 1.1).
+A2G_ENVIRONMENTS: dict[str, tuple[float, float, float, float]] = {
+    "suburban": (4.88, 0.43, 0.1, 21.0),
+    "urban": (9.61, 0.16, 1.0, 20.0),
+    "dense-urban": (12.08, 0.11, 1.6, 23.0),
+    "highrise-urban": (27.23, 0.08, 2.3, 34.0),
+}
+Environment = Literal["suburban", "urban", "dense-urban", "highrise-urban"]
+
+
 @dataclass
 class ChannelConfig:
-    """LoS channel, SINR association (SPEC 1.1). dB values are converted once, in the world."""
+    """Path loss, SINR association (SPEC 1.1 v2). dB values are converted once, in the world.
 
-    model: Literal["sinr", "interference-free", "disk"] = "sinr"
+    `model`: "a2g" (Al-Hourani's mean air-to-ground loss, the default), "los" (the paper's
+    Eq. 1 as printed, free space with exponent `path_loss_exponent`), "disk" (the authors'
+    coverage disk, rate from the los SINR). `interference = false` is the interference-free
+    variant of any of them. `sample_los` (a2g only) draws LoS per link per step from p_los
+    instead of averaging the excess loss."""
+
+    model: Literal["a2g", "los", "disk"] = "a2g"
+    environment: Environment = "urban"
+    interference: bool = True
+    sample_los: bool = False
     tx_power_dbm: float = 20.0
     noise_dbm: float = -130.0
     path_loss_exponent: float = 2.0
@@ -76,16 +101,63 @@ class ChannelConfig:
         """Free-space gain at 1 m, (c / (4 pi f))^2 (~1.42e-4 at 2 GHz)."""
         return (299_792_458.0 / (4.0 * math.pi * self.carrier_hz)) ** 2
 
+    @property
+    def a2g(self) -> tuple[float, float, float, float]:
+        """(a, b, eta_los_db, eta_nlos_db) of the environment."""
+        return A2G_ENVIRONMENTS[self.environment]
+
+    def fingerprint(self) -> dict:
+        """What a learner trained on this channel depends on (checkpoints record it)."""
+        fp = {"model": self.model, "interference": self.interference}
+        if self.model == "a2g":
+            fp.update(environment=self.environment, sample_los=self.sample_los)
+        return fp
+
     def validate(self) -> None:
+        renamed = {"sinr": "'los'", "interference-free": "'los' with interference = false"}
+        check(
+            self.model in ("a2g", "los", "disk"),
+            "model",
+            self.model,
+            "one of 'a2g', 'los', 'disk'"
+            + (
+                f" (world v1's {self.model!r} is now {renamed[self.model]})"
+                if self.model in renamed
+                else ""
+            ),
+        )
+        check(
+            self.environment in A2G_ENVIRONMENTS,
+            "environment",
+            self.environment,
+            "one of " + ", ".join(repr(e) for e in A2G_ENVIRONMENTS),
+        )
         check(self.path_loss_exponent > 0, "path_loss_exponent", self.path_loss_exponent, "> 0")
+        check(
+            self.model != "a2g" or self.path_loss_exponent == 2.0,
+            "path_loss_exponent",
+            self.path_loss_exponent,
+            "must be 2 with model 'a2g' (free-space loss plus the excess loss); "
+            "other exponents go with model 'los'",
+        )
         check(self.bandwidth_hz > 0, "bandwidth_hz", self.bandwidth_hz, "must be > 0 (Hz)")
         check(self.carrier_hz > 0, "carrier_hz", self.carrier_hz, "must be > 0 (Hz)")
+        check(math.isfinite(self.carrier_hz), "carrier_hz", self.carrier_hz, "must be finite")
         check(self.disk_factor > 1, "disk_factor", self.disk_factor, "must be > 1")
+        check(
+            not self.sample_los or self.model == "a2g",
+            "sample_los",
+            self.sample_los,
+            f"needs model 'a2g' (model {self.model!r} has no LoS probability)",
+        )
 
 
 @dataclass
 class EnergyConfig:
-    """Rotary-wing propulsion power (Zeng et al. 2019; SPEC 1.3 on the printed sign)."""
+    """Rotary-wing propulsion (Zeng et al. 2019; SPEC 1.3 v2 on the printed sign and climbs).
+
+    "zeng2019": dt P(V_horizontal) + m g max(dh, 0) (level-flight power plus the work of a
+    climb; a descent recovers nothing). "paper-eq5": dt P(V_3D) with the printed plus sign."""
 
     model: Literal["zeng2019", "paper-eq5"] = "zeng2019"
     k0: float = 79.85
@@ -93,12 +165,16 @@ class EnergyConfig:
     k2: float = 0.018
     u_tip: float = 120.0
     v0: float = 4.03
+    mass_kg: float = 16.0
+    gravity: float = 9.81
 
     def validate(self) -> None:
         for name in ("k0", "k1", "u_tip", "v0"):
             value = getattr(self, name)
             check(value > 0, name, value, "must be > 0")
         check(self.k2 >= 0, "k2", self.k2, "must be >= 0")
+        check(self.mass_kg >= 0, "mass_kg", self.mass_kg, "must be >= 0 (kg)")
+        check(self.gravity >= 0, "gravity", self.gravity, "must be >= 0 (m/s^2)")
 
 
 @dataclass
@@ -200,7 +276,21 @@ class WorldConfig:
     def n_users(self) -> int:
         return sum(g.count for g in self.users)
 
+    def model_fingerprint(self) -> dict:
+        """The world model a learner trained here depends on: the SPEC version of the
+        equations, the channel and the energy model. Checkpoints record it, so evaluating
+        one in another world model is refused by name (docs/MODEL.md)."""
+        return {
+            "world_model": WORLD_MODEL_VERSION,
+            "channel": self.channel.fingerprint(),
+            "energy": self.energy.model,
+        }
+
     def validate(self) -> None:
+        # the sections too, for a config built in code (a scenario file's loader already
+        # validated each table and named its path)
+        for part in (self.area, self.uavs, self.channel, self.energy, self.mobility, self.comms):
+            part.validate()
         check(self.dt > 0, "dt", self.dt, "must be > 0 (seconds)")
         check(self.steps >= 1, "steps", self.steps, "must be >= 1")
         check(self.n_users >= 1, "users", self.n_users, "needs at least one user in all groups")

@@ -13,9 +13,11 @@ m/s, displacements speed * dt.
 - GMM (Camp et al. 2002): x_n = x_{n-1} + s_{n-1} cos d_{n-1} dt (y with sin), then
   s_n = a s_{n-1} + (1-a) s_mean + sqrt(1-a^2) sigma_s z and likewise d_n. Since angles are
   circular, d_mean enters as its representative nearest to d_{n-1} (otherwise a heading of
-  6.2 rad pulled towards 0 would swing the long way round). d_mean is the user's initial
-  heading, replaced while within edge_fraction of a side by Camp's edge rule (pointing into
-  the area: 0, pi/2, pi, 3pi/2, diagonals in corners). The speed is clipped to
+  6.2 rad pulled towards 0 would swing the long way round). d_mean starts as the user's
+  initial heading; within edge_fraction of a side Camp's edge rule replaces it (pointing into
+  the area: 0, pi/2, pi, 3pi/2, diagonals in corners), and the replacement persists after the
+  user leaves the band (SPEC 1.5 v2: falling back to the initial heading walked every user
+  back to the border, where all of them oscillated by step 1500). The speed is clipped to
   [0, speed_max]; a user that still reaches a border is reflected like RW (heading mirrored).
 
 Randomness: counter-based (hub/rng.py), keyed by (episode, stream of the group, step, user).
@@ -258,6 +260,8 @@ class GaussMarkov(Mobility):
             width = heads[0, 0].size
             self._heads = heads.reshape(-1)
             self._head_base = (width * np.arange(R * n, dtype=np.int64)).reshape(R, n)
+            # where each user's own mean sits in its row (the middle zone)
+            self._own_mean = self._head_base + (12 if width == 25 else 4)
         # scratch the step refreshes in place (the model owns it; nobody else holds it)
         self.cs = np.empty((R, 2, n), dtype=_F32)
         self._move = np.empty((R, 2, n), dtype=_F32)
@@ -308,6 +312,14 @@ class GaussMarkov(Mobility):
         code += self._head_base
         return self._heads.take(code, out=out)
 
+    def _remember(self, mean: np.ndarray) -> None:
+        """Make `mean` (turns, every user inside the area) each user's own d_mean from now
+        on: unchanged in the middle, Camp's inward heading where the user is in the band."""
+        if self._heads is None:
+            np.copyto(self.turn_mean, mean)
+        else:
+            self._heads.put(self._own_mean, mean)
+
     def step(self, rng, episode, step):
         sd = self.sd  # updated in place (the model owns it; nobody else holds it)
         d = sd[0] if self.dt == 1.0 else sd[0] * _F32(self.dt)
@@ -336,6 +348,8 @@ class GaussMarkov(Mobility):
         # the mean's representative nearest to the heading: mean - rint(mean - heading)
         if rep is None:
             rep = self._mean_turn(p, self._rep)
+        # the edge rule's heading persists once the user leaves the band (SPEC 1.5 v2)
+        self._remember(rep)
         t = np.subtract(rep, turn, out=self._t)
         np.rint(t, out=t)
         rep -= t

@@ -3,7 +3,8 @@
 One step, in this order:
 1. kinematics: desired displacements are executed or rejected (hub/kinematics.py: box, step
    norm, d_col against other alive UAVs, resolved in id order); dead UAVs stay put.
-2. energy: e = dt * P(V), V = |executed displacement| / dt (hub/energy.py); dead UAVs spend 0.
+2. energy: e = dt P(V_xy) + m g max(dz, 0) for the executed displacement (hub/energy.py;
+   paper-eq5: dt P(|d| / dt)); dead UAVs spend 0.
 3. battery: a UAV whose cumulative energy reaches battery_j dies in this step; it neither
    serves nor interferes in this step's channel, and stays dead for the rest of the episode.
 4. users move (hub/mobility.py).
@@ -44,6 +45,7 @@ from skycell.hub.rng import RunRNG
 STREAM_UAV_START = 1
 STREAM_PLACE = 1 << 10
 STREAM_MOVE = 2 << 10
+STREAM_LOS = 3 << 10
 UAV_START_TRIES = 64
 MOBILITY_SHARD_MIN = 1 << 16  # runs x mobile users from which mobility runs on threads
 
@@ -249,7 +251,8 @@ class World:
         cfg, prof = self.cfg, self.profile
         if prof:
             t0 = time.perf_counter()
-        new_pos, executed, norm2 = resolve_moves_n2(
+        moves = np.asarray(moves, dtype=np.float64)
+        new_pos, executed, _ = resolve_moves_n2(
             self.pos, moves, self.alive, cfg, self._all_alive, self._min_separation, self._limits
         )
         self.pos = new_pos
@@ -257,7 +260,10 @@ class World:
             t1 = time.perf_counter()
         # the executed displacement is the move when executed, else 0 (where, not a product:
         # a rejected NaN move is a hover too)
-        energy, emax = self._step_energy(np.where(executed, norm2, 0.0))
+        mx, my, mz = moves[..., 0], moves[..., 1], moves[..., 2]
+        h2 = mx * mx
+        h2 += my * my
+        energy, emax = self._step_energy(np.where(executed, h2, 0.0), np.where(executed, mz, 0.0))
         if not self._all_alive:
             energy = np.where(self.alive, energy, 0.0)
         used = self.energy_used = self.energy_used + energy
@@ -317,8 +323,9 @@ class World:
         cfg, prof = self.cfg, self.profile
         if prof:
             t0 = time.perf_counter()
+        los_u = self._los_uniforms() if self.consts.sample_los else None
         res = ch.compute_channel(
-            self.user_xy, self.pos, self.alive, self.consts, self._all_alive, self._cols
+            self.user_xy, self.pos, self.alive, self.consts, self._all_alive, self._cols, los_u
         )
         score, score_free, rate = res.score, res.score_free, res.uav_rate
         if prof:
@@ -387,6 +394,15 @@ class World:
             sinr=res.sinr,
         )
         return self.info
+
+    def _los_uniforms(self) -> np.ndarray:
+        """(R, U, N) float32 uniforms of this step, one per link (channel.sample_los), two
+        from each counter-based hash: a pure function of (run seed, episode, step, link)."""
+        R, U, N = self.R, self.U, self.N
+        half = (U * N + 1) // 2
+        u1, u2 = self.rng.uniform_pair(self.episode, STREAM_LOS, self.t, half)
+        u = np.concatenate((u1, u2), axis=1)[:, : U * N].astype(np.float32)
+        return u.reshape(R, U, N)
 
     def episode_summary(self) -> dict[str, np.ndarray]:
         """Per-run figures of the episode so far (SPEC 5), each an (R,) array."""

@@ -11,7 +11,7 @@ from skycell.protocol.config import ConfigError, from_mapping, to_mapping
 def test_defaults():
     c = AgentConfig()
     c.validate()
-    assert (c.state.max_neighbours, c.state.range_m, c.state.e_ref) == (6, 500.0, 176.35)
+    assert (c.state.max_neighbours, c.state.range_m, c.state.e_ref) == (6, 500.0, 1738.08)
     m = c.maddpg
     assert (m.altitude, m.max_distance, m.actor_lr, m.critic_lr, m.tau) == (
         100.0, 20.0, 1e-4, 1e-3, 0.01,

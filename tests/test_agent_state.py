@@ -58,12 +58,12 @@ def test_cmad_layout_ordering_and_padding():
     }
     s = cmad_state(o, inbox, CFG)
     assert s.dtype == np.float32 and s.shape == (23,)
-    own = [0.5, 0.25, 50.0 / 250.0, 40 / 400, 168.48 / 176.35]
+    own = [0.5, 0.25, 50.0 / 250.0, 40 / 400, 168.48 / 1738.08]
     np.testing.assert_allclose(s[:5], own, rtol=1e-6)
     # nearest first by the receiver's own 3D distances, not the hub's order (3, 1, 2)
     np.testing.assert_allclose(s[5:11], [0.2, 0.4, 0.6, 1, 1, 1], rtol=1e-6)
     np.testing.assert_allclose(s[11:17], [30 / 400, 5 / 400, 20 / 400, 0, 0, 0], rtol=1e-6)
-    np.testing.assert_allclose(s[17:23], [120 / 176.35, 170 / 176.35, 100 / 176.35, 0, 0, 0],
+    np.testing.assert_allclose(s[17:23], [120 / 1738.08, 170 / 1738.08, 100 / 1738.08, 0, 0, 0],
                                rtol=1e-6)  # fmt: skip
 
 
@@ -106,12 +106,27 @@ def test_maddpg_obs_layout():
     inbox = {0: tel(0, (300.0, 400.0, 100.0), score=4, energy=120.0)}  # 2 missing
     x = maddpg_obs(o, inbox, 3, CFG)
     assert x.shape == (maddpg_obs_size(3),)
-    expected = [0.1, 0.2, 150 / 176.35, 8 / 400, 0.3, 0.4, 120 / 176.35, 4 / 400, 1, 0, 0, 0, 0, 0]
+    expected = [
+        0.1,
+        0.2,
+        150 / 1738.08,
+        8 / 400,
+        0.3,
+        0.4,
+        120 / 1738.08,
+        4 / 400,
+        1,
+        0,
+        0,
+        0,
+        0,
+        0,
+    ]
     np.testing.assert_allclose(x, expected, rtol=1e-6)
     joint = maddpg_joint_obs(o, inbox, 3, CFG)
     np.testing.assert_array_equal(joint[1], x)
     # agent 0's view rebuilt from the same table: own first, then 1 (present), 2 (missing)
-    view0 = [0.3, 0.4, 120 / 176.35, 4 / 400, 0.1, 0.2, 150 / 176.35, 8 / 400]
+    view0 = [0.3, 0.4, 120 / 1738.08, 4 / 400, 0.1, 0.2, 150 / 1738.08, 8 / 400]
     np.testing.assert_allclose(joint[0][:8], view0, rtol=1e-6)
 
 

@@ -23,14 +23,32 @@ def test_shipped_paper_scenarios_load_with_spec_defaults(name):
     mobile = [g.mobility for g in w.users if g.mobility != "static"]
     expected = {"paper-gmm": ["gmm"], "paper-rw": ["rw"], "paper-rwp": ["rwp"]}.get(name, [])
     assert mobile == expected
-    # the agents' normalisers follow the world: e_ref = dt * P(20 m/s), zeng2019
-    assert s.agent.state.e_ref == pytest.approx(176.35, abs=0.01)
+    # the agents' normalisers follow the world: e_ref = the largest step energy, a 10 m
+    # climb under zeng2019 (dt P(0) + m g zs)
+    assert s.agent.state.e_ref == pytest.approx(1738.08, abs=0.01)
+    assert (w.channel.model, w.channel.environment) == ("a2g", "urban")
+    assert w.channel.interference and not w.channel.sample_los
     assert s.agent.ddqn.episodes == s.episodes
+
+
+def test_paper_as_printed_is_paper_gmm_with_the_printed_equations():
+    printed, gmm = sc.load("paper-as-printed"), sc.load("paper-gmm")
+    assert printed.world.channel.model == "los" and printed.world.energy.model == "paper-eq5"
+    printed.world.channel.model, printed.world.energy.model = "a2g", "zeng2019"
+    assert printed.world == gmm.world
+    assert printed.agent.ddqn == gmm.agent.ddqn
 
 
 def test_every_shipped_scenario_is_listed():
     names = sc.available()
-    for required in ("paper-gmm", "paper-rw", "paper-rwp", "paper-static", "dublin"):
+    for required in (
+        "paper-gmm",
+        "paper-rw",
+        "paper-rwp",
+        "paper-static",
+        "dublin",
+        "paper-as-printed",
+    ):
         assert required in names
 
 
@@ -42,7 +60,7 @@ def test_override_reaches_world_and_agent_sections():
     assert s.world.uavs.count == 12
     assert s.agent.ddqn.lr == pytest.approx(3e-4)
     assert s.world.steps == 40 and s.seed == 7
-    # e_ref is derived again after the override: paper-eq5 gives P(20) = 598.72 W
+    # e_ref is derived again after the override: paper-eq5's largest is P(20) = 598.72 W
     assert s.agent.state.e_ref == pytest.approx(598.72, abs=0.01)
 
 
@@ -61,7 +79,7 @@ def test_bad_value_names_field_value_and_allowed(tmp_path):
     with pytest.raises(ConfigError) as e:
         sc.load("paper-gmm", ["channel.model=fancy"])
     msg = str(e.value)
-    assert "world.channel.model" in msg and "fancy" in msg and "'sinr'" in msg
+    assert "world.channel.model" in msg and "fancy" in msg and "'a2g'" in msg
     with pytest.raises(ConfigError) as e:
         sc.load("paper-gmm", ["uavs.count=0"])
     assert "world.uavs.count" in str(e.value) and "1..1000" in str(e.value)

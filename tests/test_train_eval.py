@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from skycell.agent.checkpoint import CheckpointError, load_checkpoint
 from skycell.tools import scenario as sc
@@ -217,3 +218,49 @@ def test_a_mismatched_checkpoint_is_refused_naming_what_differs(tmp_path, capsys
     )
     assert code == 2
     assert "method" in capsys.readouterr().err
+
+
+def test_a_checkpoint_of_another_world_model_is_refused_by_name(tmp_path, capsys):
+    """A checkpoint records the world model it was trained on; running it in another is
+    refused, naming each difference, unless --allow-model-mismatch."""
+    out = tmp_path / "run"
+    s = sc.load("paper-gmm", [*SMALL, *FAST_DDQN, "method=mad", "steps=10"])
+    train(s, out, progress=False)
+    ck = load_checkpoint(out)  # the folder train --out wrote stands for its checkpoint/
+    assert ck.directory == out / "checkpoint"
+    assert ck.world_model == s.world.model_fingerprint()
+    assert ck.world_model["channel"]["model"] == "a2g"
+    printed = sc.load("paper-as-printed", [*SMALL, "method=mad"])
+    with pytest.raises(CheckpointError) as e:
+        load_checkpoint(out, world_model=printed.world.model_fingerprint())
+    msg = str(e.value)
+    assert "channel.model: checkpoint 'a2g', this run 'los'" in msg
+    assert "energy: checkpoint 'zeng2019', this run 'paper-eq5'" in msg
+    assert "--allow-model-mismatch" in msg
+    base = ["--method", "mad", "--checkpoint", str(out), "--steps", "5", "--quiet"]
+    small = [a for x in SMALL for a in ("--set", x)]
+    for cmd in (
+        ["eval", "--scenario", "paper-as-printed", "--runs", "2", *small, *base[2:]],
+        ["up", "--transport", "local", "--agents", "5", "--scenario", "paper-as-printed"]
+        + [*small, *base, "--no-log"],
+    ):
+        capsys.readouterr()
+        assert main(cmd) == 2, cmd
+        err = capsys.readouterr().err
+        assert "another world model" in err and "channel.model" in err
+        assert main([*cmd, "--allow-model-mismatch"]) == 0, cmd
+        assert "running it anyway" in capsys.readouterr().err
+
+
+def test_a_checkpoint_without_a_world_model_is_world_v1(tmp_path, capsys):
+    out = tmp_path / "run"
+    s = sc.load("paper-gmm", [*SMALL, *FAST_DDQN, "method=mad", "steps=10"])
+    train(s, out, progress=False)
+    for f in (out / "checkpoint").glob("agent-*.pt"):
+        st = torch.load(f, weights_only=True)
+        del st["world_model"]  # as world v1 wrote them
+        torch.save(st, f)
+    with pytest.raises(CheckpointError, match="world_model: checkpoint 1, this run 2"):
+        load_checkpoint(out, world_model=s.world.model_fingerprint())
+    assert main(["eval", "--checkpoint", str(out), "--runs", "2", "--quiet"]) == 2
+    assert "world_model: checkpoint 1" in capsys.readouterr().err

@@ -111,8 +111,10 @@ def test_fast_channel_equals_tiled_channel_all_models(monkeypatch):
     rng = np.random.default_rng(7)
     from skycell.hub.config import ChannelConfig
 
-    for model in ("sinr", "disk", "interference-free"):
-        k = channel.ChannelConstants.from_config(ChannelConfig(model=model))
+    models = [(m, True) for m in ("a2g", "los", "disk")] + [(m, False) for m in ("a2g", "los")]
+    for model, interference in models:
+        cfg = ChannelConfig(model=model, interference=interference)
+        k = channel.ChannelConstants.from_config(cfg)
         for R, U, N in ((1, 8, 400), (3, 5, 37), (1, 1, 10)):
             user_xy = rng.uniform(0, 1000, (R, N, 2))
             pos = np.concatenate(

@@ -28,12 +28,48 @@ def test_power_values(model, speed, watts):
     )
 
 
-def test_step_energy_uses_3d_speed():
-    e = step_energy(np.array([[6.0, 8.0, 0.0], [0.0, 0.0, 10.0]]), 1.0, EnergyConfig())
-    np.testing.assert_allclose(e, [125.78, 125.78], atol=0.01)
-    # dt = 2: same displacement is 5 m/s, energy = 2 * P(5)
-    e2 = step_energy(np.array([6.0, 8.0, 0.0]), 2.0, EnergyConfig())
-    assert e2 == pytest.approx(2 * float(propulsion_power(5.0, EnergyConfig())))
+@pytest.mark.parametrize(
+    ("move", "joules"),
+    [
+        ((0.0, 0.0, 10.0), 1738.08),  # climb: dt P(0) + m g dh = 168.48 + 16 x 9.81 x 10
+        ((0.0, 0.0, -10.0), 168.48),  # descent: a hover, nothing recovered
+        ((20.0, 0.0, 0.0), 176.35),  # 20 m/s level flight
+        ((0.0, -20.0, 0.0), 176.35),
+        ((0.0, 0.0, 0.0), 168.48),  # hover
+        ((6.0, 8.0, 0.0), 125.78),  # 10 m/s level flight, the cheapest speed here
+    ],
+)
+def test_zeng2019_step_energy_level_flight_plus_climb(move, joules):
+    e = step_energy(np.array(move), 1.0, EnergyConfig())
+    assert float(e) == pytest.approx(joules, abs=0.01)
+
+
+def test_a_climb_costs_more_than_hovering_and_a_descent_no_less():
+    """World v1 fed the 3D speed to the level-flight formula: a 10 m climb cost 125.78 J,
+    less than hovering, and the reward paid agents to bob up and down."""
+    cfg = EnergyConfig()
+    climb, down, hover = step_energy(np.array([[0, 0, 10.0], [0, 0, -10.0], [0, 0, 0]]), 1, cfg)
+    assert climb > 10 * hover and down == hover
+
+
+def test_paper_eq5_keeps_the_printed_formula_with_3d_speed():
+    cfg = EnergyConfig(model="paper-eq5")
+    e = step_energy(np.array([[6.0, 8.0, 0.0], [0.0, 0.0, 10.0], [0.0, 0.0, -10.0]]), 1.0, cfg)
+    np.testing.assert_allclose(e, [313.25, 313.25, 313.25], atol=0.01)
+    # dt = 2: the same displacement is 5 m/s, energy = 2 P(5)
+    e2 = step_energy(np.array([6.0, 8.0, 0.0]), 2.0, cfg)
+    assert e2 == pytest.approx(2 * float(propulsion_power(5.0, cfg)))
+
+
+def test_climb_work_scales_with_mass_and_dt_leaves_it_alone():
+    cfg = EnergyConfig(mass_kg=8.0)
+    assert float(step_energy(np.array([0, 0, 10.0]), 1.0, cfg)) == pytest.approx(
+        168.48 + 8 * 9.81 * 10, abs=0.01
+    )
+    # over dt = 2 s the climb's work is the same, the hover power counts twice
+    assert float(step_energy(np.array([0, 0, 10.0]), 2.0, cfg)) == pytest.approx(
+        2 * 168.48 + 8 * 9.81 * 10, abs=0.01
+    )
 
 
 def test_world_energy_per_step_and_reset_value():
@@ -44,10 +80,11 @@ def test_world_energy_per_step_and_reset_value():
     assert info.executed.all()
     np.testing.assert_array_equal(info.energy_used, 0.0)
     moves = np.zeros((1, 2, 3))
-    moves[0, 0] = (0.0, 0.0, 10.0) if info.pos[0, 0, 2] < 290 else (0.0, 0.0, -10.0)
+    moves[0, 0] = (0.0, 0.0, 10.0)  # from the initial 100 m
+    moves[0, 1] = (0.0, 0.0, -10.0)
     info = w.step(moves)
     assert info.executed.all()
-    np.testing.assert_allclose(info.energy[0], [125.78, 168.48], atol=0.01)
+    np.testing.assert_allclose(info.energy[0], [1738.08, 168.48], atol=0.01)
     np.testing.assert_allclose(info.energy_used, info.energy)
     np.testing.assert_allclose(info.energy_left, cfg.uavs.battery_j - info.energy)
 

@@ -69,6 +69,40 @@ def test_gmm_edge_rule_turns_users_inwards():
     assert with_rule > 50.0 and without < 40.0
 
 
+@pytest.mark.parametrize("table", [True, False])  # the per-user heading table, or not
+def test_gmm_users_stay_spread_after_an_episode(table, monkeypatch):
+    """SPEC 1.5 v2: the inward heading persists after a user leaves the border band. World
+    v1 fell back to the initial heading there and walked every user back to the border: after
+    1500 steps about half of them were in the 10 % band and none in the central quarter."""
+    from skycell.hub import mobility
+
+    if not table:
+        monkeypatch.setattr(mobility.GaussMarkov, "HEAD_TABLE_USERS", 0)
+    cfg = small_cfg(uavs=1, users=200, mobility="gmm")
+    cfg.users[0].placement = "blocks"  # as paper-gmm starts them
+    tr = run_users(cfg, 1500, seeds=(0, 1, 2))
+    assert (tr >= 0).all() and (tr <= 1000).all()
+    x, y = tr[-1, ..., 0], tr[-1, ..., 1]
+    centre = ((x >= 250) & (x <= 750) & (y >= 250) & (y <= 750)).mean()
+    band = ((x < 100) | (x > 900) | (y < 100) | (y > 900)).mean()
+    assert centre >= 0.15
+    assert band < 0.36  # below the band's share of the area: nobody piles on the border
+
+
+def test_gmm_mean_heading_persists_after_the_band():
+    """A user sent out of the left band keeps heading right (+x) on average for the whole
+    crossing; one that never met a border keeps its own heading."""
+    cfg = small_cfg(uavs=1, users=400, mobility="gmm")
+    w = World(cfg, [5])
+    w.reset()
+    xy = np.stack([np.full(400, 20.0), np.linspace(300, 700, 400)], axis=-1)[None]
+    w.set_positions(user_pos=xy)
+    for _ in range(400):  # ~400 m at 1 m/s: well past the band (100 m)
+        info = w.step(np.zeros((1, 1, 3)))
+    x = info.user_pos[0, :, 0]
+    assert np.median(x) > 300.0
+
+
 def test_rwp_mean_speed_does_not_decay():
     cfg = small_cfg(uavs=1, users=300, mobility="rwp")
     tr = run_users(cfg, 4000)[:, 0]

@@ -51,6 +51,15 @@ def _scenario_args(p: argparse.ArgumentParser, default: str = "paper-gmm") -> No
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def add_model_mismatch_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--allow-model-mismatch",
+        action="store_true",
+        help="run a checkpoint trained on another world model (channel, energy, SPEC "
+        "version) anyway, with a warning",
+    )
+
+
 def _load(args: argparse.Namespace, extra: Sequence[str] = (), data: dict | None = None):
     """The scenario of --scenario (or, when that is not given, `data`: a checkpoint's),
     with --steps, --seed, --set and `extra` applied."""
@@ -96,6 +105,13 @@ def cmd_up(args: argparse.Namespace) -> int:
     if args.episodes is not None:
         extra.append(f"episodes={args.episodes}")
     scenario = _load(args, extra)
+    if args.checkpoint:
+        from skycell.agent.checkpoint import load_checkpoint
+        from skycell.tools.scenario import check_checkpoint_model
+
+        ckpt = load_checkpoint(args.checkpoint, expect_method=scenario.method)
+        check_checkpoint_model(ckpt, scenario, args.allow_model_mismatch)
+        args.checkpoint = str(ckpt.directory)  # train --out's folder stands for its checkpoint
     out = run_up(
         scenario,
         transport=args.transport,
@@ -103,6 +119,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         learn=args.learn,
         progress=not args.quiet,
         log=args.log,
+        allow_model_mismatch=args.allow_model_mismatch,
     )
     print(
         format_table(
@@ -139,7 +156,9 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
+    from skycell.hub.config import WORLD_MODEL_VERSION
     from skycell.tools.evaluate import evaluate
+    from skycell.tools.scenario import check_checkpoint_model
     from skycell.tools.summary import format_table, write_json
 
     policies = None
@@ -147,8 +166,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
         from skycell.agent.checkpoint import load_checkpoint
 
         ckpt = load_checkpoint(args.checkpoint)
+        if args.scenario is None and ckpt.world_model.get("world_model") != WORLD_MODEL_VERSION:
+            # an older checkpoint's own scenario names models this version no longer has
+            ckpt.check_world_model({"world_model": WORLD_MODEL_VERSION}, args.allow_model_mismatch)
         # by default, evaluate in the world it was trained in
         scenario = _load(args, [f"method={ckpt.method}"], data=ckpt.scenario)
+        check_checkpoint_model(ckpt, scenario, args.allow_model_mismatch)
         policies = ckpt.policies(scenario.agent)
         if len(policies) != scenario.world.uavs.count:
             raise ConfigError(
@@ -210,6 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--checkpoint", default=None, metavar="DIR", help="load trained agents from this folder"
     )
+    add_model_mismatch_flag(p)
     p.add_argument(
         "--learn",
         action=argparse.BooleanOptionalAction,
@@ -249,6 +273,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("eval", help="evaluate trained agents over R runs in one batch")
     _scenario_args(p, default=None)
     p.add_argument("--checkpoint", default=None, metavar="DIR")
+    add_model_mismatch_flag(p)
     p.add_argument(
         "--method",
         choices=["random", "hover"],

@@ -96,7 +96,10 @@ def run_experiment(
                 policies = None
                 if method in LEARNERS:
                     train(s, folder, progress=progress, command=f"skycell experiment {sweep}")
-                    policies = load_checkpoint(folder / "checkpoint").policies(s.agent)
+                    ck = load_checkpoint(
+                        folder / "checkpoint", world_model=s.world.model_fingerprint()
+                    )
+                    policies = ck.policies(s.agent)
                 result = evaluate(s, policies, runs=runs, progress=progress)
                 folder.mkdir(parents=True, exist_ok=True)
                 done.write_text(json.dumps(result, indent=1) + "\n")

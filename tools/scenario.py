@@ -133,7 +133,9 @@ def load(
 
 def derive(scenario: Scenario) -> None:
     """Fill the fields of the agent config that follow from the world (SPEC 3 normalisers)."""
-    from skycell.hub.energy import propulsion_power
+    import numpy as np
+
+    from skycell.hub.energy import StepEnergy
 
     w = scenario.world
     st = scenario.agent.state
@@ -141,8 +143,11 @@ def derive(scenario: Scenario) -> None:
     st.h_min, st.h_max = w.area.h_min, w.area.h_max
     st.range_m = w.comms.range_m
     st.max_neighbours = w.comms.max_neighbours
-    max_speed = max(w.uavs.xy_step, w.uavs.z_step) / w.dt
-    st.e_ref = float(w.dt * propulsion_power(max_speed, w.energy))
+    # e_ref: the largest energy one of the 7 moves can cost in a step (SPEC 3 v2; with
+    # zeng2019 a 10 m climb, dt P(0) + m g zs = 1738.1 J)
+    xs, zs = w.uavs.xy_step, w.uavs.z_step
+    moves = [(xs, 0, 0), (0, xs, 0), (0, 0, zs), (0, 0, -zs), (0, 0, 0)]
+    st.e_ref = StepEnergy(w.dt, w.energy).largest(np.array(moves, dtype=np.float64))
     scenario.agent.ddqn.episodes = scenario.episodes
     scenario.agent.maddpg.episodes = scenario.episodes
     scenario.agent.maddpg.altitude = w.uavs.initial_altitude
@@ -155,3 +160,18 @@ def _deep_copy(data: Any) -> Any:
     if isinstance(data, list):
         return [_deep_copy(v) for v in data]
     return data
+
+
+def check_checkpoint_model(checkpoint: Any, scenario: Scenario, allow: bool = False) -> None:
+    """Refuse a checkpoint trained on another world model than `scenario`'s (a
+    CheckpointError naming each difference), or, when `allow`, say so on stderr and go on."""
+    import sys
+
+    diffs = checkpoint.check_world_model(scenario.world.model_fingerprint(), allow)
+    if diffs:
+        print(
+            f"warning: {checkpoint.directory} was trained on another world model ("
+            + "; ".join(diffs)
+            + "); running it anyway (--allow-model-mismatch)",
+            file=sys.stderr,
+        )

@@ -118,7 +118,12 @@ def train(
     if state_path.is_file() and ckpt_dir.is_dir():
         done = json.loads(state_path.read_text())
         first = int(done["episodes_done"])
-        ckpt = load_checkpoint(ckpt_dir, expect_method=scenario.method, n_agents=n)
+        ckpt = load_checkpoint(
+            ckpt_dir,
+            expect_method=scenario.method,
+            n_agents=n,
+            world_model=scenario.world.model_fingerprint(),
+        )
         policies = ckpt.policies(scenario.agent)
         load_replays(out / "replay", policies)
         if progress:
@@ -165,7 +170,9 @@ def train(
             row[f"energy_{j}"] = float(tracker.energy_used[j])
             row[f"users_{j}"] = float(tracker.scores[j] / max(tracker.steps, 1))
         rows.append(row)
-        save_checkpoint(ckpt_dir, policies, scenario.to_dict(), command)
+        save_checkpoint(
+            ckpt_dir, policies, scenario.to_dict(), command, scenario.world.model_fingerprint()
+        )
         save_replays(out / "replay", policies)
         _write_rows(out / "curves.csv", rows)
         state_path.write_text(

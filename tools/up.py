@@ -51,11 +51,19 @@ def run_up(
     learn: bool = False,
     progress: bool = True,
     log: str | None = None,
+    allow_model_mismatch: bool = False,
 ) -> dict[str, Any]:
     if transport != "local":
         from skycell.tools.zenoh_swarm import run_zenoh
 
-        return run_zenoh(scenario, checkpoint=checkpoint, learn=learn, progress=progress, log=log)
+        return run_zenoh(
+            scenario,
+            checkpoint=checkpoint,
+            learn=learn,
+            progress=progress,
+            log=log,
+            allow_model_mismatch=allow_model_mismatch,
+        )
     from skycell.tools.local_swarm import build_policies, run_local
 
     n = scenario.world.uavs.count
@@ -63,9 +71,13 @@ def run_up(
     if checkpoint is not None:
         from skycell.agent.checkpoint import load_checkpoint
 
-        policies = load_checkpoint(checkpoint, expect_method=scenario.method, n_agents=n).policies(
-            scenario.agent
-        )
+        policies = load_checkpoint(
+            checkpoint,
+            expect_method=scenario.method,
+            n_agents=n,
+            world_model=scenario.world.model_fingerprint(),
+            allow_model_mismatch=allow_model_mismatch,
+        ).policies(scenario.agent)
         for p in policies:
             p.learning = learn
     total = scenario.episodes * (scenario.world.steps + 1)
