@@ -13,7 +13,7 @@ K = 1 for los and disk, K = 10^(-eta_NLoS / 10) for a2g. So the gains are
 - a2g: g = d^-2 exp(D p_los(theta)), D = (eta_NLoS - eta_LoS) ln(10) / 10, i.e. the mean
   excess loss eta_NLoS + p_los (eta_LoS - eta_NLoS) in dB with eta_NLoS folded into K;
   p_los = 1 / (1 + a exp(-b (theta - a))) with the elevation angle theta in *degrees*
-  (Al-Hourani's fit is in degrees), computed as 90 - atan(r / h). With sample_los a link is
+  (Al-Hourani's fit is in degrees), computed as 90 - acos(h / d). With sample_los a link is
   LoS when the world's counter-based uniform for (run, step, UAV, user) is below p_los:
   g = d^-2 exp(D) if LoS, d^-2 if not.
 
@@ -23,7 +23,7 @@ elevation can beat a shorter distance), so `nearest` below means "strongest link
 Squared distances come from one matrix product per run, in float64:
 d_ij^2 = |p_j|^2 - 2 p_j.u_i + |u_i|^2 with p_j = (x, y, h) and u_i = (x, y, 0), i.e. rows
 (-2x_j, -2y_j, 1, |p_j|^2) times columns (x_i, y_i, |u_i|^2, 1). The cancellation costs
-about 1e-12 relative (d^2 >= h_min^2); the gains are then float32 (numpy's float32 atan and
+about 1e-12 relative (d^2 >= h_min^2); the gains are then float32 (numpy's float32 acos and
 exp are vectorised: the a2g terms cost about 15 us for 8 x 400 links). The heavy
 (runs x UAVs x users) part is computed in tiles of a few runs by a block of users, small enough
 to stay in the CPU cache, optionally on two threads. Every per-user number depends only on
@@ -102,10 +102,10 @@ class ChannelConstants:
         object.__setattr__(self, "noise32", f(self.noise_over_signal))
         object.__setattr__(self, "threshold32", f(self.threshold))
         object.__setattr__(self, "free_threshold32", f(self.threshold * self.noise_over_signal))
-        # a2g in float32 (see _a2g_excess): -b (theta - a) = m atan(r / h) + c
+        # a2g in float32 (see _a2g_excess): -b (theta - a) + ln a = m (90 - theta) + c
+        ln_a = math.log(self.a2g_a) if self.a2g_a > 0 else 0.0
         object.__setattr__(self, "a2g_m32", f(self.a2g_b * 180.0 / math.pi))
-        object.__setattr__(self, "a2g_c32", f(self.a2g_b * (self.a2g_a - 90.0)))
-        object.__setattr__(self, "a2g_a32", f(self.a2g_a))
+        object.__setattr__(self, "a2g_c32", f(self.a2g_b * (self.a2g_a - 90.0) + ln_a))
         object.__setattr__(self, "a2g_d32", f(self.a2g_d))
         object.__setattr__(self, "a2g_los32", f(math.exp(self.a2g_d)))
 
@@ -249,30 +249,31 @@ def _gains(
     else:
         g = np.power(d2, -k.alpha / 2.0).astype(CHANNEL_DTYPE)
     if k.a2g:
-        _a2g_excess(g, d2, pos, k, los_u)
+        _a2g_excess(g, pos, k, los_u)
     if not all_alive:
         g *= alive[:, :, None]
     return g
 
 
-def _a2g_excess(g: np.ndarray, d2: np.ndarray, pos: np.ndarray, k: ChannelConstants, los_u) -> None:
+def _a2g_excess(g: np.ndarray, pos: np.ndarray, k: ChannelConstants, los_u) -> None:
     """Multiply the free-space gains g = d^-2 (float32, in place) by exp(D p_los(theta)), or
     by exp(D) / 1 for a drawn LoS / NLoS link.
 
-    The elevation comes as theta = 90 - atan(r / h) degrees with r^2 = d^2 - h^2 in float64:
-    asin(h / d) is ill-conditioned next to the vertical (a user right below a UAV), atan of
-    the cotangent is well-conditioned everywhere. So -b (theta - a) = m atan(r / h) + c with
-    m = b 180 / pi and c = b (a - 90)."""
-    h = pos[..., 2:3]  # (r, U, 1) float64
-    q = np.subtract(d2, h * h)
-    q = np.multiply(q, 1.0 / (h * h), dtype=CHANNEL_DTYPE)  # (r / h)^2
-    np.maximum(q, _ZERO32, out=q)  # d^2 from the product can round a hair below h^2
+    The elevation comes as theta = 90 - acos(sin theta) degrees with sin theta = h sqrt(g),
+    all float32: eleven float32 calls for 8 x 400 links (float64 ones cost twice as much).
+    Next to the vertical acos is ill-conditioned, so within a metre of a UAV's foot the angle
+    is good to about 0.02 degrees (a gain error below 0.1 %, 0.005 dB, for highrise-urban,
+    the steepest S-curve there, far less for the others), and to float32 precision beyond.
+    With theta' = acos(sin theta) = 90 - theta in radians, -b (theta - a) + ln a =
+    m theta' + c with m = b 180 / pi and c = b (a - 90) + ln a."""
+    h2 = pos[..., 2:3] * pos[..., 2:3]
+    q = np.multiply(g, h2.astype(CHANNEL_DTYPE))  # sin^2(theta) = h^2 / d^2
+    np.minimum(q, _ONE32, out=q)  # h^2 / d^2 can round a hair above 1 right below a UAV
     np.sqrt(q, out=q)
-    t = np.arctan(q, out=q)
+    t = np.arccos(q, out=q)
     t *= k.a2g_m32
     t += k.a2g_c32
     np.exp(t, out=t)
-    t *= k.a2g_a32
     t += _ONE32  # 1 / p_los
     if los_u is None:
         np.divide(k.a2g_d32, t, out=t)

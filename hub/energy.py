@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from skycell.hub.config import EnergyConfig
+from skycell.hub.kinematics import c_einsum
 
 
 def propulsion_power(speed: np.ndarray | float, cfg: EnergyConfig) -> np.ndarray:
@@ -29,12 +30,16 @@ def propulsion_power(speed: np.ndarray | float, cfg: EnergyConfig) -> np.ndarray
 
 
 class StepEnergy:
-    """A step's energy from the executed displacement, elementwise, with the step's largest
-    value: zeng2019 dt P(|d_xy| / dt) + m g max(d_z, 0), paper-eq5 dt P(|d| / dt).
+    """A step's energy from the executed displacement, elementwise, with a bound on the
+    step's largest value: zeng2019 dt P(|d_xy| / dt) + m g max(d_z, 0), paper-eq5
+    dt P(|d| / dt).
 
     Memoised for small arrays: a step of a few UAVs is otherwise ~20 numpy calls on a handful
-    of numbers, and discrete moves give only a few distinct displacements. A memo hit returns
-    the very floats the formula gave."""
+    of numbers, and discrete moves give only a few distinct displacements. The level-flight
+    part is memoised by the squared displacements it depends on (horizontal ones for
+    zeng2019, 3D ones for paper-eq5: 2 or 3 values a UAV under discrete moves) and the climb
+    part by the vertical ones (3 values a UAV), so both tables stay small for 8 UAVs whatever
+    the policy. A memo hit returns the very floats the formula gave."""
 
     MEMO_LIMIT = 4096
     ARRAY_MEMO_LIMIT = 8192
@@ -44,48 +49,66 @@ class StepEnergy:
         self.dt, self.cfg = dt, cfg
         self.climb = cfg.model == "zeng2019"
         self.mg = cfg.mass_kg * cfg.gravity
-        self._memo: dict[tuple[float, float], float] = {}
+        self._memo: dict[float, float] = {}
         self._arrays: dict[tuple, tuple[np.ndarray, float]] = {}
+        self._climbs: dict[bytes, tuple[np.ndarray, float]] = {}
 
-    def _formula(self, h2: np.ndarray, dz: np.ndarray) -> np.ndarray:
-        if self.climb:
-            speed = np.sqrt(h2)
-        else:
-            speed = np.sqrt(h2 + dz * dz)
+    def _level(self, d2: np.ndarray) -> np.ndarray:
+        """dt P(sqrt(d2) / dt): the level-flight formula (zeng2019: d2 horizontal)."""
+        speed = np.sqrt(d2)
         if self.dt != 1.0:
             speed /= self.dt
-        e = self.dt * propulsion_power(speed, self.cfg)
-        if self.climb:
-            e = e + self.mg * np.maximum(dz, 0.0)
-        return e
+        return self.dt * propulsion_power(speed, self.cfg)
 
-    def __call__(self, h2: np.ndarray, dz: np.ndarray) -> tuple[np.ndarray, float]:
-        """(energy in J, its maximum) for squared horizontal displacements `h2` (m^2) and
-        vertical ones `dz` (m), both 0 where a move was not executed."""
-        if h2.size > self.SMALL:
-            e = self._formula(h2, dz)
+    def _formula(self, h2: np.ndarray, dz: np.ndarray) -> np.ndarray:
+        if not self.climb:
+            return self._level(h2 + dz * dz)
+        return self._level(h2) + self.mg * np.maximum(dz, 0.0)
+
+    def __call__(self, moves: np.ndarray, executed: np.ndarray) -> tuple[np.ndarray, float]:
+        """(energy in J, a bound on its maximum) for (R, U, 3) moves of which `executed`
+        (R, U) were carried out (the others are hovers: a rejected NaN move too)."""
+        dz = np.where(executed, moves[..., 2], 0.0)
+        if self.climb:
+            d2 = c_einsum("ruk,ruk->ru", moves[..., :2], moves[..., :2])
+        else:
+            d2 = c_einsum("ruk,ruk->ru", moves, moves)
+        d2 = np.where(executed, d2, 0.0)
+        if d2.size > self.SMALL:
+            e = self._level(d2)
+            if self.climb:
+                e += self.mg * np.maximum(dz, 0.0)
             return e, float(e.max()) if e.size else 0.0
-        # whole arrays first (discrete moves repeat few patterns), then per value
-        key = (h2.shape, h2.tobytes(), dz.tobytes())
-        hit = self._arrays.get(key)
+        e, emax = self._memo_array(self._arrays, (d2.shape, d2.tobytes()), d2, self._per_value)
+        if not self.climb:
+            return e, emax
+        c, cmax = self._memo_array(self._climbs, dz.tobytes(), dz, self._climb_work)
+        # max(l + c) <= lmax + cmax, and rounding is monotone: a bound, as the world needs
+        return e + c, emax + cmax
+
+    def _climb_work(self, dz: np.ndarray) -> np.ndarray:
+        return self.mg * np.maximum(dz, 0.0)
+
+    def _memo_array(self, memo: dict, key, x: np.ndarray, fn) -> tuple[np.ndarray, float]:
+        hit = memo.get(key)
         if hit is None:
-            e = self._per_value(h2, dz)
+            e = fn(x)
             emax = float(e.max()) if e.size else 0.0
-            if len(self._arrays) < self.ARRAY_MEMO_LIMIT:
-                self._arrays[key] = (e.copy(), emax)
+            if len(memo) < self.ARRAY_MEMO_LIMIT:
+                memo[key] = (e.copy(), emax)
             return e, emax
         return hit[0].copy(), hit[1]
 
-    def _per_value(self, h2: np.ndarray, dz: np.ndarray) -> np.ndarray:
+    def _per_value(self, d2: np.ndarray) -> np.ndarray:
         memo = self._memo
-        pairs = list(zip(h2.ravel().tolist(), dz.ravel().tolist(), strict=True))
+        v = d2.ravel().tolist()
         try:
-            e = [memo[x] for x in pairs]
+            e = [memo[x] for x in v]
         except KeyError:
-            e = self._formula(h2.ravel(), dz.ravel()).tolist()
+            e = self._level(d2.ravel()).tolist()
             if len(memo) < self.MEMO_LIMIT:
-                memo.update(zip(pairs, e, strict=True))
-        return np.array(e).reshape(h2.shape)
+                memo.update(zip(v, e, strict=True))
+        return np.array(e).reshape(d2.shape)
 
     def largest(self, moves: np.ndarray) -> float:
         """The largest energy any of the (n, 3) displacements costs in one step."""

@@ -260,10 +260,7 @@ class World:
             t1 = time.perf_counter()
         # the executed displacement is the move when executed, else 0 (where, not a product:
         # a rejected NaN move is a hover too)
-        mx, my, mz = moves[..., 0], moves[..., 1], moves[..., 2]
-        h2 = mx * mx
-        h2 += my * my
-        energy, emax = self._step_energy(np.where(executed, h2, 0.0), np.where(executed, mz, 0.0))
+        energy, emax = self._step_energy(moves, executed)
         if not self._all_alive:
             energy = np.where(self.alive, energy, 0.0)
         used = self.energy_used = self.energy_used + energy

@@ -23,6 +23,7 @@ PLUGIN_COMMANDS: list[str] = [
     "skycell.tools.replay",
     "skycell.tools.overhead",
     "skycell.tools.experiment",
+    "skycell.tools.channel_map",
 ]
 
 
