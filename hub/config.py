@@ -220,6 +220,9 @@ class MobilityConfig:
     gmm_sigma_speed: float = 0.5
     gmm_sigma_dir: float = math.pi / 4
     gmm_edge_fraction: float = 0.1
+    # Camp's inward heading persists after the user leaves the band (SPEC 1.5 v2); false
+    # brings back world v1's fall-back to the initial heading, for comparison only
+    gmm_edge_persist: bool = True
 
     def validate(self) -> None:
         check(self.speed_max > 0, "speed_max", self.speed_max, "must be > 0 (m/s)")
@@ -284,6 +287,7 @@ class WorldConfig:
             "world_model": WORLD_MODEL_VERSION,
             "channel": self.channel.fingerprint(),
             "energy": self.energy.model,
+            "gmm_edge_persist": self.mobility.gmm_edge_persist,
         }
 
     def validate(self) -> None:

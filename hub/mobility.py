@@ -349,7 +349,8 @@ class GaussMarkov(Mobility):
         if rep is None:
             rep = self._mean_turn(p, self._rep)
         # the edge rule's heading persists once the user leaves the band (SPEC 1.5 v2)
-        self._remember(rep)
+        if self.cfg.gmm_edge_persist:
+            self._remember(rep)
         t = np.subtract(rep, turn, out=self._t)
         np.rint(t, out=t)
         rep -= t

@@ -82,3 +82,17 @@ def test_a_bad_placement_file_is_named(tmp_path, capsys):
     f.write_bytes(b"\x00\xff\xfe")
     assert main(["channel-map", "--placement", str(f)]) == 2
     assert "--placement" in capsys.readouterr().err
+
+
+def test_model_facts_measures_the_v2_findings(capsys):
+    """`skycell model-facts` prints the energies and GMM figures docs/MODEL.md quotes: the
+    v1 rule piles users on the border, v2's keeps them spread."""
+    assert main(["model-facts", "--runs", "2", "--steps", "1500"]) == 0
+    out = capsys.readouterr().out
+    assert "| climb 10 m | 1738.08 | 125.78 | 313.25 |" in out
+    assert "| descend 10 m | 168.48 |" in out and "| hover | 168.48 |" in out
+    rows = {line.split("|")[1].strip(): line for line in out.splitlines() if line.startswith("| v")}
+    v1 = rows["v1: back to the initial heading"].split("|")
+    v2 = rows["v2: persists"].split("|")
+    assert float(v1[2].strip(" %")) > 30 and float(v1[3].strip(" %")) < 1
+    assert float(v2[3].strip(" %")) >= 15 and v2[4].strip() == "no"

@@ -24,6 +24,7 @@ PLUGIN_COMMANDS: list[str] = [
     "skycell.tools.overhead",
     "skycell.tools.experiment",
     "skycell.tools.channel_map",
+    "skycell.tools.model_facts",
 ]
 
 
