@@ -13,9 +13,9 @@ K = 1 for los and disk, K = 10^(-eta_NLoS / 10) for a2g. So the gains are
 - a2g: g = d^-2 exp(D p_los(theta)), D = (eta_NLoS - eta_LoS) ln(10) / 10, i.e. the mean
   excess loss eta_NLoS + p_los (eta_LoS - eta_NLoS) in dB with eta_NLoS folded into K;
   p_los = 1 / (1 + a exp(-b (theta - a))) with the elevation angle theta in *degrees*
-  (Al-Hourani's fit is in degrees), computed as 90 - acos(h / d). With sample_los a link is
-  LoS when the world's counter-based uniform for (run, step, UAV, user) is below p_los:
-  g = d^-2 exp(D) if LoS, d^-2 if not.
+  (Al-Hourani's fit is in degrees), computed as 90 - acos(2 h^2 / d^2 - 1) / 2. With
+  sample_los a link is LoS when the world's counter-based uniform for (run, step, UAV,
+  user) is below p_los: g = d^-2 exp(D) if LoS, d^-2 if not.
 
 Under los the strongest UAV is the nearest (3D) one; under a2g it need not be (a higher
 elevation can beat a shorter distance), so `nearest` below means "strongest link".
@@ -102,11 +102,13 @@ class ChannelConstants:
         object.__setattr__(self, "noise32", f(self.noise_over_signal))
         object.__setattr__(self, "threshold32", f(self.threshold))
         object.__setattr__(self, "free_threshold32", f(self.threshold * self.noise_over_signal))
-        # a2g in float32 (see _a2g_excess): -b (theta - a) + ln a = m (90 - theta) + c
+        # a2g in float32 (see _a2g_excess): log2(e) (m theta' + c) from 2 theta', and
+        # log2(e) D, so that both exponentials are exp2
         ln_a = math.log(self.a2g_a) if self.a2g_a > 0 else 0.0
-        object.__setattr__(self, "a2g_m32", f(self.a2g_b * 180.0 / math.pi))
-        object.__setattr__(self, "a2g_c32", f(self.a2g_b * (self.a2g_a - 90.0) + ln_a))
-        object.__setattr__(self, "a2g_d32", f(self.a2g_d))
+        l2e = 1.0 / math.log(2.0)
+        object.__setattr__(self, "a2g_m32", f(l2e * self.a2g_b * 90.0 / math.pi))
+        object.__setattr__(self, "a2g_c32", f(l2e * (self.a2g_b * (self.a2g_a - 90.0) + ln_a)))
+        object.__setattr__(self, "a2g_d32", f(l2e * self.a2g_d))
         object.__setattr__(self, "a2g_los32", f(math.exp(self.a2g_d)))
 
     @property
@@ -166,7 +168,9 @@ class ChannelResult:
 
 _LOCAL = threading.local()
 _ONE32 = CHANNEL_DTYPE(1.0)
-_ZERO32 = CHANNEL_DTYPE(0.0)
+_MINUS_ONE32 = CHANNEL_DTYPE(-1.0)
+_clip = np._core.umath.clip  # the ufunc behind np.clip, without its Python wrapper (and
+# about twice as fast as np.minimum on float32 here)
 DEAD_D2 = 1e30  # |p|^2 of a dead UAV (finite: no inf * 0 in the product); its gain is zeroed
 
 
@@ -259,25 +263,26 @@ def _a2g_excess(g: np.ndarray, pos: np.ndarray, k: ChannelConstants, los_u) -> N
     """Multiply the free-space gains g = d^-2 (float32, in place) by exp(D p_los(theta)), or
     by exp(D) / 1 for a drawn LoS / NLoS link.
 
-    The elevation comes as theta = 90 - acos(sin theta) degrees with sin theta = h sqrt(g),
-    all float32: eleven float32 calls for 8 x 400 links (float64 ones cost twice as much).
-    Next to the vertical acos is ill-conditioned, so within a metre of a UAV's foot the angle
-    is good to about 0.02 degrees (a gain error below 0.1 %, 0.005 dB, for highrise-urban,
-    the steepest S-curve there, far less for the others), and to float32 precision beyond.
-    With theta' = acos(sin theta) = 90 - theta in radians, -b (theta - a) + ln a =
-    m theta' + c with m = b 180 / pi and c = b (a - 90) + ln a."""
+    Ten float32 calls, no square root: with theta' = 90 degrees - theta (radians),
+    cos(2 theta') = 2 sin^2(theta) - 1 = 2 h^2 g - 1, so theta' = acos(2 h^2 g - 1) / 2; and
+    -b (theta - a) + ln a = m theta' + c (m = b 180 / pi, c = b (a - 90) + ln a), both
+    exponentials as exp2 (about twice as fast as exp here) with log2(e) folded into the
+    constants. Next to the vertical acos is ill-conditioned, so within a metre of a UAV's
+    foot the angle is good to about 0.02 degrees (a gain error below 0.1 %, 0.005 dB, for
+    highrise-urban, the steepest S-curve there; far less for the others), and to float32
+    precision beyond."""
     h2 = pos[..., 2:3] * pos[..., 2:3]
-    q = np.multiply(g, h2.astype(CHANNEL_DTYPE))  # sin^2(theta) = h^2 / d^2
-    np.minimum(q, _ONE32, out=q)  # h^2 / d^2 can round a hair above 1 right below a UAV
-    np.sqrt(q, out=q)
-    t = np.arccos(q, out=q)
+    v = np.multiply(g, (2.0 * h2).astype(CHANNEL_DTYPE))  # 2 sin^2(theta)
+    v -= _ONE32
+    _clip(v, _MINUS_ONE32, _ONE32, out=v)  # h^2 / d^2 can round a hair above 1 under a UAV
+    t = np.arccos(v, out=v)  # 2 theta'
     t *= k.a2g_m32
     t += k.a2g_c32
-    np.exp(t, out=t)
+    np.exp2(t, out=t)
     t += _ONE32  # 1 / p_los
     if los_u is None:
         np.divide(k.a2g_d32, t, out=t)
-        np.exp(t, out=t)
+        np.exp2(t, out=t)
     else:  # LoS when u < p_los, i.e. u (1 / p_los) < 1
         t *= los_u
         t = np.where(t < _ONE32, k.a2g_los32, _ONE32)

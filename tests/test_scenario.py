@@ -135,3 +135,26 @@ def test_csv_flag_replaces_the_path_and_needs_a_csv_group(tmp_path):
     with pytest.raises(ConfigError) as e:
         sc.load("paper-gmm", csv=str(f))
     assert "--csv" in str(e.value)
+
+
+@pytest.mark.parametrize(
+    ("override", "field", "allowed"),
+    [
+        ("channel.model=sinr", "world.channel.model", "'a2g', 'los', 'disk'"),
+        ("channel.environment=lunar", "world.channel.environment", "'highrise-urban'"),
+        ("channel.carrier_hz=0", "world.channel.carrier_hz", "> 0"),
+        ("channel.carrier_hz=-1e9", "world.channel.carrier_hz", "> 0"),
+        ("channel.sample_los=yes", "world.channel.sample_los", "true or false"),
+        ("energy.mass_kg=-1", "world.energy.mass_kg", ">= 0"),
+    ],
+)
+def test_bad_world_v2_values_name_the_field(override, field, allowed):
+    with pytest.raises(ConfigError) as e:
+        sc.load("paper-gmm", [override])
+    assert field in str(e.value) and allowed in str(e.value)
+
+
+def test_sample_los_with_another_model_is_refused():
+    with pytest.raises(ConfigError) as e:
+        sc.load("paper-gmm", ["channel.model=disk", "channel.sample_los=true"])
+    assert "world.channel.sample_los" in str(e.value) and "'a2g'" in str(e.value)

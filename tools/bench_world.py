@@ -19,7 +19,7 @@ from skycell.hub.config import UserGroup, WorldConfig
 from skycell.hub.world import PHASES, World
 
 
-def _cfg(uavs: int = 8, users: int = 400) -> WorldConfig:
+def _cfg(uavs: int = 8, users: int = 400, model: str = "a2g") -> WorldConfig:
     half = users // 2
     cfg = WorldConfig(
         users=[
@@ -28,6 +28,7 @@ def _cfg(uavs: int = 8, users: int = 400) -> WorldConfig:
         ]
     )
     cfg.uavs.count = uavs
+    cfg.channel.model = model
     return cfg
 
 
@@ -75,16 +76,16 @@ def _time_steps(
     return float(np.median(per))
 
 
-def single_run(steps: int, repeats: int = 5) -> tuple[float, dict[str, float]]:
-    cfg = _cfg()
+def single_run(steps: int, repeats: int = 5, model: str = "a2g") -> tuple[float, dict]:
+    cfg = _cfg(model=model)
     w = World(cfg, [1])
     w.reset()
     dt = _time_steps(w, _actions(1, cfg.uavs.count, cfg, 64), steps, repeats)
     return dt, dict(w.timings)
 
 
-def batch(R: int, steps: int, repeats: int = 3) -> tuple[float, dict[str, float]]:
-    cfg = _cfg()
+def batch(R: int, steps: int, repeats: int = 3, model: str = "a2g") -> tuple[float, dict]:
+    cfg = _cfg(model=model)
     w = World(cfg, list(range(R)))
     w.reset()
     dt = _time_steps(w, _actions(R, cfg.uavs.count, cfg, 4), steps, repeats)
@@ -115,7 +116,8 @@ def run(quick: bool = False) -> str:
     lines.append(
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
         f"numpy {np.__version__}; default scenario (200 static uniform + 200 GMM block "
-        f"users), random discrete actions. {'Quick run: few steps, noisy.' if quick else ''}"
+        f"users, `a2g` urban channel), random discrete actions. "
+        f"{'Quick run: few steps, noisy.' if quick else ''}"
     )
     lines.append("")
     s_dt, s_ph = single_run(single_steps, 3 if quick else 9)
@@ -149,6 +151,28 @@ def run(quick: bool = False) -> str:
         f"| rest (arguments, StepInfo) | {max(s_dt - sum(s_ph.values()), 0.0) * 1e6:.1f} | "
         f"{max(b_dt - sum(b_ph.values()), 0.0) * 1e3:.2f} |"
     )
+    lines += [
+        "",
+        "Channel models side by side (the same world and actions, `a2g` and `los` "
+        "alternating in one process, medians over the rounds; the targets are for the "
+        "default, `a2g`):",
+        "",
+        "| channel | 1 run, per step | channel phase | 2000 runs, run-steps/s |",
+        "| --- | ---: | ---: | ---: |",
+    ]
+    rounds = 2 if quick else 3
+    side: dict[str, list[tuple[float, float, float]]] = {"a2g": [], "los": []}
+    for _ in range(rounds):
+        for model in side:
+            dt1, ph1 = single_run(single_steps, 1 if quick else 3, model)
+            dtb, _ = batch(R, batch_steps, 1, model)
+            side[model].append((dt1, ph1["channel"], R / dtb))
+    for model, vals in side.items():
+        a = np.median(np.array(vals), axis=0)
+        lines.append(f"| `{model}` | {a[0] * 1e6:.0f} us | {a[1] * 1e6:.1f} us | {a[2]:,.0f} |")
+    ratio = np.median([a[0] / b[0] for a, b in zip(side["a2g"], side["los"], strict=True)])
+    lines.append("")
+    lines.append(f"Single run, `a2g` / `los` per round: median ratio {ratio:.2f}.")
     lines += ["", "Scaling, one run (time per step; peak traced memory of a reset + step):", ""]
     users_list, uav_list = (400, 2000, 10000), (8, 25, 100)
     lines.append("| users \\ UAVs | " + " | ".join(str(u) for u in uav_list) + " |")
