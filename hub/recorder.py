@@ -7,6 +7,7 @@ One `Recorder` per run, used the same way by the in-process swarm and the Zenoh 
     hub = Coordinator(..., on_step=rec.on_step)
     rec.message(key, payload)                # every observation/action the hub sends or gets
     rec.telemetry(ep, step, sender, receiver, payload_bytes, wire_bytes)  # accounting
+    rec.telemetry_block(rows)                # many rows at once (a Zenoh agent's report)
     rec.event("join", agent=3, session="...")
     rec.close(summary)                       # idempotent; also run by the signal handler
 
@@ -116,7 +117,8 @@ PROFILE = "skycell"
 # telemetry links (sender, receiver, payload bytes, wire bytes), summed in C
 _PAYLOAD, _WIRE = operator.itemgetter(2), operator.itemgetter(3)
 # the pending entry that stands for the /telemetry records of the rows queued since the last
-# one: (first row, end row, flush the steps before this (episode, step) or all, hub's step)
+# one: (first row, end row, flush the steps before this (episode, step) or all, the (episode,
+# step) of the entry's world index)
 _TEL = "\0telemetry"
 
 # ---------------------------------------------------------------------------------------------
@@ -595,9 +597,11 @@ class _MCAPFile:
         scenario_json: bytes,
         dt: float,
         level: int = 3,
+        steps: int = 0,
     ):
         self.path = Path(path)
         self.dt = float(dt)
+        self.steps = int(steps)  # steps per episode (0: unknown)
         self._file = open(self.path, "wb")  # noqa: SIM115 - closed in finish()
         self._fpos = 0
         self._cctx = zstandard.ZstdCompressor(level=level)
@@ -754,10 +758,13 @@ class _MCAPFile:
         self._file.flush()  # each chunk reaches the OS as soon as it is written
 
     def _telemetry(
-        self, rows: np.ndarray, before: tuple[int, int] | None, cur: int, g: int
+        self, rows: np.ndarray, before: tuple[int, int] | None, ref: tuple[int, int], g: int
     ) -> list[tuple[bytes, int]]:
         """A _TEL entry: its rows grouped by (episode, step), then a /telemetry record (and
-        its world index) for every step before `before` (None: all)."""
+        its world index) for every step before `before` (None: all). `ref` is the (episode,
+        step) of world index `g`: a record's world index counts back from it (episodes are
+        `steps` + 1 records long), so rows reported late, even from an earlier episode, get
+        the publish time of their own step."""
         tel = self._tel
         if len(rows):
             got = rows.tolist()
@@ -769,6 +776,7 @@ class _MCAPFile:
         done = [k for k in tel if before is None or k < before]
         done.sort()
         out = []
+        per = self.steps + 1 if self.steps > 0 else 0
         for ep, st in done:
             links = tel.pop((ep, st))
             rec = {
@@ -779,7 +787,8 @@ class _MCAPFile:
                 "payload_bits": 8 * sum(map(_PAYLOAD, links)),
                 "wire_bits": 8 * sum(map(_WIRE, links)),
             }
-            out.append((self._pack(rec), max(g - max(0, cur - st), 0)))
+            back = ref[1] - st + (ref[0] - ep) * per if per or ep == ref[0] else 0
+            out.append((self._pack(rec), min(max(g - back, 0), g)))
         return out
 
     def _build_chunk(
@@ -799,9 +808,9 @@ class _MCAPFile:
         e_world: list[int] = []
         for key, data, t_, g_ in items:
             if key == _TEL:  # telemetry: 0, 1 or more /telemetry records
-                start, end, before, cur = data
+                start, end, before, ref = data
                 rows = tel[start:end] if tel is not None else np.zeros((0, 6), np.int64)
-                for packed, gw in self._telemetry(rows, before, cur, g_):
+                for packed, gw in self._telemetry(rows, before, ref, g_):
                     cids.append(one[self._cid_of["/telemetry"]])
                     payloads.append(packed)
                     counts.append(1)
@@ -1365,6 +1374,7 @@ class Recorder:
             "scenario_json": json.dumps(self.scenario, indent=1, default=_plain).encode(),
             "dt": self.dt,
             "level": int(level),
+            "steps": self.steps_per_episode,
         }
         self._sink: _InlineSink | _ProcessSink = (
             _ProcessSink(init) if writer == "process" else _InlineSink(init)
@@ -1521,6 +1531,13 @@ class Recorder:
         """Many at once: rows of [sender, receiver, payload bytes, wire bytes]."""
         ep, st = int(episode), int(step)
         self._tel_rows.extend((ep, st, *(int(x) for x in r)) for r in rows)
+
+    def telemetry_block(self, rows: Any) -> None:
+        """Rows (episode, step, sender, receiver, payload bytes, wire bytes), e.g. a batch an
+        agent process reported (the Zenoh hub): queued like telemetry()'s, one list append
+        for the lot, and grouped into their steps' /telemetry records at the next step."""
+        if not self.closed:
+            self._tel_rows.extend(np.asarray(rows, dtype=np.int64).reshape(-1, 6).tolist())
 
     def event(self, kind: str, **fields: Any) -> None:
         """An event of `kind` at the current step, with any msgpack-able fields."""
@@ -1685,7 +1702,12 @@ class Recorder:
         if n > self._tel_taken or self._tel_any:
             self._tel_any = True
             self._pending.append(
-                (_TEL, (self._tel_taken, n, before, self._step), time.time_ns(), self._global)
+                (
+                    _TEL,
+                    (self._tel_taken, n, before, before or (self._episode, self._step)),
+                    time.time_ns(),
+                    self._global,
+                )
             )
             self._tel_taken = n
 

@@ -80,7 +80,8 @@ class Ledger:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         # When a list, every record() also appends its message as (episode, step, sender,
-        # receiver, payload bytes, wire bytes): how a recorder sees each message without a
+        # receiver, payload bytes, wire bytes): how a recorder (Recorder.tap) or an agent
+        # process's reports to the hub (protocol/reports.py) see each message without a
         # wrapper call per message.
         self.rows: list[tuple[int, int, int, int, int, int]] | None = None
         self._links: dict[tuple[int, int], _Cell] = {}

@@ -7,6 +7,11 @@ agents it will send telemetry to are reachable, then declares its liveliness tok
 "ready" for the hub. From then on it talks to the hub (observations in, actions out) and to its
 neighbours (telemetry, directly) only, driven by `AgentMachine` on the main thread.
 
+Every `REPORT_EVERY_STEPS` steps (and at each episode's end, and at least every second) it
+sends the hub the rows of the telemetry it put since the last time, just before that step's
+action (protocol/reports.py): that is how the hub's recording holds the telemetry that never
+passes through it.
+
 It leaves when the hub says End (after sending the hub its ledger of what it sent), on
 SIGTERM/SIGINT (ledger and Leave first), or when the hub's liveliness token has been gone for
 `HUB_GRACE_S` (the hub died: nothing left to do).
@@ -23,12 +28,11 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-import msgpack
-
 from skycell.protocol import keys as K
 from skycell.protocol.codec import encode
 from skycell.protocol.errors import RejectLog
 from skycell.protocol.messages import End, Join, Leave, Welcome
+from skycell.protocol.reports import REPORT_EVERY_S, REPORT_EVERY_STEPS, encode_report
 from skycell.protocol.zenoh_bus import ZenohBus, zenoh_config
 from skycell.tools.hub_process import add_zenoh_args, fast_exit, hub_key, report_key
 
@@ -58,6 +62,10 @@ class AgentProcess:
         self.deadline = 0.0
         self.t_obs = 0.0
         self.timing = {"compute_s": 0.0, "telemetry_wait_s": 0.0, "steps": 0}
+        self.report_seq = 0  # reports sent (batches and the final one)
+        self.reported_through = (-1, -1)  # the (episode, step) the batches cover so far
+        self.report_at = float("inf")  # when the last batch went (none before step 0)
+        self.final_sent = False
 
     # ---- membership ---------------------------------------------------------------------
     def on_hub_live(self, key: str, alive: bool) -> None:
@@ -129,6 +137,8 @@ class AgentProcess:
             policy = make_policy(w.method, j, n, agent_seed(w.seed, j), scenario.agent)
         policy.learning = bool(self.args.learn)
         self.machine = AgentMachine(policy, self._send, n, prefix=self.prefix, rejects=self.rejects)
+        self.machine.ledger.rows = []  # every telemetry put, as a row, until it is reported
+        self.report_key = report_key(self.prefix, j)
         self.action_key = self.keys.action(j)
         self.tel_deadline = scenario.swarm.telemetry_deadline_s
         b, k = self.bus, self.keys
@@ -167,11 +177,41 @@ class AgentProcess:
     # ---- the step -----------------------------------------------------------------------
     def _send(self, key: str, payload: bytes) -> None:
         if key == self.action_key:
+            obs = self.machine.obs  # the step this action answers (telemetry already put)
+            now = time.monotonic()
+            if now < self.report_at:  # the first step: the clock starts here
+                self.report_at = now
+            if obs is not None and (
+                obs.done
+                or (obs.step + 1) % REPORT_EVERY_STEPS == 0
+                or now - self.report_at >= REPORT_EVERY_S
+            ):
+                self.report_rows((obs.episode, obs.step))
             self.bus.publish(key, payload, attachment=self.att)
         else:
             self.bus.publish(key, payload)
 
+    def report_rows(self, through: tuple[int, int]) -> None:
+        """A batch of telemetry rows for the hub's recording, all of them through step
+        `through`. Put before the action, on the same link: the hub has it by the time it
+        has the step's last action, so one step's rows of every agent usually go into one
+        /telemetry record. Nothing to say, nothing sent."""
+        self.report_at = time.monotonic()
+        led = self.machine.ledger
+        rows = led.rows
+        if not rows:
+            return
+        led.rows = []
+        self.reported_through = through
+        data = encode_report(
+            "telemetry", self.machine.agent_id, self.zid, self.report_seq, through, rows
+        )
+        self.report_seq += 1
+        self.bus.publish(self.report_key, data, attachment=self.att)
+
     def on_obs(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        if self.ended:  # Zenoh may deliver End before the last observation (another key):
+            return  # the run is over, and telemetry put now would miss the final report
         t = time.perf_counter()
         m = self.machine
         m.on_observation(payload)
@@ -197,19 +237,18 @@ class AgentProcess:
 
     def report(self) -> None:
         m = self.machine
-        if m is None:
+        if m is None or self.final_sent:
             return
-        rep = {
-            "agent": m.agent_id,
-            "session": self.zid,
-            "ledger": m.ledger.to_dict(),
-            "counters": asdict(m.counters),
-            "rejected": self.rejects.total,
-            "timing": self.timing,
-        }
-        self.bus.publish(
-            report_key(self.prefix, m.agent_id), msgpack.packb(rep), attachment=self.att
-        )
+        self.final_sent = True
+        rows, m.ledger.rows = m.ledger.rows or [], None
+        through = max(self.reported_through, tuple(rows[-1][:2]) if rows else (-1, -1))
+        data = encode_report(
+            "final", m.agent_id, self.zid, self.report_seq, through, rows,
+            ledger=m.ledger.to_dict(), counters=asdict(m.counters),
+            rejected=self.rejects.total, timing=self.timing,
+        )  # fmt: skip
+        self.report_seq += 1
+        self.bus.publish(self.report_key, data, attachment=self.att)
 
     def _check_stop(self) -> None:
         if self.stop_reason is not None:

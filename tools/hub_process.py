@@ -3,15 +3,20 @@
 It owns the clock and the world (the same `Coordinator` as the in-process swarm), waits for
 N agents to join, binds each id to the joining session's Zenoh id, runs the lockstep steps
 with the deadlines of `SwarmConfig`, and never relays telemetry. At the end it tells the agents
-(End), collects their ledgers of what they sent, merges them and writes the run's summary
-(`tools/up.summarise_run`, the same keys as the in-process swarm).
+(End), collects their end-of-run reports and writes the run's summary
+(`tools/up.summarise_run`, the same keys as the in-process swarm). The telemetry it never sees
+reaches it as the rows each agent reports having put (protocol/reports.py: in batches during
+the run, the rest in the final report); the hub hands them to its recording's /telemetry and
+builds the summary's overhead from the very same rows, so the two agree by construction. A
+session whose final report never came (an agent killed) is an event, `report_lost`.
 
 Everything happens on the main thread: Zenoh callbacks only queue what arrived
 (`protocol/zenoh_bus.py`), `ZenohBus.pump` hands it to the handlers here.
 
 Extra keys besides protocol/keys.py (all short, all under the prefix):
     {prefix}/h        the hub's liveliness token (agents exit when it goes)
-    {prefix}/x/{j}    agent j's end-of-run report (msgpack map: ledger, counters, rejects)
+    {prefix}/x/{j}    agent j's reports: batches of telemetry rows, then its end-of-run report
+                      (msgpack maps: protocol/reports.py)
 """
 
 from __future__ import annotations
@@ -26,20 +31,20 @@ import time
 from pathlib import Path
 from typing import Any
 
-import msgpack
 import numpy as np
 
 from skycell.protocol import keys as K
-from skycell.protocol.accounting import Ledger
 from skycell.protocol.codec import encode
 from skycell.protocol.errors import ProtocolError, RejectLog
 from skycell.protocol.messages import End, Join, Leave, Welcome
+from skycell.protocol.reports import TelemetryTally, decode_report
 from skycell.protocol.zenoh_bus import ZenohBus, zenoh_config
 
 log = logging.getLogger("skycell.hub")
 
 SETTLE_S = 0.2  # after the last agent is ready, before step 0: declarations settle
 REPORT_TIMEOUT_S = 5.0
+STOP_REPORT_TIMEOUT_S = 1.0  # stopped early (a signal): what the agents still report
 PROGRESS_EVERY_S = 0.2
 
 
@@ -98,6 +103,10 @@ class HubProcess:
         self.bound: dict[int, str] = {}  # agent id -> Zenoh session id that joined with it
         self.live: set[int] = set()  # ids whose liveliness token is alive
         self.reports: dict[str, dict] = {}  # session -> its end-of-run report
+        self.tally = TelemetryTally(self.n)  # the telemetry rows the agents reported
+        self.sessions: dict[str, int] = {}  # every session ever bound -> its agent id
+        self.reports_lost: list[dict] = []
+        self.collected = False
         self.events: list[dict] = []
         self.joins = 0
         self.refused_joins = 0
@@ -198,6 +207,7 @@ class HubProcess:
         if previous is not None:
             self._welcomed.pop(previous, None)
         self.bound[j] = msg.session
+        self.sessions[msg.session] = j
         self.joins += 1
         w = Welcome(
             session=msg.session,
@@ -259,20 +269,24 @@ class HubProcess:
         self.coord.on_action(key, payload)
 
     def on_report(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        """A batch of telemetry rows or an end-of-run report: checked, its rows handed to the
+        recording (one list extend) and tallied; a final report is kept for the summary."""
         j = self.keys.agent_of(key, "x")
         sender = attachment.decode("ascii", "replace") if attachment else None
         try:
-            rep = msgpack.unpackb(payload, raw=False)
-            if not isinstance(rep, dict) or rep.get("agent") != j:
-                raise ValueError("report for another agent")
-            Ledger.from_dict(rep["ledger"])
-        except Exception as exc:  # noqa: BLE001 - any bad report is one rejection
-            self.rejects.reject(ProtocolError("Report", "bytes", str(exc), reason="malformed"))
+            rep = decode_report(payload, j, self.n)
+        except ProtocolError as exc:
+            self.rejects.reject(exc, source=key)
             return
         if j is None or sender is None or sender not in self._sessions_of(j):
             self._impostor("Report", -1 if j is None else j, sender)
             return
-        self.reports[sender] = rep
+        if self.recorder is not None and len(rep["rows"]):
+            self.recorder.telemetry_block(rep["rows"])
+        for ev in self.tally.add(sender, rep):
+            self._event(ev.pop("kind"), **ev)
+        if rep["kind"] == "final":
+            self.reports[sender] = rep
 
     def _sessions_of(self, j: int) -> set[str]:
         return {s for s, w in self._welcomed.items() if w.agent == j}
@@ -373,22 +387,32 @@ class HubProcess:
         if self.progress:
             self._print_progress()
 
-    def collect_reports(self) -> None:
-        t_end = time.monotonic() + REPORT_TIMEOUT_S
+    def collect_reports(self, timeout_s: float = REPORT_TIMEOUT_S) -> None:
+        """Waits up to `timeout_s` for the final reports of the agents still alive, then
+        records a `report_lost` event for every session ever bound whose final report never
+        came (killed, or frozen past the wait): its telemetry after `reported_through` is
+        missing from the recording and the summary, and they say so."""
+        t_end = time.monotonic() + timeout_s
         while time.monotonic() < t_end:
             want = {self.bound[j] for j in self.live if j in self.bound}
             if want <= set(self.reports):
-                return
+                break
             self.bus.pump(0.05)
-        log.warning(
-            "reports missing from agents %s",
-            sorted(j for j in self.live if self.bound.get(j) not in self.reports),
-        )
+        else:
+            log.warning(
+                "reports missing from agents %s",
+                sorted(j for j in self.live if self.bound.get(j) not in self.reports),
+            )
+        self.collected = True
+        for ev in self.tally.missing(self.sessions):
+            ev.pop("kind")
+            self.reports_lost.append(ev)
+            self._event("report_lost", **ev)
 
     def summary(self) -> dict[str, Any]:
         from skycell.tools.up import summarise_run
 
-        ledger = Ledger.merged(Ledger.from_dict(r["ledger"]) for r in self.reports.values())
+        ledger = self.tally.ledger()  # from the rows the recording holds, not the ledgers
         missed_tel = sum(
             int(r["counters"].get("missed_telemetry", 0)) for r in self.reports.values()
         )
@@ -420,6 +444,7 @@ class HubProcess:
             joins=self.joins,
             refused_joins=self.refused_joins,
             agent_reports=len(self.reports),
+            reports_lost=self.reports_lost,
             late_telemetry=sum(
                 int(r["counters"].get("late_telemetry", 0)) for r in self.reports.values()
             ),
@@ -554,6 +579,8 @@ def run_hub(args: argparse.Namespace) -> int:
         if hub is not None and not hub.coord.finished:
             try:
                 hub.finish("stopped")  # agents leave now, not only once the token goes
+                if recorder is not None and not hub.collected:
+                    hub.collect_reports(STOP_REPORT_TIMEOUT_S)  # their last rows, or events
             except Exception:  # noqa: BLE001
                 pass
         if recorder is not None and not recorder.closed:

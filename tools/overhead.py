@@ -5,7 +5,14 @@ sender, receiver, payload bytes, wire bytes): bits sent and received per UAV per
 payload vs wire, and the paper's analytic bound per UAV per step, (U - 1) E with E the mean
 measured message size and U = U_L = 1 + the most neighbours a UAV listens to (CMAD-DDQN) or
 U = U_G = the fleet (MADDPG); 0 for methods that send nothing (MAD-DDQN, random, hover).
-The figures are the same as the run summary's `overhead_*` keys (tools/up.py).
+The figures are the same as the run summary's `overhead_*` keys (tools/up.py), over either
+transport: over Zenoh the hub records the rows its agents report (protocol/reports.py).
+
+A recording whose accounting is incomplete says so, and so does this report: the events
+`report_lost` (an agent's final report never came, e.g. it was killed: what it sent after
+`reported_through` is missing), `report_gap` (a batch of rows missing) and `report_mismatch`
+(rows and the agent's own ledger disagree) are listed under `report_problems`, and
+`complete` is false then (or when the file is truncated).
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ from skycell.protocol.accounting import paper_bound_bits
 from skycell.tools.mcap_read import open_recording
 
 GLOBAL_METHODS = {"maddpg"}
+REPORT_PROBLEMS = ("report_lost", "report_gap", "report_mismatch")
 
 
 def report(path: str | Path) -> dict[str, Any]:
@@ -37,9 +45,14 @@ def report(path: str | Path) -> dict[str, Any]:
     sent = np.zeros((n, 3), dtype=np.int64)  # messages, payload bytes, wire bytes
     recv = np.zeros((n, 3), dtype=np.int64)
     peak_payload = np.zeros(n, dtype=np.int64)
-    for topic, m in rec.decoded(["/world", "/telemetry"]):
+    problems: list[dict[str, Any]] = []
+    for topic, m in rec.decoded(["/world", "/telemetry", "/events"]):
         if topic == "/world":
             world_steps += 1  # an exchange: telemetry flows at the reset snapshot too
+            continue
+        if topic == "/events":
+            if m.get("kind") in REPORT_PROBLEMS:
+                problems.append({k: v for k, v in m.items() if k != "wall_time"})
             continue
         key = (m["episode"], m["step"])
         rows = np.asarray(m["links"], dtype=np.int64).reshape(-1, 4)
@@ -79,6 +92,8 @@ def report(path: str | Path) -> dict[str, Any]:
         "agents": n,
         "steps": steps,  # telemetry exchanges: world records, the reset snapshots included
         "truncated": rec.truncated,
+        "complete": not rec.truncated and not problems,
+        "report_problems": problems,
         "overhead_messages": messages,
         "overhead_payload_bits": payload_bits,
         "overhead_wire_bits": wire_bits,
@@ -109,6 +124,7 @@ def format_report(r: dict[str, Any]) -> str:
         f"overhead of {r['recording']} ({r['method']}, {r['agents']} UAVs, {r['steps']} steps"
         + (", truncated" if r["truncated"] else "")
         + ")",
+        *(_problem_line(p) for p in r.get("report_problems", ())),
         f"  messages                   {r['overhead_messages']:,}",
         f"  payload                    {r['overhead_payload_bits']:,} bit",
         f"  on the wire                {r['overhead_wire_bits']:,} bit",
@@ -126,6 +142,17 @@ def format_report(r: dict[str, Any]) -> str:
             f"{u['received_payload_bits']:>12,}"
         )
     return "\n".join(lines)
+
+
+def _problem_line(p: dict[str, Any]) -> str:
+    who = f"agent {p.get('agent')} (session {p.get('session')})"
+    if p["kind"] == "report_lost":
+        ep, st = p.get("reported_through", (-1, -1))
+        after = f"after episode {ep} step {st}" if st >= 0 else "at all"
+        return f"  INCOMPLETE: {who} never sent its final report: its telemetry {after} is missing"
+    if p["kind"] == "report_gap":
+        return f"  INCOMPLETE: {who}: report batch {p.get('expected_seq')} missing"
+    return f"  MISMATCH: {who}: rows {p.get('rows')} vs its ledger {p.get('ledger')}"
 
 
 def plot(r: dict[str, Any], out: str | Path) -> Path:
