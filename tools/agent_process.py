@@ -130,7 +130,12 @@ class AgentProcess:
             from skycell.agent.checkpoint import load_checkpoint
 
             ck = load_checkpoint(
-                self.args.checkpoint, expect_method=w.method, n_agents=n, agents=[j]
+                self.args.checkpoint,
+                expect_method=w.method,
+                n_agents=n,
+                agents=[j],
+                world_model=scenario.world.model_fingerprint(),
+                allow_model_mismatch=getattr(self.args, "allow_model_mismatch", False),
             )
             policy = ck.policy(j)
         else:
@@ -369,6 +374,11 @@ def register(sub: Any) -> None:
         default=None,
         metavar="DIR",
         help="load this agent's trained policy from a checkpoint folder",
+    )
+    p.add_argument(
+        "--allow-model-mismatch",
+        action="store_true",
+        help="fly a checkpoint trained on another world model anyway",
     )
     p.add_argument(
         "--learn",

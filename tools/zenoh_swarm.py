@@ -341,11 +341,20 @@ def run_zenoh(
     log: str | None = None,
     mode: str = "peer",
     timeout: float | None = None,
+    allow_model_mismatch: bool = False,
 ) -> dict[str, Any]:
     """`skycell up`: start the swarm, stream progress, return the hub's summary."""
     from tqdm import tqdm
 
-    swarm = Swarm(scenario, learn=learn, checkpoint=checkpoint, log=log, mode=mode, progress=True)
+    swarm = Swarm(
+        scenario,
+        learn=learn,
+        checkpoint=checkpoint,
+        log=log,
+        mode=mode,
+        progress=True,
+        agent_args=["--allow-model-mismatch"] if allow_model_mismatch else [],
+    )
     old_term = signal.getsignal(signal.SIGTERM)
     old_int = signal.getsignal(signal.SIGINT)
 
