@@ -147,13 +147,20 @@ class Checkpoint:
 def _diff(have: dict, want: dict, prefix: str = "") -> list[str]:
     out = []
     for key in sorted(set(have) | set(want)):
-        a, b = have.get(key), want.get(key)
+        a, b = have.get(key, _ABSENT), want.get(key, _ABSENT)
         name = f"{prefix}{key}"
         if isinstance(a, dict) and isinstance(b, dict):
             out.extend(_diff(a, b, name + "."))
         elif a != b:
-            out.append(f"{name}: checkpoint {a!r}, this run {b!r}")
+            out.append(f"{name}: checkpoint {_show(a)}, this run {_show(b)}")
     return out
+
+
+_ABSENT = object()
+
+
+def _show(v: Any) -> str:
+    return "(none)" if v is _ABSENT else repr(v)
 
 
 def _read(path: Path) -> dict[str, Any]:

@@ -264,3 +264,30 @@ def test_a_checkpoint_without_a_world_model_is_world_v1(tmp_path, capsys):
         load_checkpoint(out, world_model=s.world.model_fingerprint())
     assert main(["eval", "--checkpoint", str(out), "--runs", "2", "--quiet"]) == 2
     assert "world_model: checkpoint 1" in capsys.readouterr().err
+
+
+def test_zenoh_agents_refuse_or_allow_a_world_model_mismatch(tmp_path):
+    """Over Zenoh (one OS process per agent) the same refusal happens before anything
+    starts, and --allow-model-mismatch reaches the agent processes."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "run"
+    s = sc.load("paper-gmm", [*SMALL, *FAST_DDQN, "method=mad", "steps=10"])
+    train(s, out, progress=False)
+    cmd = [sys.executable, "-m", "skycell.tools.cli", "up", "--agents", "5", "--method", "mad"]
+    cmd += ["--checkpoint", str(out), "--scenario", "paper-as-printed", "--steps", "6"]
+    cmd += [a for x in SMALL[2:4] for a in ("--set", x)] + ["--no-log", "--quiet"]
+    refused = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert refused.returncode == 2 and "channel.model" in refused.stderr
+    assert "checkpoint 'urban', this run (none)" in refused.stderr
+    js = tmp_path / "up.json"
+    ok = subprocess.run(
+        [*cmd, "--allow-model-mismatch", "--summary-json", str(js)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    assert json.loads(js.read_text())["steps"] > 0
