@@ -102,13 +102,14 @@ class ChannelConstants:
         object.__setattr__(self, "noise32", f(self.noise_over_signal))
         object.__setattr__(self, "threshold32", f(self.threshold))
         object.__setattr__(self, "free_threshold32", f(self.threshold * self.noise_over_signal))
-        # a2g in float32 (see _a2g_excess): log2(e) (m theta' + c) from 2 theta', and
-        # log2(e) D, so that both exponentials are exp2
+        # a2g in float32 (see _a2g_excess): with 1 / p_los = 1 + 2^(m 2theta' + c) (m, c
+        # carrying log2(e) so that both exponentials are exp2), 2^-c and log2(e) D 2^-c
         ln_a = math.log(self.a2g_a) if self.a2g_a > 0 else 0.0
         l2e = 1.0 / math.log(2.0)
         object.__setattr__(self, "a2g_m32", f(l2e * self.a2g_b * 90.0 / math.pi))
-        object.__setattr__(self, "a2g_c32", f(l2e * (self.a2g_b * (self.a2g_a - 90.0) + ln_a)))
-        object.__setattr__(self, "a2g_d32", f(l2e * self.a2g_d))
+        c = l2e * (self.a2g_b * (self.a2g_a - 90.0) + ln_a)
+        object.__setattr__(self, "a2g_inv2c32", f(2.0**-c))
+        object.__setattr__(self, "a2g_d32", f(l2e * self.a2g_d * 2.0**-c))
         object.__setattr__(self, "a2g_los32", f(math.exp(self.a2g_d)))
 
     @property
@@ -169,6 +170,7 @@ class ChannelResult:
 _LOCAL = threading.local()
 _ONE32 = CHANNEL_DTYPE(1.0)
 _MINUS_ONE32 = CHANNEL_DTYPE(-1.0)
+_TWO32 = CHANNEL_DTYPE(2.0)
 _clip = np._core.umath.clip  # the ufunc behind np.clip, without its Python wrapper (and
 # about twice as fast as np.minimum on float32 here)
 DEAD_D2 = 1e30  # |p|^2 of a dead UAV (finite: no inf * 0 in the product); its gain is zeroed
@@ -263,7 +265,7 @@ def _a2g_excess(g: np.ndarray, pos: np.ndarray, k: ChannelConstants, los_u) -> N
     """Multiply the free-space gains g = d^-2 (float32, in place) by exp(D p_los(theta)), or
     by exp(D) / 1 for a drawn LoS / NLoS link.
 
-    Ten float32 calls, no square root: with theta' = 90 degrees - theta (radians),
+    Nine float32 calls, no square root: with theta' = 90 degrees - theta (radians),
     cos(2 theta') = 2 sin^2(theta) - 1 = 2 h^2 g - 1, so theta' = acos(2 h^2 g - 1) / 2; and
     -b (theta - a) + ln a = m theta' + c (m = b 180 / pi, c = b (a - 90) + ln a), both
     exponentials as exp2 (about twice as fast as exp here) with log2(e) folded into the
@@ -271,21 +273,21 @@ def _a2g_excess(g: np.ndarray, pos: np.ndarray, k: ChannelConstants, los_u) -> N
     foot the angle is good to about 0.02 degrees (a gain error below 0.1 %, 0.005 dB, for
     highrise-urban, the steepest S-curve there; far less for the others), and to float32
     precision beyond."""
-    h2 = pos[..., 2:3] * pos[..., 2:3]
-    v = np.multiply(g, (2.0 * h2).astype(CHANNEL_DTYPE))  # 2 sin^2(theta)
+    h = pos[..., 2:3]
+    v = np.multiply(g, np.multiply(h, h, dtype=CHANNEL_DTYPE) * _TWO32)  # 2 sin^2(theta)
     v -= _ONE32
     _clip(v, _MINUS_ONE32, _ONE32, out=v)  # h^2 / d^2 can round a hair above 1 under a UAV
     t = np.arccos(v, out=v)  # 2 theta'
+    # 1 / p_los = 1 + 2^(m t + c) = 2^c (2^-c + 2^(m t)): the 2^c goes into D's numerator
     t *= k.a2g_m32
-    t += k.a2g_c32
     np.exp2(t, out=t)
-    t += _ONE32  # 1 / p_los
+    t += k.a2g_inv2c32  # 2^-c / p_los
     if los_u is None:
-        np.divide(k.a2g_d32, t, out=t)
+        np.divide(k.a2g_d32, t, out=t)  # D p_los log2(e)
         np.exp2(t, out=t)
-    else:  # LoS when u < p_los, i.e. u (1 / p_los) < 1
+    else:  # LoS when u < p_los, i.e. u 2^-c / p_los < 2^-c
         t *= los_u
-        t = np.where(t < _ONE32, k.a2g_los32, _ONE32)
+        t = np.where(t < k.a2g_inv2c32, k.a2g_los32, _ONE32)
     g *= t
 
 

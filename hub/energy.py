@@ -13,7 +13,6 @@ from __future__ import annotations
 import numpy as np
 
 from skycell.hub.config import EnergyConfig
-from skycell.hub.kinematics import c_einsum
 
 
 def propulsion_power(speed: np.ndarray | float, cfg: EnergyConfig) -> np.ndarray:
@@ -30,28 +29,25 @@ def propulsion_power(speed: np.ndarray | float, cfg: EnergyConfig) -> np.ndarray
 
 
 class StepEnergy:
-    """A step's energy from the executed displacement, elementwise, with a bound on the
-    step's largest value: zeng2019 dt P(|d_xy| / dt) + m g max(d_z, 0), paper-eq5
-    dt P(|d| / dt).
+    """A step's energy from the executed displacement, elementwise, with the step's largest
+    value: zeng2019 dt P(|d_xy| / dt) + m g max(d_z, 0), paper-eq5 dt P(|d| / dt).
 
-    Memoised for small arrays: a step of a few UAVs is otherwise ~20 numpy calls on a handful
-    of numbers, and discrete moves give only a few distinct displacements. The level-flight
-    part is memoised by the squared displacements it depends on (horizontal ones for
-    zeng2019, 3D ones for paper-eq5: 2 or 3 values a UAV under discrete moves) and the climb
-    part by the vertical ones (3 values a UAV), so both tables stay small for 8 UAVs whatever
-    the policy. A memo hit returns the very floats the formula gave."""
+    Memoised per UAV for small fleets: a step of a few UAVs is otherwise ~25 numpy calls on a
+    handful of numbers, while discrete moves give only 7 distinct displacements (and a
+    rejected move is a hover). A dict keyed by the displacement costs a Python loop over the
+    UAVs, whatever the policy's mix of moves; a memo hit returns the very float the formula
+    gave (its operations are correctly rounded, so elementwise they give the same value in an
+    array of any size)."""
 
     MEMO_LIMIT = 4096
-    ARRAY_MEMO_LIMIT = 8192
     SMALL = 64
 
     def __init__(self, dt: float, cfg: EnergyConfig):
         self.dt, self.cfg = dt, cfg
         self.climb = cfg.model == "zeng2019"
         self.mg = cfg.mass_kg * cfg.gravity
-        self._memo: dict[float, float] = {}
-        self._arrays: dict[tuple, tuple[np.ndarray, float]] = {}
-        self._climbs: dict[bytes, tuple[np.ndarray, float]] = {}
+        self._memo: dict[tuple[float, float, float], float] = {}
+        self._hover = float(self._formula(np.zeros(1), np.zeros(1))[0])
 
     def _level(self, d2: np.ndarray) -> np.ndarray:
         """dt P(sqrt(d2) / dt): the level-flight formula (zeng2019: d2 horizontal)."""
@@ -66,57 +62,40 @@ class StepEnergy:
         return self._level(h2) + self.mg * np.maximum(dz, 0.0)
 
     def __call__(self, moves: np.ndarray, executed: np.ndarray) -> tuple[np.ndarray, float]:
-        """(energy in J, a bound on its maximum) for (R, U, 3) moves of which `executed`
-        (R, U) were carried out (the others are hovers: a rejected NaN move too)."""
-        dz = np.where(executed, moves[..., 2], 0.0)
-        if self.climb:
-            d2 = c_einsum("ruk,ruk->ru", moves[..., :2], moves[..., :2])
-        else:
-            d2 = c_einsum("ruk,ruk->ru", moves, moves)
-        d2 = np.where(executed, d2, 0.0)
-        if d2.size > self.SMALL:
-            e = self._level(d2)
-            if self.climb:
-                e += self.mg * np.maximum(dz, 0.0)
+        """(energy in J, its maximum) for (R, U, 3) moves of which `executed` (R, U) were
+        carried out (the others are hovers: a rejected NaN move too)."""
+        if executed.size > self.SMALL:
+            mx, my, mz = moves[..., 0], moves[..., 1], moves[..., 2]
+            e = self._formula(
+                np.where(executed, mx * mx + my * my, 0.0), np.where(executed, mz, 0.0)
+            )
             return e, float(e.max()) if e.size else 0.0
-        e, emax = self._memo_array(self._arrays, (d2.shape, d2.tobytes()), d2, self._per_value)
-        if not self.climb:
-            return e, emax
-        c, cmax = self._memo_array(self._climbs, dz.tobytes(), dz, self._climb_work)
-        # max(l + c) <= lmax + cmax, and rounding is monotone: a bound, as the world needs
-        return e + c, emax + cmax
+        rows = (moves[0] if moves.shape[0] == 1 else moves.reshape(-1, 3)).tolist()
+        oks = executed.ravel().tolist()
+        get = self._memo.get
+        out = [get(tuple(d)) if ok else self._hover for d, ok in zip(rows, oks, strict=True)]
+        if None in out:
+            for i, e in enumerate(out):
+                if e is None:
+                    out[i] = self._one(tuple(rows[i]))
+        arr = np.array(out)
+        arr.shape = executed.shape
+        return arr, max(out) if out else 0.0
 
-    def _climb_work(self, dz: np.ndarray) -> np.ndarray:
-        return self.mg * np.maximum(dz, 0.0)
-
-    def _memo_array(self, memo: dict, key, x: np.ndarray, fn) -> tuple[np.ndarray, float]:
-        hit = memo.get(key)
-        if hit is None:
-            e = fn(x)
-            emax = float(e.max()) if e.size else 0.0
-            if len(memo) < self.ARRAY_MEMO_LIMIT:
-                memo[key] = (e.copy(), emax)
-            return e, emax
-        return hit[0].copy(), hit[1]
-
-    def _per_value(self, d2: np.ndarray) -> np.ndarray:
-        memo = self._memo
-        v = d2.ravel().tolist()
-        try:
-            e = [memo[x] for x in v]
-        except KeyError:
-            e = self._level(d2.ravel()).tolist()
-            if len(memo) < self.MEMO_LIMIT:
-                memo.update(zip(v, e, strict=True))
-        return np.array(e).reshape(d2.shape)
+    def _one(self, key: tuple[float, float, float]) -> float:
+        x, y, z = key
+        e = float(self._formula(np.array([x * x + y * y]), np.array([z]))[0])
+        if len(self._memo) < self.MEMO_LIMIT:
+            self._memo[key] = e
+        return e
 
     def largest(self, moves: np.ndarray) -> float:
         """The largest energy any of the (n, 3) displacements costs in one step."""
         d = np.asarray(moves, dtype=np.float64).reshape(-1, 3)
-        return float(self._formula(d[:, 0] ** 2 + d[:, 1] ** 2, d[:, 2]).max())
+        return float(self._formula(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1], d[:, 2]).max())
 
 
 def step_energy(displacement: np.ndarray, dt: float, cfg: EnergyConfig) -> np.ndarray:
     """Energy (J) of one step of length dt for executed displacements (..., 3)."""
     d = np.asarray(displacement, dtype=np.float64)
-    return StepEnergy(dt, cfg)._formula(d[..., 0] ** 2 + d[..., 1] ** 2, d[..., 2])
+    return StepEnergy(dt, cfg)._formula(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1], d[..., 2])

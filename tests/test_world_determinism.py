@@ -98,7 +98,7 @@ def test_fast_paths_equal_general_paths(monkeypatch):
             m.setattr(mobility.GaussMarkov, "HEAD_TABLE_USERS", 0)
             m.setattr(mobility.GaussMarkov, "NOISE_ELEMENTS", 0)
             m.setattr(energy.StepEnergy, "SMALL", 0)
-            m.setattr(energy.StepEnergy, "ARRAY_MEMO_LIMIT", 0)
+            m.setattr(energy.StepEnergy, "MEMO_LIMIT", 0)
             m.setattr(world, "MOBILITY_SHARD_MIN", 0)
             slow, ssum = trajectory(cfg_seeds, steps=30)
         _all_fields_equal(fast, slow)
