@@ -25,9 +25,9 @@ d_ij^2 = |p_j|^2 - 2 p_j.u_i + |u_i|^2 with p_j = (x, y, h) and u_i = (x, y, 0),
 (-2x_j, -2y_j, 1, |p_j|^2) times columns (x_i, y_i, |u_i|^2, 1). The cancellation costs
 about 1e-12 relative (d^2 >= h_min^2); the gains are then float32 (numpy's float32 acos and
 exp are vectorised: the a2g terms cost about 15 us for 8 x 400 links). The heavy
-(runs x UAVs x users) part is computed in tiles of a few runs by a block of users, small enough
-to stay in the CPU cache, optionally on two threads. Every per-user number depends only on
-that run's UAVs and that user (one matrix product of the same shape per run, reductions over
+(runs x UAVs x users) part is computed in tiles of a few runs by a block of users, on two
+threads (TILE_ELEMENTS says why tiles are as large as they are). Every per-user number depends
+only on that run's UAVs and that user (one matrix product of the same shape per run, reductions over
 UAVs in a fixed order, elementwise float32 functions), so tiling and threading never change a
 result: a batch equals its single runs bit for bit.
 
@@ -58,7 +58,12 @@ from skycell.hub.config import ChannelConfig
 from skycell.hub.kinematics import c_einsum
 
 CHANNEL_DTYPE = np.float32
-TILE_ELEMENTS = 1 << 16  # runs x UAVs x users per tile, ~0.5 MB per float32 temporary
+# runs x UAVs x users per tile, 1 MB per float32 temporary: on two threads a tile must be
+# large, or the numpy calls' Python overhead (taken under the GIL) serialises them: measured
+# here on 2000 runs of 8 x 400, tiles of 2^16 ran slower on two threads than on one (a2g
+# 60 ms against 47 ms a step), tiles of 2^18 twice as fast (29 ms)
+TILE_ELEMENTS = 1 << 18
+FAST_ELEMENTS = 1 << 16  # up to this many links in all, the one-tile shortcut
 THREADS = max(1, min(2, os.cpu_count() or 1))
 FAST_PATH = True  # one-tile shortcut for a2g and los with interference (tests compare it)
 _POOL: ThreadPoolExecutor | None = None
@@ -355,8 +360,8 @@ def compute_channel(
         FAST_PATH
         and k.model != "disk"
         and k.interference
-        and per_run < TILE_ELEMENTS
-        and R * per_run <= TILE_ELEMENTS
+        and per_run < FAST_ELEMENTS
+        and R * per_run <= FAST_ELEMENTS
     ):
         return _channel_one_tile(user_xy, pos, alive, k, all_alive, user_cols, los_u)
     disk = k.model == "disk"

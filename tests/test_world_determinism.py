@@ -48,6 +48,7 @@ def test_channel_tiling_does_not_change_results(monkeypatch):
     seeds = [9, 8, 7]
     ref, _ = trajectory(seeds, steps=5, episodes=1)
     monkeypatch.setattr(channel, "TILE_ELEMENTS", 16)  # forces user-axis tiles and threads
+    monkeypatch.setattr(channel, "FAST_ELEMENTS", 0)
     tiled, _ = trajectory(seeds, steps=5, episodes=1)
     for a, b in zip(ref, tiled, strict=True):
         for f in ("serving", "sinr", "score", "score_free"):
@@ -136,6 +137,7 @@ def test_channel_batch_equals_single_runs_paper_size(monkeypatch):
     """8 UAVs x 400 users (the distance matrix product per run): a batch of R runs, in one
     tile, in several tiles or on threads, gives each run's numbers bit for bit as alone."""
     rng = np.random.default_rng(11)
+    monkeypatch.setattr(channel, "TILE_ELEMENTS", 1 << 16)  # 27 runs: two tiles
     k = channel.ChannelConstants.from_config(mixed_cfg().channel)
     R, U, N = 27, 8, 400
     user_xy = rng.uniform(0, 1000, (R, N, 2))
