@@ -1,0 +1,62 @@
+"""A fixed seeded run's summary, recorded before the layout work of issue 12, must hold after
+it bit for bit, on both transports: moving code is not allowed to move a single number.
+
+tests/data/golden_up_cmad.json was written by the command below (in-process) at commit
+03b3535, world model v2; the Zenoh run of the same seed gave the very same summary. Only the
+wall-clock keys are left out. Regenerate it only when the model itself changes, and say so.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+GOLDEN = Path(__file__).parent / "data" / "golden_up_cmad.json"
+ARGS = [
+    "up",
+    "--agents",
+    "4",
+    "--method",
+    "cmad",
+    "--steps",
+    "40",
+    "--episodes",
+    "2",
+    "--seed",
+    "7",
+    "--set",
+    "users.0.count=100",
+    "--set",
+    "users.1.count=100",
+    "--set",
+    "ddqn.batch_size=32",
+    "--set",
+    "ddqn.learning_starts=32",
+    "--learn",
+    "--no-log",
+    "--quiet",
+]
+WALL_CLOCK = {"steps_per_second", "wall_s", "transport"}
+
+
+@pytest.mark.parametrize("transport", ["local", "zenoh"])
+def test_seeded_run_summary_is_what_it_was(transport, tmp_path):
+    out = tmp_path / "s.json"
+    cmd = [sys.executable, "-m", "skycell.tools.cli", *ARGS, "--transport", transport]
+    res = subprocess.run(
+        [*cmd, "--summary-json", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    got = json.loads(out.read_text())
+    want = json.loads(GOLDEN.read_text())
+    assert not set(want) & WALL_CLOCK
+    # every key of the in-process summary (Zenoh's adds its own timing and session keys)
+    assert {k: got.get(k) for k in want} == want
