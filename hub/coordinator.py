@@ -246,13 +246,16 @@ class Coordinator:
                 return
             self.start_episode()
             return
-        moves = self.moves()
-        self.info = self.world.step(moves)
+        index, cont = self._actions()
+        if cont:
+            self.info = self.world.step(self._moves(index, cont))
+        else:
+            self.info = self.world.step_discrete(index)
         self.counters.world_steps += 1
         self._publish()
 
-    def moves(self) -> np.ndarray:
-        """Desired displacements (1, U, 3) from the collected actions; missing: hover."""
+    def _actions(self) -> tuple[np.ndarray, dict[int, tuple[float, float, float]]]:
+        """(1, U) discrete action indices (missing: hover) and the continuous moves."""
         index = np.full((1, self.world.U), HOVER, dtype=np.int64)
         cont: dict[int, tuple[float, float, float]] = {}
         for j, act in self.actions.items():
@@ -260,6 +263,10 @@ class Coordinator:
                 cont[j] = act.move
             else:
                 index[0, j] = act.index
+        return index, cont
+
+    def _moves(self, index: np.ndarray, cont: dict[int, tuple[float, float, float]]) -> np.ndarray:
+        """Desired displacements (1, U, 3): the discrete actions', then the continuous ones."""
         moves = np.asarray(World.discrete_moves(index, self.world.cfg), dtype=np.float64)
         for j, mv in cont.items():
             moves[0, j] = mv

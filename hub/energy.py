@@ -46,8 +46,9 @@ class StepEnergy:
         self.dt, self.cfg = dt, cfg
         self.climb = cfg.model == "zeng2019"
         self.mg = cfg.mass_kg * cfg.gravity
-        self._memo: dict[tuple[float, float, float], float] = {}
+        self._memo: dict[bytes, float] = {}
         self._hover = float(self._formula(np.zeros(1), np.zeros(1))[0])
+        self._actions: tuple[np.ndarray, np.ndarray] | None = None
 
     def _level(self, d2: np.ndarray) -> np.ndarray:
         """dt P(sqrt(d2) / dt): the level-flight formula (zeng2019: d2 horizontal)."""
@@ -62,28 +63,44 @@ class StepEnergy:
         return self._level(h2) + self.mg * np.maximum(dz, 0.0)
 
     def __call__(self, moves: np.ndarray, executed: np.ndarray) -> tuple[np.ndarray, float]:
-        """(energy in J, its maximum) for (R, U, 3) moves of which `executed` (R, U) were
-        carried out (the others are hovers: a rejected NaN move too)."""
+        """(energy in J, its maximum) for (R, U, 3) float64 moves of which `executed`
+        (R, U) were carried out (the others are hovers: a rejected NaN move too)."""
         if executed.size > self.SMALL:
             mx, my, mz = moves[..., 0], moves[..., 1], moves[..., 2]
             e = self._formula(
                 np.where(executed, mx * mx + my * my, 0.0), np.where(executed, mz, 0.0)
             )
             return e, float(e.max()) if e.size else 0.0
-        rows = (moves[0] if moves.shape[0] == 1 else moves.reshape(-1, 3)).tolist()
-        oks = executed.ravel().tolist()
-        get = self._memo.get
-        out = [get(tuple(d)) if ok else self._hover for d, ok in zip(rows, oks, strict=True)]
+        # one dict lookup a UAV, keyed by the 24 bytes of its float64 displacement
+        raw = moves.tobytes()
+        get, hover = self._memo.get, self._hover
+        out = [
+            get(raw[24 * i : 24 * i + 24]) if ok else hover
+            for i, ok in enumerate(executed.ravel().tolist())
+        ]
         if None in out:
             for i, e in enumerate(out):
                 if e is None:
-                    out[i] = self._one(tuple(rows[i]))
+                    out[i] = self._one(raw[24 * i : 24 * i + 24])
         arr = np.array(out)
         arr.shape = executed.shape
         return arr, max(out) if out else 0.0
 
-    def _one(self, key: tuple[float, float, float]) -> float:
-        x, y, z = key
+    def discrete(
+        self, index: np.ndarray, executed: np.ndarray, table: np.ndarray
+    ) -> tuple[np.ndarray, float]:
+        """__call__ for moves that are rows `index` of the (7, 3) action table: the energy
+        of each action is computed once, so a step is a gather (the same floats as
+        __call__: the formula's operations are correctly rounded, elementwise)."""
+        per = self._actions
+        if per is None or per[0] is not table:
+            e = self._formula(table[:, 0] * table[:, 0] + table[:, 1] * table[:, 1], table[:, 2])
+            per = self._actions = (table, e)
+        e = np.where(executed, per[1].take(index), self._hover)
+        return e, float(np.maximum.reduce(e, None)) if e.size else 0.0
+
+    def _one(self, key: bytes) -> float:
+        x, y, z = np.frombuffer(key, dtype=np.float64).tolist()
         e = float(self._formula(np.array([x * x + y * y]), np.array([z]))[0])
         if len(self._memo) < self.MEMO_LIMIT:
             self._memo[key] = e

@@ -147,6 +147,14 @@ class World:
     def discrete_moves(index: np.ndarray, cfg: WorldConfig) -> np.ndarray:
         """(R, U, 3) displacements of the 7 actions (SPEC 1.4): 0 +x, 1 -x, 2 +y, 3 -y, 4 +z,
         5 -z, 6 hover."""
+        idx = np.asarray(index)
+        if idx.size and (idx.min() < 0 or idx.max() > 6):
+            raise ValueError("discrete action indices must be 0..6")
+        return World.action_table(cfg)[idx]
+
+    @staticmethod
+    def action_table(cfg: WorldConfig) -> np.ndarray:
+        """The (7, 3) displacements of the discrete actions, one array per (xs, zs)."""
         xs, zs = cfg.uavs.xy_step, cfg.uavs.z_step
         table = _MOVE_TABLES.get((xs, zs))
         if table is None:
@@ -162,10 +170,7 @@ class World:
                 ],
                 dtype=np.float64,
             )
-        idx = np.asarray(index)
-        if idx.size and (idx.min() < 0 or idx.max() > 6):
-            raise ValueError("discrete action indices must be 0..6")
-        return table[idx]
+        return table
 
     # ------------------------------------------------------------------ episode
     def reset(self) -> StepInfo:
@@ -245,13 +250,22 @@ class World:
         return self._observe(info.energy, info.executed, info.died, accumulate=False)
 
     # ------------------------------------------------------------------ step
+    def step_discrete(self, index: np.ndarray) -> StepInfo:
+        """step(discrete_moves(index)), the same result bit for bit, with each action's
+        energy looked up instead of computed (the DDQN swarm's and the evaluator's path)."""
+        idx = np.asarray(index)
+        return self._step(World.discrete_moves(idx, self.cfg), idx)
+
     def step(self, moves: np.ndarray) -> StepInfo:
+        """Advance every run by one step; `moves` (R, U, 3) the desired displacements."""
+        return self._step(np.asarray(moves, dtype=np.float64), None)
+
+    def _step(self, moves: np.ndarray, index: np.ndarray | None) -> StepInfo:
         if self.info is None:
             raise RuntimeError("call reset() before step()")
         cfg, prof = self.cfg, self.profile
         if prof:
             t0 = time.perf_counter()
-        moves = np.asarray(moves, dtype=np.float64)
         new_pos, executed, _ = resolve_moves_n2(
             self.pos, moves, self.alive, cfg, self._all_alive, self._min_separation, self._limits
         )
@@ -260,7 +274,10 @@ class World:
             t1 = time.perf_counter()
         # the executed displacement is the move when executed, else 0 (where, not a product:
         # a rejected NaN move is a hover too)
-        energy, emax = self._step_energy(moves, executed)
+        if index is None:
+            energy, emax = self._step_energy(moves, executed)
+        else:
+            energy, emax = self._step_energy.discrete(index, executed, World.action_table(cfg))
         if not self._all_alive:
             energy = np.where(self.alive, energy, 0.0)
         used = self.energy_used = self.energy_used + energy

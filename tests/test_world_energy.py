@@ -147,3 +147,32 @@ def test_rejected_nan_or_huge_move_costs_a_hover():
     s = w.episode_summary()
     assert np.isfinite(s["total_energy_j"]).all()
     assert s["total_energy_j"][0] == pytest.approx(3 * 168.48, abs=0.03)
+
+
+def test_step_discrete_equals_step_of_the_same_moves_bit_for_bit():
+    """The swarm's discrete path looks each action's energy up; the general path computes it
+    (memoised per displacement, or vectorised for big batches): the same floats."""
+    from skycell.hub import energy
+
+    cfg = small_cfg(uavs=6, users=30, mobility="gmm")
+    cfg.uavs.battery_mah = 150.0  # 12 kJ: some die on the way, and dead UAVs spend nothing
+    rng = np.random.default_rng(3)
+    for seeds in ([4], [4, 5, 6]):
+        a, b = World(cfg, seeds), World(cfg, seeds)
+        a.reset(), b.reset()
+        for _ in range(60):
+            index = rng.integers(0, 7, (len(seeds), 6))
+            x = a.step_discrete(index)
+            y = b.step(World.discrete_moves(index, cfg))
+            for f in ("energy", "energy_used", "pos", "executed", "alive", "sinr"):
+                np.testing.assert_array_equal(getattr(x, f), getattr(y, f), err_msg=f)
+        assert x.died.any() or not x.alive.all()
+    # and the vectorised path of big batches gives the memo's floats
+    se = energy.StepEnergy(1.0, cfg.energy)
+    table = World.action_table(cfg)
+    index = rng.integers(0, 7, (20, 6))
+    executed = rng.random((20, 6)) < 0.8
+    big = se(table[index], executed)[0]  # 120 > SMALL: vectorised
+    np.testing.assert_array_equal(big, se.discrete(index, executed, table)[0])
+    small = np.concatenate([se(table[index[r : r + 1]], executed[r : r + 1])[0] for r in range(20)])
+    np.testing.assert_array_equal(big, small)

@@ -33,8 +33,10 @@ def _cfg(uavs: int = 8, users: int = 400, model: str = "a2g") -> WorldConfig:
 
 
 def _actions(R: int, U: int, cfg: WorldConfig, n: int = 16) -> list[np.ndarray]:
+    """n sets of (R, U) random discrete action indices, for World.step_discrete (the path of
+    the swarm's DDQN agents and the PettingZoo adapter)."""
     rng = np.random.default_rng(0)
-    return [World.discrete_moves(rng.integers(0, 7, (R, U)), cfg) for _ in range(n)]
+    return [rng.integers(0, 7, (R, U)) for _ in range(n)]
 
 
 SINGLE_TARGET_S = 150e-6  # one run, 8 UAVs x 400 users: a whole World.step
@@ -53,10 +55,10 @@ def _time_steps(
 
     def episode() -> float:
         world.reset()
-        world.step(acts[0])
+        world.step_discrete(acts[0])
         t0 = time.perf_counter()
         for t in range(steps):
-            world.step(acts[t % len(acts)])
+            world.step_discrete(acts[t % len(acts)])
         return (time.perf_counter() - t0) / steps
 
     world.profile = False
@@ -65,11 +67,11 @@ def _time_steps(
         return float(np.median(per))
     world.profile = True
     world.reset()
-    world.step(acts[0])
+    world.step_discrete(acts[0])
     for k in world.timings:
         world.timings[k] = 0.0
     for t in range(steps):
-        world.step(acts[t % len(acts)])
+        world.step_discrete(acts[t % len(acts)])
     world.profile = False
     for k in world.timings:
         world.timings[k] /= steps
@@ -101,7 +103,7 @@ def scale_point(uavs: int, users: int, steps: int) -> tuple[float, float]:
     tracemalloc.start()
     w2 = World(cfg, [7])
     w2.reset()
-    w2.step(_actions(1, uavs, cfg, 1)[0])
+    w2.step_discrete(_actions(1, uavs, cfg, 1)[0])
     peak = tracemalloc.get_traced_memory()[1] / 2**20
     tracemalloc.stop()
     return dt, peak

@@ -74,7 +74,7 @@ class SkycellParallelEnv(ParallelEnv):
         for name, a in actions.items():
             j = self.possible_agents.index(name)
             index[0, j] = int(a)
-        info = self.world.step(World.discrete_moves(index, self.cfg))
+        info = self.world.step_discrete(index)
         self.info = info
         cur = self._snapshots(info)
         obs_all = self._observations(info)
