@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 from _world_helpers import mixed_cfg
 
 from skycell.hub import channel
@@ -133,12 +134,24 @@ def test_fast_channel_equals_tiled_channel_all_models(monkeypatch):
                         np.testing.assert_array_equal(x, y, err_msg=f.name)
 
 
-def test_channel_batch_equals_single_runs_paper_size(monkeypatch):
+@pytest.mark.parametrize(
+    ("model", "environment", "interference"),
+    [
+        ("a2g", "urban", True),
+        ("a2g", "highrise-urban", True),
+        ("a2g", "suburban", False),
+        ("los", "urban", True),
+        ("disk", "urban", True),
+    ],
+)
+def test_channel_batch_equals_single_runs_paper_size(monkeypatch, model, environment, interference):
     """8 UAVs x 400 users (the distance matrix product per run): a batch of R runs, in one
     tile, in several tiles or on threads, gives each run's numbers bit for bit as alone."""
     rng = np.random.default_rng(11)
     monkeypatch.setattr(channel, "TILE_ELEMENTS", 1 << 16)  # 27 runs: two tiles
-    k = channel.ChannelConstants.from_config(mixed_cfg().channel)
+    cfg = mixed_cfg().channel
+    cfg.model, cfg.environment, cfg.interference = model, environment, interference
+    k = channel.ChannelConstants.from_config(cfg)
     R, U, N = 27, 8, 400
     user_xy = rng.uniform(0, 1000, (R, N, 2))
     pos = np.concatenate([rng.uniform(0, 1000, (R, U, 2)), rng.uniform(50, 300, (R, U, 1))], 2)
