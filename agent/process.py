@@ -28,13 +28,13 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from skycell.hub.process import add_zenoh_args, fast_exit, hub_key, report_key
 from skycell.protocol import keys as K
 from skycell.protocol.codec import encode
 from skycell.protocol.errors import RejectLog
 from skycell.protocol.messages import End, Join, Leave, Welcome
 from skycell.protocol.reports import REPORT_EVERY_S, REPORT_EVERY_STEPS, encode_report
 from skycell.protocol.zenoh_bus import ZenohBus, zenoh_config
-from skycell.tools.hub_process import add_zenoh_args, fast_exit, hub_key, report_key
 
 log = logging.getLogger("skycell.agent")
 

@@ -18,8 +18,8 @@ from skycell.protocol.config import ConfigError
 # whose `func(args) -> int` runs the command. Imports stay inside the command functions so
 # `skycell --help` starts fast.
 PLUGIN_COMMANDS: list[str] = [
-    "skycell.tools.hub_process",
-    "skycell.tools.agent_process",
+    "skycell.hub.process",
+    "skycell.agent.process",
     "skycell.tools.replay",
     "skycell.tools.overhead",
     "skycell.tools.experiment",

@@ -16,13 +16,13 @@ import time
 from pathlib import Path
 
 SECTIONS = {
-    "world": "skycell.tools.bench_world",
-    "learn": "skycell.tools.bench_learn",
-    "eval": "skycell.tools.bench_eval",
-    "swarm": "skycell.tools.bench_swarm",
-    "record": "skycell.tools.bench_record",
+    "world": "skycell.tools.bench.world",
+    "learn": "skycell.tools.bench.learn",
+    "eval": "skycell.tools.bench.eval",
+    "swarm": "skycell.tools.bench.swarm",
+    "record": "skycell.tools.bench.record",
 }
-OUT = Path(__file__).resolve().parents[1] / "docs" / "BENCHMARKS.md"
+OUT = Path(__file__).resolve().parents[2] / "docs" / "BENCHMARKS.md"
 
 
 def machine() -> str:
@@ -80,7 +80,3 @@ def main(argv: list[str] | None = None) -> int:
     Path(args.out).write_text("\n".join(parts))
     print(f"bench: wrote {args.out}")
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))

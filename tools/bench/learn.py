@@ -1,7 +1,7 @@
 """Learner throughput: is skycell's DDQN update as fast as bare torch, and what does batching
-all agents buy? Prints a Markdown section (also returned by `run`, for tools/bench.py).
+all agents buy? Prints a Markdown section (also returned by `run`, for tools/bench/__init__.py).
 
-Run: `python -m skycell.tools.bench_learn [--quick] [--cuda]`. Measured side by side in one
+Run: `python -m skycell.tools.bench.learn [--quick] [--cuda]`. Measured side by side in one
 process, interleaved rounds, median of rounds, one torch thread (the agents' setting):
 1. `DDQN.update` at batch 1024 (23-128-64-7, RMSprop, Double-DQN target) vs a bare torch loop
    written inline doing the same math on the same minibatch;

@@ -11,7 +11,7 @@
 2. File size per step, read-back time and replay conversion (`skycell replay --save`) of a
    1500-step, 8-UAV, 400-user episode.
 
-    python -m skycell.tools.bench_record [--quick] [--reps N] [--steps N]
+    python -m skycell.tools.bench.record [--quick] [--reps N] [--steps N]
         [--baseline OLD_recorder.py]    # also run another Recorder, side by side
 
 `--baseline` loads a Recorder class from a file (`git show HEAD:hub/recorder.py > old.py`)

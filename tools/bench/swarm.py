@@ -8,7 +8,7 @@ its Zenoh threads), so the next bottleneck is visible; the in-process swarm with
 policy; the same with learning on (batch 1024, timed over an episode during which every step
 learns); memory per agent process.
 
-    python -m skycell.tools.bench_swarm [--quick] [--repeats N]
+    python -m skycell.tools.bench.swarm [--quick] [--repeats N]
 """
 
 from __future__ import annotations

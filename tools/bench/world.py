@@ -1,7 +1,7 @@
 """Benchmark of the hub's world: single-run step time, batched throughput, scaling.
 
 `run(quick)` returns a Markdown section (the project's bench report collects it);
-`python -m skycell.tools.bench_world [--quick]` prints it. Timings are wall-clock on whatever
+`python -m skycell.tools.bench.world [--quick]` prints it. Timings are wall-clock on whatever
 machine runs it; other load on the machine shows up in them.
 """
 
