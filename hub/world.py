@@ -86,12 +86,10 @@ class World:
         self,
         cfg: WorldConfig,
         seeds: Sequence[int],
-        device: str = "cpu",
         base_dir: str | Path | None = None,
     ):
-        # The world is numpy on the CPU whatever `device` says (numpy measured faster than
+        # The world is numpy on the CPU, with no device to choose (numpy measured faster than
         # torch here, see hub/channel.py); a GPU learner converts the arrays it needs.
-        del device
         cfg.validate()
         for g in cfg.users:
             g.validate()
@@ -101,7 +99,6 @@ class World:
             raise ValueError("seeds must name at least one run")
         self.R, self.U, self.N = len(self.seeds), cfg.uavs.count, cfg.n_users
         self.K = cfg.comms.max_neighbours
-        self.device = "cpu"
         self.base_dir = Path(base_dir) if base_dir is not None else None
         self.rng = RunRNG(self.seeds)
         self.consts = ch.ChannelConstants.from_config(cfg.channel)

@@ -32,7 +32,6 @@ from typing import Any
 
 import msgpack
 
-from .errors import ProtocolError
 from .keys import SESSION_RE
 from .messages import (
     SCHEMA_VERSION,
@@ -44,6 +43,7 @@ from .messages import (
     Telemetry,
     Welcome,
 )
+from .protocol_error import ProtocolError
 
 __all__ = [
     "SCHEMA_VERSION",

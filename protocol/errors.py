@@ -14,36 +14,12 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from .codec import decode
+from .protocol_error import ProtocolError
+
+__all__ = ["ProtocolError", "RejectLog"]
+
 log = logging.getLogger("skycell.protocol")
-
-_MISSING: Any = object()
-
-
-class ProtocolError(ValueError):
-    """A message refused by the codec.
-
-    ``kind`` is the message type name (``"message"`` when the bytes never got as far as a known
-    type), ``field`` the offending field, ``detail`` what was wrong and what is allowed.
-    ``reason`` is a short machine-readable category (``malformed``, ``not_array``,
-    ``unknown_tag``, ``version``, ``arity``, ``type``, ``nonfinite``, ``range``,
-    ``unknown_agent``, ``action``, ``unexpected``) so rejections can be counted by cause.
-    """
-
-    def __init__(
-        self,
-        kind: str,
-        field: str,
-        detail: str,
-        *,
-        reason: str = "invalid",
-        value: Any = _MISSING,
-    ) -> None:
-        self.kind = kind
-        self.field = field
-        self.detail = detail
-        self.reason = reason
-        self.value = None if value is _MISSING else value
-        super().__init__(f"{kind}.{field}: {detail}")
 
 
 class RejectLog:
@@ -95,8 +71,6 @@ class RejectLog:
 
     def safe_decode(self, data: bytes, *, source: str | None = None, **kw: Any) -> Any | None:
         """`codec.decode` that counts and returns ``None`` instead of raising ProtocolError."""
-        from .codec import decode  # late: codec imports this module
-
         try:
             return decode(data, **kw)
         except ProtocolError as err:

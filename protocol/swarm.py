@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
 from skycell.protocol.config import check
 
 
 @dataclass
 class SwarmConfig:
-    """Deadlines and transport settings of DESIGN.md's step.
+    """How long each phase of the lockstep step may wait, and the key prefix (docs/ZENOH.md).
 
     A deadline bounds how long a frozen or dead peer can hold a step up: a late action makes
     the UAV hover (counted), late telemetry is padded as a missing neighbour (counted). The
@@ -22,7 +21,6 @@ class SwarmConfig:
     join_timeout_s: float = 60.0
     lease_s: float = 1.0
     key_prefix: str = "sc"
-    transport: Literal["zenoh", "local"] = "zenoh"
 
     def validate(self) -> None:
         check(self.action_deadline_s > 0, "action_deadline_s", self.action_deadline_s, "> 0 s")

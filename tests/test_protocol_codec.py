@@ -476,21 +476,26 @@ def test_property_fast_path_agrees_with_field_checkers(msg, data):
         assert slow is not None and fast == slow
 
 
-def test_timing_report(capsys):
-    n = 20000
+def test_a_valid_message_costs_microseconds_not_tens():
+    """codec.py promises a few microseconds a message, because its per-type field tables and
+    generated checks are built once at import; that is what lets one hub take 10^4 messages
+    a second. Measured here: about 1 us to encode, 2-5 us to decode (the per-field checkers
+    alone, 4-9 us). The bound leaves room for a loaded machine and still fails if the tables
+    were rebuilt per message (about 1 ms) or a check grew a hundredfold."""
+    n = 2000
     for msg in (TEL_CMAD, OBS):
         data = encode(msg)
-        t0 = time.perf_counter()
-        for _ in range(n):
-            encode(msg)
-        t1 = time.perf_counter()
-        for _ in range(n):
-            decode(data)
-        t2 = time.perf_counter()
-        with capsys.disabled():
-            print(
-                f"\n{type(msg).__name__}: {len(data)} B, encode {1e6 * (t1 - t0) / n:.2f} us, "
-                f"decode {1e6 * (t2 - t1) / n:.2f} us"
-            )
-    with capsys.disabled():
-        print(f"CMAD telemetry {encoded_size(TEL_CMAD)} B, MADDPG {encoded_size(TEL_MADDPG)} B")
+        best_enc = best_dec = math.inf
+        for _ in range(5):  # best of 5: a scheduler hiccup must not fail the test
+            t0 = time.perf_counter()
+            for _ in range(n):
+                encode(msg)
+            t1 = time.perf_counter()
+            for _ in range(n):
+                decode(data)
+            t2 = time.perf_counter()
+            best_enc = min(best_enc, (t1 - t0) / n)
+            best_dec = min(best_dec, (t2 - t1) / n)
+        name = type(msg).__name__
+        assert best_enc < 40e-6, f"{name}: encode {best_enc * 1e6:.1f} us"
+        assert best_dec < 40e-6, f"{name}: decode {best_dec * 1e6:.1f} us"

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from skycell.protocol.config import ConfigError
+from skycell.protocol.config import ConfigError, to_mapping
 from skycell.tools import scenario as sc
 
 SHARED_CSV = Path(__file__).resolve().parents[2] / "shared" / "data" / "drumcondra_bins_126.csv"
@@ -158,3 +158,120 @@ def test_sample_los_with_another_model_is_refused():
     with pytest.raises(ConfigError) as e:
         sc.load("paper-gmm", ["channel.model=disk", "channel.sample_los=true"])
     assert "world.channel.sample_los" in str(e.value) and "'a2g'" in str(e.value)
+
+
+# ------------------------------------------------------------------ derived fields
+
+DERIVED_SETTINGS = [
+    # (what a user might write, the field refused, what the message says sets it)
+    ("state.width=500", "agent.state.width", "world.area.width"),
+    ("state.height=500", "agent.state.height", "world.area.height"),
+    ("state.h_min=10", "agent.state.h_min", "world.area.h_min"),
+    ("state.h_max=400", "agent.state.h_max", "world.area.h_max"),
+    ("state.range_m=300", "agent.state.range_m", "world.comms.range_m"),
+    ("state.max_neighbours=3", "agent.state.max_neighbours", "world.comms.max_neighbours"),
+    ("agent.state.e_ref=200", "agent.state.e_ref", "world.energy"),
+    ("ddqn.episodes=3", "agent.ddqn.episodes", "derived from episodes"),
+    ("maddpg.episodes=3", "agent.maddpg.episodes", "derived from episodes"),
+    ("maddpg.altitude=150", "agent.maddpg.altitude", "world.uavs.initial_altitude"),
+    ("maddpg.max_distance=5", "agent.maddpg.max_distance", "world.uavs.xy_step"),
+    ("agent.maddpg={altitude=150, tau=0.1}", "agent.maddpg.altitude", "initial_altitude"),
+]
+
+
+def test_every_derived_field_is_listed_with_what_sets_it():
+    # derive() writes exactly the fields DERIVED names: change a source, see which move
+    base = sc.load("paper-gmm")
+    moved = sc.load(
+        "paper-gmm",
+        ["area.width=900", "area.height=800", "area.h_min=60", "area.h_max=250",
+         "comms.range_m=400", "comms.max_neighbours=4", "energy.mass_kg=8",
+         "uavs.initial_altitude=120", "uavs.xy_step=15", "episodes=9"],
+    )  # fmt: skip
+    a, b = to_mapping(base.agent), to_mapping(moved.agent)
+    changed = {f"agent.{sec}.{k}" for sec in a for k in a[sec] if a[sec][k] != b[sec][k]}
+    assert changed == set(sc.DERIVED)
+
+
+@pytest.mark.parametrize(("override", "field", "origin"), DERIVED_SETTINGS)
+def test_setting_a_derived_field_is_refused_naming_what_sets_it(override, field, origin):
+    with pytest.raises(ConfigError) as e:
+        sc.load("paper-gmm", [override])
+    msg = str(e.value)
+    assert e.value.field == field and origin in msg and "instead" in msg
+    assert e.value.source == "--set"
+
+
+def test_a_file_that_sets_a_derived_field_is_refused_by_name(tmp_path):
+    f = tmp_path / "mine.toml"
+    f.write_text("episodes = 10\n[agent.state]\ne_ref = 200.0\n[agent.ddqn]\nlr = 3e-4\n")
+    with pytest.raises(ConfigError) as e:
+        sc.load(str(f))
+    msg = str(e.value)
+    assert "mine.toml" in msg and "agent.state.e_ref = 200.0" in msg
+    assert "world.energy" in msg and "world.uavs.z_step" in msg
+    # the learner's own fields stay settable from a file
+    f.write_text("episodes = 10\n[agent.ddqn]\nlr = 3e-4\n")
+    s = sc.load(str(f))
+    assert s.agent.ddqn.lr == pytest.approx(3e-4) and s.agent.ddqn.episodes == 10
+
+
+def test_to_dict_leaves_the_derived_fields_out_and_load_derives_them_again():
+    s = sc.load("paper-gmm", ["uavs.count=4", "episodes=7", "energy.model=paper-eq5"])
+    d = s.to_dict()
+    for dotted in sc.DERIVED:
+        node = d
+        *parents, last = dotted.split(".")
+        for p in parents:
+            node = node[p]
+        assert last not in node, dotted
+    again = sc.load(data=d)
+    assert again == s and again.agent.state.e_ref == pytest.approx(598.72, abs=0.01)
+    assert again.agent.ddqn.episodes == 7
+
+
+def _as_older_versions_wrote_it(s: sc.Scenario) -> dict:
+    """A scenario mapping with every field, derived ones included (what checkpoints and
+    `hub --scenario-json` held before to_dict left them out)."""
+    d = to_mapping(s)
+    d.pop("source")
+    d["swarm"]["transport"] = "zenoh"
+    return d
+
+
+def test_a_mapping_carrying_the_derived_values_it_implies_still_loads():
+    s = sc.load("paper-rwp", ["uavs.count=5", "episodes=12"])
+    old = _as_older_versions_wrote_it(s)
+    assert old["agent"]["state"]["e_ref"] == s.agent.state.e_ref
+    assert sc.load(data=old) == s
+    # overrides of what derived them apply on top, as they do for a checkpoint's scenario
+    shorter = sc.load(data=old, overrides=["episodes=3", "uavs.initial_altitude=150"])
+    assert shorter.agent.ddqn.episodes == shorter.agent.maddpg.episodes == 3
+    assert shorter.agent.maddpg.altitude == 150.0
+
+
+@pytest.mark.parametrize(
+    ("path", "value"),
+    [(("state", "e_ref"), 176.35), (("ddqn", "episodes"), 99), (("maddpg", "altitude"), 50.0)],
+)
+def test_a_mapping_carrying_a_derived_value_that_differs_is_refused(path, value):
+    s = sc.load("paper-gmm")
+    old = _as_older_versions_wrote_it(s)
+    old["agent"][path[0]][path[1]] = value
+    with pytest.raises(ConfigError) as e:
+        sc.load(data=old)
+    field = f"agent.{path[0]}.{path[1]}"
+    expected = to_mapping(s.agent)[path[0]][path[1]]
+    assert e.value.field == field and e.value.value == value
+    assert f"gives {expected!r}" in str(e.value) and "instead" in str(e.value)
+
+
+def test_swarm_transport_is_gone_from_files_and_tolerated_in_old_mappings(tmp_path):
+    f = tmp_path / "t.toml"
+    f.write_text('[swarm]\ntransport = "local"\n')
+    with pytest.raises(ConfigError) as e:
+        sc.load(str(f))
+    assert e.value.field == "swarm.transport" and "unknown key" in str(e.value)
+    with pytest.raises(ConfigError):
+        sc.load("paper-gmm", ["swarm.transport=local"])
+    assert "transport" not in sc.load("paper-gmm").to_dict()["swarm"]

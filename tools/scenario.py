@@ -6,8 +6,14 @@ their `world.` prefix (`--set uavs.count=12`), the learners' without `agent.`
 (`--set ddqn.lr=3e-4`). Unknown keys and ill-typed values are errors naming the field, the
 value and what is allowed (protocol/config.py).
 
-The agent's state normalisers (area, altitude band, range, e_ref) are derived here from the
-world, once: agent/ knows no physics, so the numbers reach it as configuration.
+The agent's state normalisers (area, altitude band, range, e_ref) and the learners' schedule
+and MADDPG's flight limits are derived here from the world and the episode count
+(`DERIVED`): agent/ knows no physics, so the numbers reach it as configuration. Those fields
+have one source, so a file or `--set` that sets one is refused, naming what sets it, rather
+than silently overwritten. `Scenario.to_dict()` leaves them out and every load derives them
+again: an agent process, a checkpoint or `hub --scenario-json` rebuilds them from the world it
+is given. A mapping written before to_dict left them out (older checkpoints) still loads when
+the values it carries are the ones derived from it; a value that differs is refused.
 """
 
 from __future__ import annotations
@@ -39,6 +45,22 @@ Method = Literal["cmad", "mad", "maddpg", "random", "hover"]
 _WORLD_KEYS = {f.name for f in dataclasses.fields(WorldConfig)}
 _AGENT_KEYS = {f.name for f in dataclasses.fields(AgentConfig)}
 
+# Fields of the agent config that `derive` computes, and what a user sets instead.
+_E_REF = "world.dt, world.energy, world.uavs.xy_step and world.uavs.z_step"
+DERIVED: dict[str, str] = {
+    "agent.state.width": "world.area.width",
+    "agent.state.height": "world.area.height",
+    "agent.state.h_min": "world.area.h_min",
+    "agent.state.h_max": "world.area.h_max",
+    "agent.state.range_m": "world.comms.range_m",
+    "agent.state.max_neighbours": "world.comms.max_neighbours",
+    "agent.state.e_ref": _E_REF,
+    "agent.ddqn.episodes": "episodes",
+    "agent.maddpg.episodes": "episodes",
+    "agent.maddpg.altitude": "world.uavs.initial_altitude",
+    "agent.maddpg.max_distance": "world.uavs.xy_step",
+}
+
 
 @dataclass
 class Scenario:
@@ -59,8 +81,12 @@ class Scenario:
         check(self.episodes >= 1, "episodes", self.episodes, "must be >= 1")
 
     def to_dict(self) -> dict[str, Any]:
+        """The scenario as a plain mapping that `load(data=...)` reads back to an equal
+        Scenario; the derived fields are left out (the loader derives them again)."""
         data = to_mapping(self)
         data.pop("source", None)
+        for dotted in DERIVED:
+            _pop(data, dotted.split("."))
         return data
 
 
@@ -109,11 +135,15 @@ def load(
                 data = tomllib.loads(path.read_text())
             except tomllib.TOMLDecodeError as exc:
                 raise ConfigError("<file>", source, f"is not valid TOML: {exc}") from None
+        _refuse_derived(data, source)
     else:
         data = _deep_copy(data)
+        _check_carried_derived(data, "<mapping>")
     for text in overrides:
         keys, value = parse_override(text)
-        apply_override(data, _qualify(keys), value)
+        keys = _qualify(keys)
+        _refuse_derived(_nest(keys, value), "--set")
+        apply_override(data, keys, value)
     if csv is not None:
         groups = data.setdefault("world", {}).get("users", [])
         hits = [g for g in groups if g.get("placement") == "csv"]
@@ -132,7 +162,8 @@ def load(
 
 
 def derive(scenario: Scenario) -> None:
-    """Fill the fields of the agent config that follow from the world (SPEC 3 normalisers)."""
+    """Fill the fields of the agent config that follow from the world and the episode count
+    (`DERIVED`; the state's normalisers: docs/MODEL.md, State and reward)."""
     import numpy as np
 
     from skycell.hub.energy import StepEnergy
@@ -143,8 +174,8 @@ def derive(scenario: Scenario) -> None:
     st.h_min, st.h_max = w.area.h_min, w.area.h_max
     st.range_m = w.comms.range_m
     st.max_neighbours = w.comms.max_neighbours
-    # e_ref: the largest energy one of the 7 moves can cost in a step (SPEC 3 v2; with
-    # zeng2019 a 10 m climb, dt P(0) + m g zs = 1738.1 J)
+    # e_ref: the largest energy one of the 7 moves can cost in a step (docs/MODEL.md, State
+    # and reward; with zeng2019 a 10 m climb, dt P(0) + m g zs = 1738.1 J)
     xs, zs = w.uavs.xy_step, w.uavs.z_step
     moves = [(xs, 0, 0), (0, xs, 0), (0, 0, zs), (0, 0, -zs), (0, 0, 0)]
     st.e_ref = StepEnergy(w.dt, w.energy).largest(np.array(moves, dtype=np.float64))
@@ -152,6 +183,72 @@ def derive(scenario: Scenario) -> None:
     scenario.agent.maddpg.episodes = scenario.episodes
     scenario.agent.maddpg.altitude = w.uavs.initial_altitude
     scenario.agent.maddpg.max_distance = w.uavs.xy_step
+
+
+# Keys older versions wrote into every scenario mapping (and so into checkpoints) that no
+# longer exist; they never did anything, so a mapping that carries one still loads. A file
+# that sets one is refused as an unknown key like any other.
+_RETIRED = ("swarm.transport",)
+
+
+def _lookup(data: Any, path: list[str]) -> tuple[bool, Any]:
+    node = data
+    for part in path:
+        if not isinstance(node, dict) or part not in node:
+            return False, None
+        node = node[part]
+    return True, node
+
+
+def _pop(data: Any, path: list[str]) -> None:
+    found, parent = _lookup(data, path[:-1])
+    if found and isinstance(parent, dict):
+        parent.pop(path[-1], None)
+
+
+def _nest(path: list[str], value: Any) -> dict[str, Any]:
+    """`--set a.b.c=v` as the mapping {"a": {"b": {"c": v}}} a file would hold."""
+    for part in reversed(path):
+        value = {part: value}
+    return value
+
+
+def _derived_error(dotted: str, value: Any, source: str, extra: str = "") -> ConfigError:
+    origin = DERIVED[dotted]
+    those = "those" if " and " in origin else "that"
+    return ConfigError(
+        dotted, value, f"is derived from {origin}{extra}; set {those} instead", source
+    )
+
+
+def _refuse_derived(data: dict[str, Any], source: str) -> None:
+    """A file or `--set` may not set a derived field: derive() would overwrite it."""
+    for dotted in DERIVED:
+        found, value = _lookup(data, dotted.split("."))
+        if found:
+            raise _derived_error(dotted, value, source)
+
+
+def _check_carried_derived(data: dict[str, Any], source: str) -> None:
+    """Accept and drop the derived values a mapping carries (one written before to_dict left
+    them out) when they are what derive() makes of that mapping; refuse one that differs,
+    since the mapping's world and its agent config then disagree."""
+    for dotted in _RETIRED:
+        _pop(data, dotted.split("."))
+    carried = {}
+    for dotted in DERIVED:
+        found, value = _lookup(data, dotted.split("."))
+        if found:
+            carried[dotted] = value
+            _pop(data, dotted.split("."))
+    if not carried:
+        return
+    scenario = from_mapping(Scenario, data, source=source)
+    derive(scenario)
+    for dotted, value in carried.items():
+        _, expected = _lookup({"agent": to_mapping(scenario.agent)}, dotted.split("."))
+        if value != expected:
+            raise _derived_error(dotted, value, source, f" (which gives {expected!r} here)")
 
 
 def _deep_copy(data: Any) -> Any:
