@@ -6,7 +6,7 @@ state, counters (env steps, gradient steps, episode, epsilon / noise) and RNG st
 the replay buffer (10,000 transitions x 8 agents would dwarf the weights, and evaluation
 never needs it). Alongside: method, state size, number of agents, the agent's seed, the
 learners' hyperparameters, the scenario and the command line that trained it, and the world
-model's fingerprint (the SPEC version, channel and energy models it was trained on; a plain
+model's fingerprint (the model version, channel and energy models it was trained on; a plain
 dict the scenario loader computes, so `agent/` never imports the hub), so a checkpoint
 explains itself and a mismatched one is refused with the reason.
 """

@@ -1,9 +1,11 @@
-"""The learners' configuration: every default of SPEC.md sections 3 and 4, in one place.
+"""The learners' configuration: every default of docs/MODEL.md's Learners, in one place.
 
 Plain dataclasses, filled strictly from a scenario file by `skycell.protocol.config.from_mapping`
 (unknown keys and out-of-range values are errors naming the field). The agent knows no physics:
 the few world quantities its state needs (area, altitude band, range, e_ref) are copied here by
-the scenario loader from the world configuration, so `agent/` never imports `skycell.hub`.
+the scenario loader from the world configuration, so `agent/` never imports `skycell.hub`. Those
+copies, the learners' episode counts and MADDPG's altitude and step are derived
+(`tools/scenario.py`, `DERIVED`): a scenario file or `--set` that sets one is refused.
 """
 
 from __future__ import annotations
@@ -16,9 +18,11 @@ from skycell.protocol.config import ConfigError, check
 
 @dataclass
 class StateConfig:
-    """What the state builders scale by (SPEC 3). `e_ref`, the largest energy one move can
-    cost in a step: 1738.08 J, a 10 m climb under zeng2019 with dt = 1 s (dt P(0) + m g zs);
-    the scenario loader recomputes it from the world."""
+    """What the state builders scale by (docs/MODEL.md, State and reward). `e_ref`, the largest
+    energy one move can cost in a step: 1738.08 J, a 10 m climb under zeng2019 with dt = 1 s
+    (dt P(0) + m g zs). Every field is derived from the world by the scenario loader; the
+    defaults here are what it derives for the paper's world, for code that builds a config
+    without a scenario."""
 
     width: float = 1000.0
     height: float = 1000.0
@@ -66,7 +70,7 @@ def _check_hidden(name: str, hidden: tuple[int, ...]) -> None:
 
 @dataclass
 class DDQNConfig:
-    """Paper Table 3 and SPEC 4.1. `learning_starts` must hold at least one minibatch: the
+    """Paper Table 3 (docs/MODEL.md, DDQN). `learning_starts` must hold at least one minibatch: the
     paper learns "once the buffer holds one minibatch", never on a partial one."""
 
     hidden: tuple[int, ...] = (128, 64)
@@ -106,8 +110,8 @@ class DDQNConfig:
 
 @dataclass
 class MADDPGConfig:
-    """SPEC 4.3 (Liu et al. 2020 as the paper uses it). Exploration noise is Gaussian in the
-    actor's tanh space ([-1, 1] per action dimension), its std falling linearly from
+    """docs/MODEL.md, MADDPG (Liu et al. 2020 as the paper uses it). Exploration noise is Gaussian
+    in the actor's tanh space ([-1, 1] per action dimension), its std falling linearly from
     `noise_start` at the first training episode to `noise_end` at the last."""
 
     altitude: float = 100.0

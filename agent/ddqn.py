@@ -1,4 +1,4 @@
-"""Double DQN for one UAV (paper Sec. IV-C, Alg. 1, Table 3; SPEC 4.1), top to bottom.
+"""Double DQN for one UAV (paper Sec. IV-C, Alg. 1, Table 3; docs/MODEL.md, DDQN), top to bottom.
 
 The learner is observation-agnostic: it takes state vectors and scalar rewards; building them
 from messages is `state.py` and `reward.py`, wiring them per method is `methods.py`.

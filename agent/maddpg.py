@@ -1,4 +1,4 @@
-"""MADDPG for one UAV, decentralised execution *and* decentralised training (SPEC 4.3).
+"""MADDPG for one UAV, decentralised execution *and* decentralised training (docs/MODEL.md, MADDPG).
 
 Liu et al. 2020 as the CMAD-DDQN paper uses it: fixed altitude, 2D continuous action
 (heading in [0, 2 pi), distance in [0, max_distance]), an actor per agent on its own

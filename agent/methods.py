@@ -66,7 +66,7 @@ class DdqnPolicy(Policy):
         raise NotImplementedError
 
     def telemetry(self, obs: Observation) -> Telemetry | None:
-        """A dead UAV transmits nothing (SPEC 1.1)."""
+        """A dead UAV transmits nothing (docs/MODEL.md, Channel)."""
         return super().telemetry(obs) if obs.alive else None
 
     def build_state(self, obs: Observation, inbox: Mapping[int, Telemetry]) -> np.ndarray:
@@ -151,8 +151,8 @@ class MadPolicy(DdqnPolicy):
 
 
 class MaddpgPolicy(Policy):
-    """MADDPG (SPEC 4.3): telemetry to every other UAV, transitions stored one step late
-    because the critic's target needs the others' next actions (see maddpg.py)."""
+    """MADDPG (docs/MODEL.md, MADDPG): telemetry to every other UAV, transitions stored one step
+    late because the critic's target needs the others' next actions (see maddpg.py)."""
 
     method: ClassVar[str] = "maddpg"
     sends = "all"
@@ -176,7 +176,7 @@ class MaddpgPolicy(Policy):
 
     def telemetry(self, obs: Observation) -> Telemetry | None:
         if not obs.alive:
-            return None  # a dead UAV transmits nothing (SPEC 1.1)
+            return None  # a dead UAV transmits nothing
         return self.own_telemetry(
             obs,
             last_action=self._last_action if self._last_action is not None else (),
@@ -259,8 +259,8 @@ class MaddpgPolicy(Policy):
 
 
 def random_moves(u: np.ndarray, max_distance: float) -> np.ndarray:
-    """SPEC 4.4 from uniforms u (..., 3) in [0, 1): heading 2 pi u0, climb angle
-    pi (u1 - 1/2), distance max_distance u2 -> 3D moves (..., 3). The one formula for the
+    """docs/MODEL.md, Random policy, from uniforms u (..., 3) in [0, 1): heading 2 pi u0, climb
+    angle pi (u1 - 1/2), distance max_distance u2 -> 3D moves (..., 3). The one formula for the
     random policy, whether one agent draws its 3 numbers or the evaluator draws a batch."""
     heading = (2 * math.pi) * u[..., 0]
     climb = -math.pi / 2 + math.pi * u[..., 1]
@@ -270,8 +270,8 @@ def random_moves(u: np.ndarray, max_distance: float) -> np.ndarray:
 
 
 class RandomPolicy(Policy):
-    """SPEC 4.4: uniform heading in [0, 2 pi), climb angle uniform in [-pi/2, pi/2], distance
-    U[0, 20] m, as a 3D move; no learning, no messages."""
+    """docs/MODEL.md, Random policy: uniform heading in [0, 2 pi), climb angle uniform in [-pi/2,
+    pi/2], distance U[0, 20] m, as a 3D move; no learning, no messages."""
 
     method: ClassVar[str] = "random"
     sends = "none"

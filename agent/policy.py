@@ -37,14 +37,14 @@ class Policy(ABC):
 
     def telemetry(self, obs: Observation) -> Telemetry | None:
         """What this agent tells its audience this step (None: nothing is sent). A dead UAV
-        transmits nothing (SPEC 1.1)."""
+        transmits nothing (docs/MODEL.md, Channel)."""
         if self.sends == "none" or not obs.alive:
             return None
         return self.own_telemetry(obs)
 
     def own_telemetry(self, obs: Observation, **extra) -> Telemetry:
-        """SPEC 2's telemetry from this agent's own observation; `extra` adds a method's own
-        fields (MADDPG: last_action, score_free)."""
+        """The telemetry (docs/MODEL.md, Neighbours and telemetry) from this agent's own
+        observation; `extra` adds a method's own fields (MADDPG: last_action, score_free)."""
         return Telemetry(
             sender=self.agent_id,
             episode=obs.episode,

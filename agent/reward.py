@@ -1,4 +1,5 @@
-"""Rewards, computed by the agent from what it was told (SPEC 3, 4.2, 4.3).
+"""Rewards, computed by the agent from what it was told (docs/MODEL.md: State and reward, MAD-DDQN,
+MADDPG).
 
 DDQN (paper Eq. 9-10): R = U + w + s with
   s = +1, 0, -1 as C_j^t >, =, < C_j^{t-1};

@@ -1,10 +1,11 @@
 """The agent's side of the lockstep step, as a state machine driven by messages.
 
-DESIGN.md's step 2-3: on an observation the agent sends its telemetry to its audience, waits
-for its neighbours' telemetry (until every expected sender has spoken or the transport calls
-`on_deadline`), then lets the policy act and replies to the hub. No blocking calls and no
-threads: the in-process bus drives it by delivering messages, the Zenoh process by feeding it
-from its subscriber queue. Either way the same bytes arrive in the same roles.
+Phases 2 and 3 of the step (docs/ZENOH.md, "The step and its deadlines"): on an observation the
+agent sends its telemetry to its audience, waits for its neighbours' telemetry (until every expected
+sender has spoken or the transport calls `on_deadline`), then lets the policy act and replies to the
+hub. No blocking calls and no threads: the in-process bus drives it by delivering messages, the
+Zenoh process by feeding it from its subscriber queue. Either way the same bytes arrive in the same
+roles.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """State builders: what a learner sees, built only from its Observation and the Telemetry it got.
 
-Three states (SPEC 3, 4.2, 4.3):
+Three states (docs/MODEL.md: State and reward, MAD-DDQN, MADDPG):
 
 - CMAD-DDQN, 5 + 3K numbers (23 with K = 6): own x/X, y/Y, (h - h_min)/(h_max - h_min),
   C/|users|, e/e_ref, then the K nearest *received* neighbours, nearest first, as K distances
@@ -10,14 +10,21 @@ Three states (SPEC 3, 4.2, 4.3):
   every other UAV in id order x/X, y/Y, e/e_ref, C/|users|, present. `present` (1 or 0) is our
   addition: without it a missing UAV's zero padding reads as a UAV parked in the corner.
 
-Distances are computed by the receiver from the senders' positions, in 3D, as SPEC 2 says; the
-hub's neighbour order is only a candidate order (ties in distance keep it). A neighbour listed
-in the observation whose telemetry is absent, or is for another step, counts as missing.
+Distances are computed by the receiver from the senders' positions, in 3D (docs/MODEL.md, Neighbours
+and telemetry); the hub's neighbour order is only a candidate order (ties in distance keep it). A
+neighbour listed in the observation whose telemetry is absent, or is for another step, counts as
+missing.
 
 Every builder has a per-message form (one agent, used by the live swarm) and an array form
-with any leading batch axes (used by the vectorised evaluator) that share one numeric core, and
-both round their float inputs to float32 first: what goes over the wire is msgpack single
-floats, so the evaluator fed float64 world state gets the very bits a live agent would.
+with any leading batch axes (used by the vectorised evaluator). Both round their float inputs
+to float32 first: what goes over the wire is msgpack single floats, so the evaluator fed
+float64 world state gets the very bits a live agent would. The MAD-DDQN and MADDPG per-message
+forms call the array cores (`_own_core`, `_maddpg_core`) on arrays of one. CMAD-DDQN's, the
+swarm's hot path, does not: `_cmad_state_scalar` repeats the array cores' operations in plain
+Python floats, in the same order (numpy's call overhead on a few numbers cost more than the
+arithmetic), and hands over to the array core wherever it could differ (a NaN distance, a zero
+divisor, a value that is not a float); tests/test_agent_state.py holds the two bit for bit
+equal. So there are two implementations of the CMAD state, kept equal by test, not one.
 """
 
 from __future__ import annotations
@@ -253,7 +260,7 @@ def maddpg_joint_obs(
 ) -> np.ndarray:
     """Every agent's actor observation, (U, 4 + 5 (U - 1)) float32, reconstructed from global
     telemetry: each UAV's observation is a function of the same table, so agent i can build
-    agent k's without k sending it (the critic's input, SPEC 4.3)."""
+    agent k's without k sending it (the critic's input: docs/MODEL.md, MADDPG)."""
     pos, score, energy, present = telemetry_table(obs, inbox, n_agents)
     return _maddpg_core(pos, score, energy, present, obs.n_users, cfg).astype(np.float32)
 

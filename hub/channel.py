@@ -1,4 +1,4 @@
-"""Path loss, SINR and association (SPEC 1.1 v2), vectorised over runs, UAVs and users.
+"""Path loss, SINR and association (docs/MODEL.md, Channel), vectorised over runs, UAVs and users.
 
 Models: "a2g" (Al-Hourani et al. 2014, the default), "los" (the paper's Eq. 1 as printed),
 "disk" (the authors' coverage disk), each with or without interference.

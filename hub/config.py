@@ -1,4 +1,4 @@
-"""The world's configuration: every default of SPEC.md sections 1 and 2, in one place.
+"""The world's configuration: every default of docs/MODEL.md's World, in one place.
 
 A scenario file's `[world...]` tables fill these dataclasses (see tools/scenario.py); each
 `validate()` refuses values the model cannot run with, naming the field and what is allowed.
@@ -12,9 +12,9 @@ from typing import Literal
 
 from skycell.protocol.config import check
 
-# The version of SPEC.md's equations this code implements: 2 brought the a2g channel, the
-# level-flight-plus-climb energy, GMM's persistent edge heading and e_ref = largest step
-# energy (docs/MODEL.md). A checkpoint records it (WorldConfig.model_fingerprint).
+# The version of the world model (docs/MODEL.md) this code implements: 2 brought the a2g channel,
+# the level-flight-plus-climb energy, GMM's persistent edge heading and e_ref = largest step energy
+# (docs/MODEL.md, "Why model version 2"). A checkpoint records it (WorldConfig.model_fingerprint).
 WORLD_MODEL_VERSION = 2
 
 Placement = Literal["uniform", "clusters", "blocks", "csv"]
@@ -23,7 +23,7 @@ Mobility = Literal["static", "rw", "rwp", "gmm"]
 
 @dataclass
 class AreaConfig:
-    """The served square and the altitude band (SPEC 1)."""
+    """The served square and the altitude band (docs/MODEL.md, World)."""
 
     width: float = 1000.0
     height: float = 1000.0
@@ -39,7 +39,7 @@ class AreaConfig:
 
 @dataclass
 class UAVConfig:
-    """Fleet size, start, kinematics (SPEC 1.4) and battery (SPEC 1.3)."""
+    """Fleet size, start, kinematics and battery (docs/MODEL.md, Kinematics, Energy)."""
 
     count: int = 8
     initial_altitude: float = 100.0
@@ -64,7 +64,7 @@ class UAVConfig:
 
 
 # Al-Hourani, Kandeepan, Lardner (IEEE WCL 2014), Table I at 2 GHz: the S-curve's a, b and
-# the mean excess losses eta_LoS, eta_NLoS (dB) per environment (SPEC 1.1).
+# the mean excess losses eta_LoS, eta_NLoS (dB) per environment (docs/MODEL.md, Channel).
 A2G_ENVIRONMENTS: dict[str, tuple[float, float, float, float]] = {
     "suburban": (4.88, 0.43, 0.1, 21.0),
     "urban": (9.61, 0.16, 1.0, 20.0),
@@ -76,7 +76,8 @@ Environment = Literal["suburban", "urban", "dense-urban", "highrise-urban"]
 
 @dataclass
 class ChannelConfig:
-    """Path loss, SINR association (SPEC 1.1 v2). dB values are converted once, in the world.
+    """Path loss, SINR association (docs/MODEL.md, Channel). dB values are converted once, in the
+    world.
 
     `model`: "a2g" (Al-Hourani's mean air-to-ground loss, the default), "los" (the paper's
     Eq. 1 as printed, free space with exponent `path_loss_exponent`), "disk" (the authors'
@@ -154,7 +155,8 @@ class ChannelConfig:
 
 @dataclass
 class EnergyConfig:
-    """Rotary-wing propulsion (Zeng et al. 2019; SPEC 1.3 v2 on the printed sign and climbs).
+    """Rotary-wing propulsion (Zeng et al. 2019; docs/MODEL.md, Energy, on the printed sign and
+    climbs).
 
     "zeng2019": dt P(V_horizontal) + m g max(dh, 0) (level-flight power plus the work of a
     climb; a descent recovers nothing). "paper-eq5": dt P(V_3D) with the printed plus sign."""
@@ -179,7 +181,7 @@ class EnergyConfig:
 
 @dataclass
 class UserGroup:
-    """A set of ground users placed one way and moving one way (SPEC 1.5, 1.6)."""
+    """A set of ground users placed one way and moving one way (docs/MODEL.md, Ground users)."""
 
     count: int = 200
     placement: Placement = "uniform"
@@ -210,7 +212,8 @@ class UserGroup:
 
 @dataclass
 class MobilityConfig:
-    """Parameters of the three user mobility models (SPEC 1.5); angles in radians."""
+    """Parameters of the three user mobility models (docs/MODEL.md, Ground users); angles in
+    radians."""
 
     speed_max: float = 2.0
     rwp_speed_min: float = 0.1
@@ -220,7 +223,7 @@ class MobilityConfig:
     gmm_sigma_speed: float = 0.5
     gmm_sigma_dir: float = math.pi / 4
     gmm_edge_fraction: float = 0.1
-    # Camp's inward heading persists after the user leaves the band (SPEC 1.5 v2); false
+    # Camp's inward heading persists after the user leaves the band (model version 2); false
     # brings back world v1's fall-back to the initial heading, for comparison only
     gmm_edge_persist: bool = True
 
@@ -244,7 +247,8 @@ class MobilityConfig:
 
 @dataclass
 class CommsConfig:
-    """Neighbour relations (SPEC 2): alive UAVs within range_m, nearest first, at most K."""
+    """Neighbour relations (docs/MODEL.md, Neighbours and telemetry): alive UAVs within range_m,
+    nearest first, at most K."""
 
     range_m: float = 500.0
     max_neighbours: int = 6
@@ -280,9 +284,9 @@ class WorldConfig:
         return sum(g.count for g in self.users)
 
     def model_fingerprint(self) -> dict:
-        """The world model a learner trained here depends on: the SPEC version of the
-        equations, the channel and the energy model. Checkpoints record it, so evaluating
-        one in another world model is refused by name (docs/MODEL.md)."""
+        """The world model a learner trained here depends on: the model version
+        (WORLD_MODEL_VERSION), the channel and the energy model. Checkpoints record it, so
+        evaluating one in another world model is refused by name (docs/MODEL.md)."""
         return {
             "world_model": WORLD_MODEL_VERSION,
             "channel": self.channel.fingerprint(),

@@ -1,9 +1,10 @@
 """The hub's side of the lockstep step for one live world, as a state machine.
 
-DESIGN.md's steps 1 and 4: publish each agent's observation, collect one action per agent
-(until all have answered or the transport calls `on_deadline`: a missing action hovers and
-is counted), advance the world, repeat. Telemetry never passes through here. Like the agent
-machine it never blocks, so the in-process bus and the Zenoh hub drive the same code.
+Phases 1 and 4 of the step (docs/ZENOH.md, "The step and its deadlines"): publish each agent's
+observation, collect one action per agent (until all have answered or the transport calls
+`on_deadline`: a missing action hovers and is counted), advance the world, repeat. Telemetry
+never passes through here. Like the agent machine it never blocks, so the in-process bus and
+the Zenoh hub drive the same code.
 """
 
 from __future__ import annotations
@@ -40,9 +41,9 @@ class HubCounters:
 class Coordinator:
     """Clock and world of one live swarm (a World with R = 1).
 
-    `topology` says what each agent's observation lists as neighbours and audience: "anr"
-    (the nearest-K within range, SPEC 2) or "global" (every other alive UAV: MADDPG's global
-    telemetry). It is the only thing the hub knows of the method.
+    `topology` says what each agent's observation lists as neighbours and audience: "anr" (the
+    nearest-K within range: docs/MODEL.md, Neighbours and telemetry) or "global" (every other alive
+    UAV: MADDPG's global telemetry). It is the only thing the hub knows of the method.
     """
 
     def __init__(

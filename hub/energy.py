@@ -1,4 +1,5 @@
-"""Rotary-wing propulsion energy (SPEC 1.3 v2): Zeng, Xu, Zhang 2019, and the paper's Eq. 5.
+"""Rotary-wing propulsion energy: Zeng, Xu, Zhang 2019, and the paper's Eq. 5 (docs/MODEL.md,
+Energy).
 
 Zeng's P(V) is the power of *level* flight at speed V. Fed a 3D speed (as the paper's Eq. 5
 is), a 10 m vertical step would cost dt P(10) = 125.78 J, less than hovering (168.48 J), and

@@ -1,4 +1,5 @@
-"""UAV moves (SPEC 1.4): which desired displacements are executed, resolved deterministically.
+"""UAV moves (docs/MODEL.md, Kinematics): which desired displacements are executed, resolved
+deterministically.
 
 Rule: a move is rejected (the UAV hovers, executed=False) when its target leaves the box
 [0, width] x [0, height] x [h_min, h_max], when its norm exceeds the largest step

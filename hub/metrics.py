@@ -1,4 +1,5 @@
-"""Per-run evaluation figures (SPEC 1.2, 1.3, 5), accumulated step by step.
+"""Per-run evaluation figures (docs/MODEL.md: Connectivity and fairness, Energy, Evaluation),
+accumulated step by step.
 
 Only steps taken by World.step count (the reset observation is a snapshot, not a step), so an
 episode of T steps has t = T in every average. Jain's index of an all-zero vector is 0 (the

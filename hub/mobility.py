@@ -1,4 +1,5 @@
-"""Ground-user mobility (SPEC 1.5): static, random walk, random waypoint, Gauss-Markov.
+"""Ground-user mobility (docs/MODEL.md, Ground users): static, random walk, random waypoint,
+Gauss-Markov.
 
 Each model keeps its own state for one user group (a contiguous slice of the world's user
 axis) and moves the group's positions in place. Angles are radians throughout; speeds are
@@ -16,7 +17,7 @@ m/s, displacements speed * dt.
   6.2 rad pulled towards 0 would swing the long way round). d_mean starts as the user's
   initial heading; within edge_fraction of a side Camp's edge rule replaces it (pointing into
   the area: 0, pi/2, pi, 3pi/2, diagonals in corners), and the replacement persists after the
-  user leaves the band (SPEC 1.5 v2: falling back to the initial heading walked every user
+  user leaves the band (model version 2: falling back to the initial heading walked every user
   back to the border, where all of them oscillated by step 1500). The speed is clipped to
   [0, speed_max]; a user that still reaches a border is reflected like RW (heading mirrored).
 
@@ -295,7 +296,7 @@ class GaussMarkov(Mobility):
 
     def _mean_turn(self, p: np.ndarray, out: np.ndarray) -> np.ndarray:
         """d_mean (turns) of every user into `out`: its own, or Camp's edge heading near a
-        side (SPEC 1.5)."""
+        side (docs/MODEL.md, Ground users)."""
         # zone per axis: 0 low edge, 1 middle, 2 high edge (x >= lo, plus x > hi); the
         # heading is entry 3 zone_x + zone_y of the user's row of _heads (middle: own mean)
         if self._heads is None:  # many users: int8 comparisons and a 9-entry table
@@ -348,7 +349,7 @@ class GaussMarkov(Mobility):
         # the mean's representative nearest to the heading: mean - rint(mean - heading)
         if rep is None:
             rep = self._mean_turn(p, self._rep)
-        # the edge rule's heading persists once the user leaves the band (SPEC 1.5 v2)
+        # the edge rule's heading persists once the user leaves the band (model version 2)
         if self.cfg.gmm_edge_persist:
             self._remember(rep)
         t = np.subtract(rep, turn, out=self._t)

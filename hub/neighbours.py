@@ -1,4 +1,5 @@
-"""ANR neighbour lists (SPEC 2): alive UAVs within the communication range, nearest first.
+"""ANR neighbour lists (docs/MODEL.md, Neighbours and telemetry): alive UAVs within the
+communication range, nearest first.
 
 Ties in distance go to the lower id (stable sort), so lists are deterministic. A dead UAV has
 no neighbours and is nobody's neighbour: it has landed and stopped transmitting.
@@ -61,7 +62,7 @@ def neighbour_lists(
 
 
 def neighbourhood_score(score: np.ndarray, neighbours: np.ndarray) -> np.ndarray:
-    """(R, U): own score plus the neighbours' scores (C_o of SPEC 3)."""
+    """(R, U): own score plus the neighbours' scores (C_o of docs/MODEL.md, State and reward)."""
     R, U = score.shape
     # each run's scores and a 0 for "no neighbour": id -1 of run r lands on the 0 that ends
     # run r - 1 (run 0's on the last), so padding adds nothing without a mask

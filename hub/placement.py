@@ -1,4 +1,4 @@
-"""Where users stand at an episode start (SPEC 1.6).
+"""Where users stand at an episode start (docs/MODEL.md, Ground users).
 
 - uniform: U(area).
 - clusters: `clusters` centres uniform in the area, each user joins cluster (i mod clusters),

@@ -1,4 +1,4 @@
-"""The simulated world for R independent runs at once (SPEC 1, 2).
+"""The simulated world for R independent runs at once (docs/MODEL.md, World).
 
 One step, in this order:
 1. kinematics: desired displacements are executed or rejected (hub/kinematics.py: box, step
@@ -142,8 +142,8 @@ class World:
     # ------------------------------------------------------------------ actions
     @staticmethod
     def discrete_moves(index: np.ndarray, cfg: WorldConfig) -> np.ndarray:
-        """(R, U, 3) displacements of the 7 actions (SPEC 1.4): 0 +x, 1 -x, 2 +y, 3 -y, 4 +z,
-        5 -z, 6 hover."""
+        """(R, U, 3) displacements of the 7 actions (docs/MODEL.md, Kinematics):
+        0 +x, 1 -x, 2 +y, 3 -y, 4 +z, 5 -z, 6 hover."""
         idx = np.asarray(index)
         if idx.size and (idx.min() < 0 or idx.max() > 6):
             raise ValueError("discrete action indices must be 0..6")
@@ -416,5 +416,5 @@ class World:
         return u.reshape(R, U, N)
 
     def episode_summary(self) -> dict[str, np.ndarray]:
-        """Per-run figures of the episode so far (SPEC 5), each an (R,) array."""
+        """Per-run figures of the episode so far (docs/MODEL.md, Evaluation), each an (R,) array."""
         return self.metrics.summary()

@@ -1,10 +1,12 @@
-"""Control-overhead accounting: the bits of every telemetry message actually sent (SPEC 2).
+"""Control-overhead accounting: the bits of every telemetry message actually sent (docs/MODEL.md,
+Control overhead).
 
 Two figures per message: the payload (the codec's bytes, what the paper's E measures) and the
 bytes on the wire, payload plus Zenoh's framing of one unbatched put as measured with the
-kernel's TCP counters (DESIGN.md): ``payload + len(key) + 9``, one more byte from 128 payload
-bytes up, and ``attachment + 2`` when an attachment is sent. The Zenoh Python wheel has no
-byte counters of its own, so the application counts, and a test checks the count against `ss`.
+kernel's TCP counters (docs/ZENOH.md, "Wire bytes"): ``payload + len(key) + 7``, one more byte
+from 128 payload bytes up, and ``attachment + 2`` when an attachment is sent. The Zenoh Python
+wheel has no byte counters of its own, so the application counts, and a test checks the count
+against `ss`.
 
 Each agent process keeps a `Ledger` of what it *sent* (counting at the sender is exact and
 local: a lost message was still paid for); the hub merges them. Recording runs on the per-step
@@ -19,7 +21,7 @@ from array import array
 from collections.abc import Iterable
 from typing import Any
 
-# Bytes of framing of one unbatched express put, besides the key. DESIGN.md gives 9; the
+# Bytes of framing of one unbatched express put, besides the key. First modelled as 9; the
 # kernel's TCP counters on these machines (tests/test_zenoh_swarm.py, eclipse-zenoh 1.10.2,
 # declared express publishers and session.put alike) show exactly 7. docs/ZENOH.md.
 ZENOH_PUT_OVERHEAD = 7

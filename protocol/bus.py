@@ -4,7 +4,8 @@ Hub and agents only ever see a `Transport`: publish bytes on a key, get called b
 (key, bytes). The Zenoh implementation runs callbacks on Zenoh's threads; `LocalBus` runs them
 on the caller's thread, in FIFO order, only when `pump()` is called. No threads and a fixed
 order make an in-process run deterministic, and since the payloads are the codec's bytes
-either way, the same seed gives the same trajectory on both (DESIGN.md's spine).
+either way, the same seed gives the same trajectory on both: the equivalence the whole project
+rests on (tests/test_golden_run.py holds a seeded run's summary on both transports).
 
 Key matching is the subset of Zenoh's that the protocol uses: an exact key, or a subscription
 ending in ``/**``, which (as in Zenoh) matches the prefix itself and anything below it; a bare

@@ -56,7 +56,7 @@ __all__ = [
     "ProtocolError",
 ]
 
-N_ACTIONS = 7  # SPEC 1.4: the discrete moves 0..6
+N_ACTIONS = 7  # the discrete moves 0..6 (docs/MODEL.md, Kinematics)
 MAX_LAST_ACTION = 3  # the longest continuous action any method reports in telemetry
 MAX_TEXT = 256  # free-text fields (method, End.reason) are short; a bigger one is garbage
 

@@ -1,9 +1,9 @@
 """Zenoh key expressions of the protocol, built in one place.
 
-Zenoh puts the whole key on the wire with every unbatched put (DESIGN.md: wire bytes = payload +
-key length + 9), and telemetry is the control overhead the paper measures, so keys are a short
-prefix plus one-letter channels. Building them only through these functions keeps hub, agents,
-tests and the byte accounting agreeing on the exact strings.
+Zenoh puts the whole key on the wire with every unbatched put (wire bytes = payload + key length +
+7: docs/ZENOH.md, "Wire bytes"), and telemetry is the control overhead the paper measures, so keys
+are a short prefix plus one-letter channels. Building them only through these functions keeps hub,
+agents, tests and the byte accounting agreeing on the exact strings.
 
     hub -> agent j       observation   {prefix}/o/{j}
     agent j -> hub       action        {prefix}/a/{j}

@@ -1,4 +1,5 @@
-"""The message types of one lockstep step (DESIGN.md "The step") and of membership.
+"""The message types of one lockstep step and of membership (docs/ZENOH.md, "Membership" and
+"The step and its deadlines").
 
 Plain frozen dataclasses: no physics, no torch. `protocol/codec.py` turns them into msgpack
 bytes and back, validating every field; `protocol/accounting.py` counts what goes on the wire.
@@ -90,7 +91,8 @@ class Telemetry:
 @dataclass(frozen=True, slots=True)
 class Action:
     """Agent j -> hub at step t. Exactly one of: `index` in 0..6 (the 7 discrete moves of
-    SPEC 1.4) or `move` = (dx, dy, dz) metres for continuous methods (MADDPG, random)."""
+    docs/MODEL.md, Kinematics) or `move` = (dx, dy, dz) metres for continuous methods (MADDPG,
+    random)."""
 
     agent: int
     episode: int

@@ -6,7 +6,7 @@ queue; the process's single main thread drains that queue with :meth:`ZenohBus.p
 where the handlers run. That is the same contract as `LocalBus.pump`: callbacks run only inside
 ``pump``, on the caller's thread, in arrival order.
 
-Sessions are configured explicitly (DESIGN.md "Facts"): multicast scouting off, explicit
+Sessions are configured explicitly (docs/ZENOH.md, "Topology"): multicast scouting off, explicit
 listen/connect endpoints, the lease (``transport/link/tx/lease``) taken from
 `SwarmConfig.lease_s`, so a frozen process is dropped within one lease and a killed one at once
 (its TCP connection resets). Peer mode on loopback by default: every agent listens on its own

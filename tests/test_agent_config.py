@@ -1,4 +1,5 @@
-"""Learner configuration: defaults of SPEC 4, strict loading from a scenario mapping."""
+"""Learner configuration: the defaults of docs/MODEL.md's Learners, strict loading from a scenario
+mapping."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""DDQN learner (SPEC 4.1): the target, the schedules, the waiting, determinism, learning."""
+"""DDQN learner (docs/MODEL.md, DDQN): the target, the schedules, the waiting, determinism,
+learning."""
 
 from __future__ import annotations
 

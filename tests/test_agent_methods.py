@@ -1,4 +1,5 @@
-"""The method registry, the random and hover baselines, and MADDPG's wiring (SPEC 4.3, 4.4)."""
+"""The method registry, the random and hover baselines, and MADDPG's wiring (docs/MODEL.md: MADDPG,
+Random policy)."""
 
 from __future__ import annotations
 

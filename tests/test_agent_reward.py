@@ -1,4 +1,5 @@
-"""Rewards (SPEC 3, 4.3) and how the DDQN policies turn messages into transitions."""
+"""Rewards (docs/MODEL.md: State and reward, MADDPG) and how the DDQN policies turn messages into
+transitions."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""State builders (SPEC 3, 4.2, 4.3): layout, padding, ordering, batched == per-message."""
+"""State builders (docs/MODEL.md: State and reward, MAD-DDQN, MADDPG): layout, padding, ordering,
+batched == per-message."""
 
 from __future__ import annotations
 

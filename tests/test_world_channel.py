@@ -1,4 +1,4 @@
-"""Path loss, SINR, association and rates (SPEC 1.1 v2) against an independent float64
+"""Path loss, SINR, association and rates (docs/MODEL.md, Channel) against an independent float64
 computation by the book, for every channel model, and Al-Hourani's reference values."""
 
 from __future__ import annotations

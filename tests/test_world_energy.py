@@ -1,4 +1,4 @@
-"""Propulsion power (SPEC 1.3) and battery death."""
+"""Propulsion power (docs/MODEL.md, Energy) and battery death."""
 
 from __future__ import annotations
 

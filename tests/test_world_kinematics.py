@@ -1,4 +1,4 @@
-"""Kinematics invariants (SPEC 1.4) over random action sequences."""
+"""Kinematics invariants (docs/MODEL.md, Kinematics) over random action sequences."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Episode figures (SPEC 1.2, 1.3, 5) on hand-made numbers."""
+"""Episode figures (docs/MODEL.md: Connectivity and fairness, Energy, Evaluation) on hand-made
+numbers."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""User mobility (SPEC 1.5)."""
+"""User mobility (docs/MODEL.md, Ground users)."""
 
 from __future__ import annotations
 
@@ -71,7 +71,7 @@ def test_gmm_edge_rule_turns_users_inwards():
 
 @pytest.mark.parametrize("table", [True, False])  # the per-user heading table, or not
 def test_gmm_users_stay_spread_after_an_episode(table, monkeypatch):
-    """SPEC 1.5 v2: the inward heading persists after a user leaves the border band. World
+    """Model version 2: the inward heading persists after a user leaves the border band. World
     v1 fell back to the initial heading there and walked every user back to the border: after
     1500 steps about half of them were in the 10 % band and none in the central quarter."""
     from skycell.hub import mobility

@@ -1,4 +1,4 @@
-"""ANR neighbour lists (SPEC 2)."""
+"""ANR neighbour lists (docs/MODEL.md, Neighbours and telemetry)."""
 
 from __future__ import annotations
 

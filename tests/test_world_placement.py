@@ -1,4 +1,5 @@
-"""Where users stand (SPEC 1.6), including the real Drumcondra file when it is present."""
+"""Where users stand (docs/MODEL.md, Ground users), including the real Drumcondra file when it is
+present."""
 
 from __future__ import annotations
 

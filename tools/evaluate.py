@@ -1,5 +1,5 @@
 """`skycell eval`: trained agents (or the random policy), greedy, learning off, over R seeded
-runs in one vectorised batch (SPEC 5).
+runs in one vectorised batch (docs/MODEL.md, Evaluation).
 
 The batch is the hub's World with a leading axis of R runs, and inference is one set of
 tensor ops for all R x U agents (agent/batched.py). States are built by the same functions
@@ -139,8 +139,8 @@ def telemetry_links(info: StepInfo, method: str) -> np.ndarray:
 
 
 def overhead_bits(info: StepInfo, method: str, episode: int, prefix: str) -> np.ndarray:
-    """Payload and wire bits (2, R) the agents send at this step, message by message: the
-    payload size from msgpack's widths, the wire size by DESIGN.md's Zenoh model with the
+    """Payload and wire bits (2, R) the agents send at this step, message by message: the payload
+    size from msgpack's widths, the wire size by protocol/accounting.py's Zenoh model with the
     receiver's key."""
     R, U = info.alive.shape
     links = telemetry_links(info, method)
@@ -171,7 +171,8 @@ def evaluate(
     progress: bool = True,
     device: str = "cpu",
 ) -> dict[str, Any]:
-    """Mean and 95% CI of every SPEC 5 metric over `runs` runs of one episode each."""
+    """Mean and 95% CI of every metric of docs/MODEL.md's Evaluation over `runs` runs of one episode
+    each."""
     seed = scenario.seed + EVAL_SEED_OFFSET if seed is None else seed
     seeds = [seed + r for r in range(runs)]
     world = World(scenario.world, seeds=seeds)

@@ -1,7 +1,7 @@
 """`skycell model-facts`: the measured facts docs/MODEL.md quotes about the world model.
 
-Three findings made SPEC.md version 2 (docs/MODEL.md, "Why world v2"); this command measures
-each of them with the world's own code, so anyone can check them on their machine:
+Three findings made world model version 2 (docs/MODEL.md, "Why model version 2"); this command
+measures each of them with the world's own code, so anyone can check them on their machine:
 
 - step energies of a climb, a descent, a hover and level moves, for zeng2019 (v2) and for the
   level-flight formula fed the 3D speed (v1's reading) and paper-eq5;

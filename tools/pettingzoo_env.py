@@ -1,9 +1,9 @@
 """The world as a PettingZoo `ParallelEnv`, so other MARL libraries can train on it.
 
 Agents are the UAVs (`uav_0` ... `uav_{U-1}`), observations the 23-number CMAD-DDQN state
-(SPEC 3) and actions the 7 discrete moves (SPEC 1.4); the reward is the cooperative reward of
-Eq. 9-10 with the neighbourhood score taken from the environment (as if all telemetry
-arrived). A UAV whose battery runs out is *terminated* and leaves `env.agents`; the end of
+(docs/MODEL.md, State and reward) and actions the 7 discrete moves (Kinematics); the reward is the
+cooperative reward of Eq. 9-10 with the neighbourhood score taken from the environment (as if all
+telemetry arrived). A UAV whose battery runs out is *terminated* and leaves `env.agents`; the end of
 the episode by step count is a *truncation* for all.
 
 It is the same world and the same state/reward code the swarm's agents use (observations are
@@ -45,7 +45,8 @@ class SkycellParallelEnv(ParallelEnv):
         self.possible_agents = [f"uav_{j}" for j in range(self.cfg.uavs.count)]
         self.agents: list[str] = []
         n = cmad_state_size(self.state_cfg.max_neighbours)
-        # every term is scaled to [0, 1] (SPEC 3); a little headroom for float rounding
+        # every term is scaled to [0, 1] (docs/MODEL.md, State and reward); a little headroom for
+        # float rounding
         self._obs_space = spaces.Box(low=0.0, high=1.01, shape=(n,), dtype=np.float32)
         self._act_space = spaces.Discrete(7)
         self.world: World | None = None

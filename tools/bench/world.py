@@ -50,7 +50,7 @@ def _time_steps(
     profiled pass fills world.timings (per step). Each repeat is the start of a fresh
     episode (reset, one warm-up step, then `steps` timed steps, at most the episode's
     length): a world stepped on past its episode flies its UAVs' batteries flat (about
-    7,000 steps with the SPEC's battery), and a swarm of dead UAVs is not what a step costs."""
+    7,000 steps with the default battery), and a swarm of dead UAVs is not what a step costs."""
     steps = max(1, min(steps, world.cfg.steps - 1))
 
     def episode() -> float:
