@@ -32,14 +32,15 @@ from skycell.agent.reward import (
 )
 from skycell.agent.state import (
     MAD_STATE_SIZE,
-    _fresh,
     cmad_state,
     cmad_state_size,
+    is_fresh,
     maddpg_joint_obs,
     maddpg_obs_size,
     own_state,
 )
 from skycell.protocol.messages import Action, Observation, Telemetry
+from skycell.protocol.methods import ALIASES, SENDS
 
 HOVER = 6
 N_ACTIONS = 7
@@ -122,7 +123,7 @@ class CmadPolicy(DdqnPolicy):
     """CMAD-DDQN: 23-number state from own sensing and the neighbours' telemetry."""
 
     method: ClassVar[str] = "cmad"
-    sends = "neighbours"
+    sends = SENDS["cmad"]
 
     def _state_size(self) -> int:
         return cmad_state_size(self.cfg.state.max_neighbours)
@@ -138,7 +139,7 @@ class MadPolicy(DdqnPolicy):
     """MAD-DDQN: own 5 numbers, no messages; C_o from the hub's neighbourhood_score."""
 
     method: ClassVar[str] = "mad"
-    sends = "none"
+    sends = SENDS["mad"]
 
     def _state_size(self) -> int:
         return MAD_STATE_SIZE
@@ -155,7 +156,7 @@ class MaddpgPolicy(Policy):
     late because the critic's target needs the others' next actions (see maddpg.py)."""
 
     method: ClassVar[str] = "maddpg"
-    sends = "all"
+    sends = SENDS["maddpg"]
 
     def __init__(self, agent_id: int, n_agents: int, seed: int, cfg: AgentConfig):
         super().__init__(agent_id, n_agents, seed)
@@ -193,7 +194,7 @@ class MaddpgPolicy(Policy):
                 la = self._last_action
             else:
                 tel = inbox.get(k)
-                la = tel.last_action if _fresh(obs, tel) else None
+                la = tel.last_action if is_fresh(obs, tel) else None
             if la is not None and len(la) == 2:
                 out[k] = encode_action(la[0], la[1], dmax)
         return out
@@ -274,7 +275,7 @@ class RandomPolicy(Policy):
     pi/2], distance U[0, 20] m, as a 3D move; no learning, no messages."""
 
     method: ClassVar[str] = "random"
-    sends = "none"
+    sends = SENDS["random"]
     max_distance = 20.0
 
     def __init__(self, agent_id: int, n_agents: int, seed: int, cfg: AgentConfig | None = None):
@@ -297,7 +298,7 @@ class HoverPolicy(Policy):
     """Always hovers (action 6): the energy floor and a smoke-test method."""
 
     method: ClassVar[str] = "hover"
-    sends = "none"
+    sends = SENDS["hover"]
 
     def __init__(self, agent_id: int, n_agents: int, seed: int, cfg: AgentConfig | None = None):
         super().__init__(agent_id, n_agents, seed)
@@ -314,7 +315,6 @@ METHODS: dict[str, type[Policy]] = {
     "random": RandomPolicy,
     "hover": HoverPolicy,
 }
-ALIASES = {"cmad-ddqn": "cmad", "mad-ddqn": "mad"}
 
 
 def make_policy(

@@ -1,11 +1,13 @@
 """`skycell agent`: one UAV's agent as its own OS process on Zenoh (docs/ZENOH.md).
 
 It joins the hub (Join until Welcome), builds its policy from the Welcome (method, the run
-seed through `protocol.swarm.agent_seed`, the scenario through `tools.scenario.load(data=...)`)
-or from a checkpoint, subscribes to its observation and telemetry keys, makes sure the
-agents it will send telemetry to are reachable, then declares its liveliness token: that is
-"ready" for the hub. From then on it talks to the hub (observations in, actions out) and to its
-neighbours (telemetry, directly) only, driven by `AgentMachine` on the main thread.
+seed through `protocol.swarm.agent_seed`, the agents' config and the swarm's timing from the
+Welcome's scenario mapping through `protocol.config.from_mapping`, the world model a checkpoint
+must match from its "world_model") or from a checkpoint, subscribes to its observation and
+telemetry keys, makes sure the agents it will send telemetry to are reachable, then declares
+its liveliness token: that is "ready" for the hub. From then on it talks to the hub
+(observations in, actions out) and to its neighbours (telemetry, directly) only, driven by
+`AgentMachine` on the main thread.
 
 Every `REPORT_EVERY_STEPS` steps (and at each episode's end, and at least every second) it
 sends the hub the rows of the telemetry it put since the last time, just before that step's
@@ -15,6 +17,10 @@ passes through it.
 It leaves when the hub says End (after sending the hub its ledger of what it sent), on
 SIGTERM/SIGINT (ledger and Leave first), or when the hub's liveliness token has been gone for
 `HUB_GRACE_S` (the hub died: nothing left to do).
+
+This module knows the agent and the protocol only: it never imports hub/ (the world) or
+tools/ (the CLI). The `skycell agent` front (tools/processes.py) parses the flags and calls
+`run_agent`; the fork server that starts agents quickly is tools/forkserver.py.
 """
 
 from __future__ import annotations
@@ -28,12 +34,14 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from skycell.hub.process import add_zenoh_args, fast_exit, hub_key, report_key
 from skycell.protocol import keys as K
 from skycell.protocol.codec import encode
+from skycell.protocol.config import ConfigError, from_mapping
 from skycell.protocol.errors import RejectLog
 from skycell.protocol.messages import End, Join, Leave, Welcome
+from skycell.protocol.process import fast_exit, set_title
 from skycell.protocol.reports import REPORT_EVERY_S, REPORT_EVERY_STEPS, encode_report
+from skycell.protocol.swarm import SwarmConfig
 from skycell.protocol.zenoh_bus import ZenohBus, zenoh_config
 
 log = logging.getLogger("skycell.agent")
@@ -44,6 +52,9 @@ MESH_WAIT_S = 2.0  # after this, wait only for the telemetry peers that are aliv
 
 
 class AgentProcess:
+    """One agent's membership and steps on an open `ZenohBus`; `args` carries the
+    `skycell agent` flags (tools/processes.py)."""
+
     def __init__(self, bus: ZenohBus, args: argparse.Namespace):
         self.bus = bus
         self.args = args
@@ -90,7 +101,7 @@ class AgentProcess:
 
     def join(self) -> Welcome:
         b, k = self.bus, self.keys
-        b.watch_liveliness(hub_key(self.prefix), self.on_hub_live)
+        b.watch_liveliness(k.hub_live(), self.on_hub_live)
         b.watch_liveliness(k.all_live(), self.on_peer_live)
         b.subscribe_sample(k.welcome(self.zid), self.on_welcome)
         wanted = self.args.want_id
@@ -118,14 +129,15 @@ class AgentProcess:
         return self.welcome
 
     def build(self, w: Welcome) -> None:
+        from skycell.agent.config import AgentConfig
         from skycell.agent.methods import make_policy
         from skycell.agent.runtime import AgentMachine
         from skycell.protocol.swarm import agent_seed
-        from skycell.tools.scenario import load
 
-        scenario = load(data=w.scenario)
-        self.scenario = scenario
+        agent_cfg = from_mapping(AgentConfig, _welcome_part(w, "agent"), "agent", "Welcome")
+        swarm = from_mapping(SwarmConfig, _welcome_part(w, "swarm"), "swarm", "Welcome")
         j, n = w.agent, w.n_agents
+        set_title(f"skycell agent {j}")
         if self.args.checkpoint:
             from skycell.agent.checkpoint import load_checkpoint
 
@@ -134,18 +146,18 @@ class AgentProcess:
                 expect_method=w.method,
                 n_agents=n,
                 agents=[j],
-                world_model=scenario.world.model_fingerprint(),
+                world_model=_welcome_part(w, "world_model"),
                 allow_model_mismatch=getattr(self.args, "allow_model_mismatch", False),
             )
             policy = ck.policy(j)
         else:
-            policy = make_policy(w.method, j, n, agent_seed(w.seed, j), scenario.agent)
+            policy = make_policy(w.method, j, n, agent_seed(w.seed, j), agent_cfg)
         policy.learning = bool(self.args.learn)
         self.machine = AgentMachine(policy, self._send, n, prefix=self.prefix, rejects=self.rejects)
         self.machine.ledger.rows = []  # every telemetry put, as a row, until it is reported
-        self.report_key = report_key(self.prefix, j)
+        self.report_key = self.keys.report(j)
         self.action_key = self.keys.action(j)
-        self.tel_deadline = scenario.swarm.telemetry_deadline_s
+        self.tel_deadline = swarm.telemetry_deadline_s
         b, k = self.bus, self.keys
         b.subscribe_sample(k.obs(j), self.on_obs)
         b.subscribe_sample(k.telemetry(j), self.on_tel)
@@ -291,10 +303,19 @@ class _Stop(Exception):
     pass
 
 
+def _welcome_part(w: Welcome, key: str) -> Any:
+    """One part of the Welcome's scenario mapping (tools/processes.welcome_mapping)."""
+    if key not in w.scenario:
+        raise ConfigError(key, None, "missing from the hub's Welcome; is the hub older?", "Welcome")
+    return w.scenario[key]
+
+
 def run_agent(args: argparse.Namespace) -> int:
+    """The agent process until it leaves; never returns (`fast_exit`)."""
     import torch
 
     torch.set_num_threads(1)
+    set_title("skycell agent")  # "skycell agent J" once the hub has given it its id
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.WARNING,
         format="%(asctime)s agent %(levelname)s %(message)s",
@@ -347,127 +368,3 @@ def run_agent(args: argparse.Namespace) -> int:
         bus.close()
     fast_exit(rc)
     return rc
-
-
-def register(sub: Any) -> None:
-    p = sub.add_parser("agent", help="one UAV agent process (Zenoh)")
-    p.add_argument(
-        "--method",
-        default=None,
-        help="the method this agent runs; the hub refuses a mismatch (default: any)",
-    )
-    p.add_argument(
-        "--want-id",
-        type=int,
-        default=-1,
-        metavar="J",
-        help="ask for this id (a restarted agent asks for its old one)",
-    )
-    p.add_argument(
-        "--id-file",
-        default=None,
-        metavar="PATH",
-        help="remember the id here and ask for it again after a restart",
-    )
-    p.add_argument(
-        "--checkpoint",
-        default=None,
-        metavar="DIR",
-        help="load this agent's trained policy from a checkpoint folder",
-    )
-    p.add_argument(
-        "--allow-model-mismatch",
-        action="store_true",
-        help="fly a checkpoint trained on another world model anyway",
-    )
-    p.add_argument(
-        "--learn",
-        action=argparse.BooleanOptionalAction,
-        default=False,
-        help="keep learning while running (default: off)",
-    )
-    p.add_argument("--prefix", default="sc", help="key prefix of the swarm (default sc)")
-    p.add_argument(
-        "--lease-s",
-        type=float,
-        default=1.0,
-        help="Zenoh transport lease in seconds (the swarm's lease_s)",
-    )
-    p.add_argument(
-        "--join-timeout", type=float, default=60.0, help="seconds to wait for the hub's Welcome"
-    )
-    p.add_argument(
-        "--health-file",
-        default=None,
-        metavar="PATH",
-        help="written once the agent is ready (container health check)",
-    )
-    add_zenoh_args(p, "peer", None, None)
-    p.set_defaults(func=run_agent)
-
-
-# ---- fork server ----------------------------------------------------------------------------
-# Starting an agent costs about 2 s of CPU, nearly all of it importing torch; N agents starting
-# at once on a small machine take N times that. The fork server imports everything once (no
-# Zenoh session, no torch work) and forks one child per agent: each child is an ordinary OS
-# process running `skycell agent ...`, with its own Zenoh session opened after the fork.
-
-
-def _preload() -> None:
-    import torch
-
-    torch.set_num_threads(1)
-    import skycell.agent.checkpoint  # noqa: F401
-    import skycell.agent.methods  # noqa: F401
-    import skycell.agent.runtime  # noqa: F401
-    import skycell.tools.cli  # noqa: F401
-    import skycell.tools.scenario  # noqa: F401
-    from skycell.agent.methods import make_policy
-
-    # The first policy built in a process pays about a second of torch's lazy set-up; pay
-    # it here, once, instead of in every agent.
-    for method in ("cmad", "maddpg"):
-        make_policy(method, 0, 2, 0)
-
-
-def forkserver_main() -> int:
-    """Reads one JSON line per agent, ``{"argv": [...], "log": PATH}``, forks it, and answers
-    with the child's pid. Exits when its stdin closes (its parent is gone)."""
-    import json
-    import os
-
-    _preload()
-    signal.signal(signal.SIGCHLD, signal.SIG_IGN)  # children are reaped by the kernel
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    for line in sys.stdin:
-        req = json.loads(line)
-        pid = os.fork()
-        if pid == 0:
-            try:
-                signal.signal(signal.SIGCHLD, signal.SIG_DFL)
-                signal.signal(signal.SIGINT, signal.SIG_DFL)
-                fd = os.open(req["log"], os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-                os.dup2(fd, 1)
-                os.dup2(fd, 2)
-                null = os.open(os.devnull, os.O_RDONLY)
-                os.dup2(null, 0)
-                sys.stdin = open(0)  # noqa: SIM115
-                from skycell.tools.cli import main
-
-                rc = main(req["argv"])
-            except SystemExit as exc:
-                rc = exc.code if isinstance(exc.code, int) else 1
-            except BaseException:  # noqa: BLE001 - the child must never return to the loop
-                import traceback
-
-                traceback.print_exc()
-                rc = 1
-            fast_exit(int(rc or 0))
-        sys.stdout.write(f"{pid}\n")
-        sys.stdout.flush()
-    return 0
-
-
-if __name__ == "__main__":
-    if sys.argv[1:] == ["--forkserver"]:
-        sys.exit(forkserver_main())

@@ -36,7 +36,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 from skycell.agent.config import StateConfig
-from skycell.agent.state import _fresh, _received
+from skycell.agent.state import fresh_neighbours, is_fresh
 from skycell.protocol.messages import Observation, Telemetry
 
 ENERGY_EPS = 1e-9
@@ -64,7 +64,7 @@ class RewardTerms:
 
 def neighbourhood_score_cmad(obs: Observation, inbox: Mapping[int, Telemetry]) -> int:
     """C_o for CMAD-DDQN: own score plus the scores the neighbours reported this step."""
-    return int(obs.score) + sum(int(t.score) for t in _received(obs, inbox))
+    return int(obs.score) + sum(int(t.score) for t in fresh_neighbours(obs, inbox))
 
 
 def snapshot(obs: Observation, c_o: int) -> Snapshot:
@@ -117,7 +117,7 @@ def maddpg_reward(
     alone_penalty: float = 1.0,
 ) -> MaddpgRewardTerms:
     """MADDPG's own training signal for the transition that ended at `obs` (see module doc)."""
-    others = [t for k, t in inbox.items() if k != obs.agent and _fresh(obs, t)]
+    others = [t for k, t in inbox.items() if k != obs.agent and is_fresh(obs, t)]
     covered = int(obs.score_free) + sum(int(t.score_free) for t in others)
     spent = float(obs.energy) + sum(float(t.energy) for t in others)
     eff = float(obs.fairness_free) * covered / spent if spent > ENERGY_EPS else 0.0

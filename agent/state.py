@@ -57,7 +57,7 @@ def _f32(x) -> np.ndarray:
     return np.asarray(x, dtype=np.float32).astype(np.float64)
 
 
-def _fresh(obs: Observation, tel: Telemetry | None) -> bool:
+def is_fresh(obs: Observation, tel: Telemetry | None) -> bool:
     return tel is not None and tel.step == obs.step and tel.episode == obs.episode
 
 
@@ -143,12 +143,12 @@ def _maddpg_core(pos, score, energy, present, n_users, cfg: StateConfig) -> np.n
 # ---------------------------------------------------------------- per-message builders
 
 
-def _received(obs: Observation, inbox: Mapping[int, Telemetry]) -> list[Telemetry]:
+def fresh_neighbours(obs: Observation, inbox: Mapping[int, Telemetry]) -> list[Telemetry]:
     """The listed neighbours whose telemetry for this very step arrived, in listed order."""
     out = []
     for j in obs.neighbours:
         tel = inbox.get(j)
-        if j != obs.agent and _fresh(obs, tel):
+        if j != obs.agent and is_fresh(obs, tel):
             out.append(tel)
     return out
 
@@ -163,7 +163,7 @@ mad_state = own_state
 
 def cmad_state(obs: Observation, inbox: Mapping[int, Telemetry], cfg: StateConfig) -> np.ndarray:
     """CMAD-DDQN's state, 5 + 3K numbers (float32)."""
-    tels = _received(obs, inbox)
+    tels = fresh_neighbours(obs, inbox)
     out = _cmad_state_scalar(obs, tels, cfg)
     return out if out is not None else _cmad_state_numpy(obs, tels, cfg)
 
@@ -248,7 +248,7 @@ def telemetry_table(
             p, s, e = obs.pos, obs.score, obs.energy
         else:
             tel = inbox.get(k)
-            if not _fresh(obs, tel):
+            if not is_fresh(obs, tel):
                 continue
             p, s, e = tel.pos, tel.score, tel.energy
         pos[k], score[k], energy[k], present[k] = p, s, e, True

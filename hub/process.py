@@ -3,41 +3,46 @@
 It owns the clock and the world (the same `Coordinator` as the in-process swarm), waits for
 N agents to join, binds each id to the joining session's Zenoh id, runs the lockstep steps
 with the deadlines of `SwarmConfig`, and never relays telemetry. At the end it tells the agents
-(End), collects their end-of-run reports and writes the run's summary
-(`tools/up.summarise_run`, the same keys as the in-process swarm). The telemetry it never sees
-reaches it as the rows each agent reports having put (protocol/reports.py: in batches during
-the run, the rest in the final report); the hub hands them to its recording's /telemetry and
-builds the summary's overhead from the very same rows, so the two agree by construction. A
-session whose final report never came (an agent killed) is an event, `report_lost`.
+(End), collects their end-of-run reports and writes the run's summary (through the `summarise`
+it is given: `tools/up.summarise_run`, the same keys as the in-process swarm). The telemetry it
+never sees reaches it as the rows each agent reports having put (protocol/reports.py: in
+batches during the run, the rest in the final report); the hub hands them to its recording's
+/telemetry and builds the summary's overhead from the very same rows, so the two agree by
+construction. A session whose final report never came (an agent killed) is an event,
+`report_lost`.
 
 Everything happens on the main thread: Zenoh callbacks only queue what arrived
 (`protocol/zenoh_bus.py`), `ZenohBus.pump` hands it to the handlers here.
 
-Extra keys besides protocol/keys.py (all short, all under the prefix):
-    {prefix}/h        the hub's liveliness token (agents exit when it goes)
-    {prefix}/x/{j}    agent j's reports: batches of telemetry rows, then its end-of-run report
-                      (msgpack maps: protocol/reports.py)
+This module knows the world and the protocol only: no learner, no torch, no CLI. The
+`skycell hub` front (tools/processes.py) parses the flags, loads and checks the scenario and
+calls `run_hub` with the world's config, the swarm's timing and the scenario as the mapping the
+agents are welcomed with, plus the hooks that need tools/ (summary, recording).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
 import signal
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from skycell.hub.config import WorldConfig
 from skycell.protocol import keys as K
 from skycell.protocol.codec import encode
 from skycell.protocol.errors import ProtocolError, RejectLog
 from skycell.protocol.messages import End, Join, Leave, Welcome
+from skycell.protocol.methods import canonical, sends
+from skycell.protocol.process import fast_exit, set_title
 from skycell.protocol.reports import TelemetryTally, decode_report
+from skycell.protocol.swarm import SwarmConfig
 from skycell.protocol.zenoh_bus import ZenohBus, zenoh_config
 
 log = logging.getLogger("skycell.hub")
@@ -48,18 +53,9 @@ STOP_REPORT_TIMEOUT_S = 1.0  # stopped early (a signal): what the agents still r
 PROGRESS_EVERY_S = 0.2
 
 
-def hub_key(prefix: str) -> str:
-    return f"{prefix}/h"
-
-
-def report_key(prefix: str, j: int | None = None) -> str:
-    return f"{prefix}/x/{'**' if j is None else j}"
-
-
-def method_sends(method: str) -> str:
-    from skycell.agent.methods import ALIASES, METHODS
-
-    return METHODS[ALIASES.get(method, method)].sends
+# summarise(counters, ledger, wall_s, sends, missed_telemetry=, rejected=, transport=): the
+# run's summary with the in-process swarm's keys (tools/up.summarise_run bound to the scenario)
+Summarise = Callable[..., dict[str, Any]]
 
 
 class Stop(Exception):
@@ -67,13 +63,20 @@ class Stop(Exception):
 
 
 class HubProcess:
-    """The hub's main loop around a `Coordinator`; `bus` is an open `ZenohBus`."""
+    """The hub's main loop around a `Coordinator`; `bus` is an open `ZenohBus`.
+
+    `scenario` is the mapping every agent is welcomed with (the run's method, seed and episodes,
+    the agents' config, the swarm's timing); the hub adds its world model's fingerprint under
+    "world_model", so an agent checks a checkpoint against it without knowing the world."""
 
     def __init__(
         self,
-        scenario: Any,
+        world: WorldConfig,
+        swarm: SwarmConfig,
+        scenario: dict[str, Any],
         bus: ZenohBus,
         *,
+        summarise: Summarise,
         trajectory: bool = False,
         barrier: str | None = None,
         recorder: Any = None,
@@ -84,13 +87,16 @@ class HubProcess:
         from skycell.hub.coordinator import Coordinator
         from skycell.hub.world import World
 
-        self.scenario = scenario
+        self.world_cfg = world
+        self.method = scenario["method"]
+        self.seed = scenario["seed"]
         self.bus = bus
-        self.n = scenario.world.uavs.count
-        self.swarm = scenario.swarm
-        self.prefix = scenario.swarm.key_prefix
+        self.n = world.uavs.count
+        self.swarm = swarm
+        self.prefix = swarm.key_prefix
         self.keys = K.Keys(self.prefix)
-        self.sends = method_sends(scenario.method)
+        self.sends = sends(self.method)
+        self.summarise = summarise
         self.rejects = RejectLog()
         self.barrier = Path(barrier) if barrier else None
         self.recorder = recorder
@@ -112,17 +118,17 @@ class HubProcess:
         self.refused_joins = 0
         self.impostors = 0
         self.stop_reason: str | None = None
-        self._scenario_dict = scenario.to_dict()
+        self._scenario_dict = {**scenario, "world_model": world.model_fingerprint()}
         self._welcomed: dict[str, Welcome] = {}
         self._last_progress = 0.0
         self._steps_done = 0
-        self.total_steps = scenario.episodes * (scenario.world.steps + 1)
+        episodes = scenario["episodes"]
+        self.total_steps = episodes * (world.steps + 1)
         self.t_start = 0.0
         self.wall_s = 0.0
         self.timing = {"world_s": 0.0, "fanout_s": 0.0, "put_s": 0.0, "wait_s": 0.0}
-        world = World(scenario.world, seeds=[scenario.seed])
         self.coord = Coordinator(
-            world, scenario.episodes, self._send,
+            World(world, seeds=[self.seed]), episodes, self._send,
             "global" if self.sends == "all" else "anr",
             prefix=self.prefix, rejects=self.rejects, on_step=self._on_step,
         )  # fmt: skip
@@ -165,12 +171,12 @@ class HubProcess:
         b, k = self.bus, self.keys
         b.subscribe_sample(k.join(), self.on_join)
         b.subscribe_sample(k.all_actions(), self.on_action)
-        b.subscribe_sample(report_key(self.prefix), self.on_report)
+        b.subscribe_sample(k.all_reports(), self.on_report)
         b.watch_liveliness(k.all_live(), self.on_live)
         for j in range(self.n):
             b.publisher(k.obs(j))
         b.publisher(k.end())
-        b.declare_token(hub_key(self.prefix))
+        b.declare_token(k.hub_live())
 
     # ---- membership ---------------------------------------------------------------------
     def on_join(self, key: str, payload: bytes, attachment: bytes | None) -> None:
@@ -188,11 +194,9 @@ class HubProcess:
         if msg.session != sender:
             self._impostor("Join", msg.wanted, sender)
             return
-        if msg.method != "any" and ALIASES_OK(msg.method) != ALIASES_OK(self.scenario.method):
+        if msg.method != "any" and canonical(msg.method) != canonical(self.method):
             self.refused_joins += 1
-            log.warning(
-                "join from %s runs %s, this swarm runs %s", sender, msg.method, self.scenario.method
-            )
+            log.warning("join from %s runs %s, this swarm runs %s", sender, msg.method, self.method)
             return
         old = self._welcomed.get(msg.session)
         if old is not None:  # a repeated Join: the same answer again
@@ -213,8 +217,8 @@ class HubProcess:
             session=msg.session,
             agent=j,
             n_agents=self.n,
-            seed=self.scenario.seed,
-            method=self.scenario.method,
+            seed=self.seed,
+            method=self.method,
             scenario=self._scenario_dict,
         )
         self._welcomed[msg.session] = w
@@ -410,15 +414,12 @@ class HubProcess:
             self._event("report_lost", **ev)
 
     def summary(self) -> dict[str, Any]:
-        from skycell.tools.up import summarise_run
-
         ledger = self.tally.ledger()  # from the rows the recording holds, not the ledgers
         missed_tel = sum(
             int(r["counters"].get("missed_telemetry", 0)) for r in self.reports.values()
         )
         agent_rejects = sum(int(r.get("rejected", 0)) for r in self.reports.values())
-        out = summarise_run(
-            self.scenario,
+        out = self.summarise(
             self.coord.counters,
             ledger,
             self.wall_s,
@@ -471,49 +472,30 @@ class HubProcess:
         self._send(self.keys.end(), encode(End(reason=reason)))
 
 
-def ALIASES_OK(method: str) -> str:  # noqa: N802 - reads as a normaliser
-    from skycell.agent.methods import ALIASES
+# ---- the process --------------------------------------------------------------------------
+def run_hub(
+    world: WorldConfig,
+    swarm: SwarmConfig,
+    scenario: dict[str, Any],
+    args: Any,
+    *,
+    summarise: Summarise,
+    open_recorder: Callable[[], Any] | None = None,
+    write_summary: Callable[[dict[str, Any]], None] | None = None,
+) -> int:
+    """The hub process until the run ends; never returns (`fast_exit`).
 
-    return ALIASES.get(method, method)
-
-
-# ---- the command --------------------------------------------------------------------------
-def _scenario_from_args(args: argparse.Namespace):
-    from skycell.tools import scenario as sc
-    from skycell.tools.cli import _load
-
-    if args.scenario_json:
-        data = json.loads(Path(args.scenario_json).read_text())
-        return sc.load(data=data, overrides=args.overrides)
-    extra = [f"uavs.count={args.agents}", f"method={args.method}"]
-    if args.episodes is not None:
-        extra.append(f"episodes={args.episodes}")
-    return _load(args, extra)
-
-
-def _make_recorder(path: str | None, scenario: Any) -> Any:
-    """The MCAP hook: hub/recorder.Recorder when --log is given (None otherwise; "auto" is
-    runs/<time>/run.mcap), opened like the in-process hub's (tools/up.open_recorder)."""
-    if not path:
-        return None
-    from skycell.tools.up import open_recorder
-
-    return open_recorder(scenario, path, "zenoh", signals=False)
-
-
-def run_hub(args: argparse.Namespace) -> int:
-    import torch
-
-    torch.set_num_threads(1)
+    `args` carries the `skycell hub` flags (tools/processes.py): Zenoh's mode, listen and
+    connect, the test hooks (trajectory, barrier, ready_file, pace), progress, quiet, verbose
+    and exit_with_parent. `open_recorder()` opens the MCAP recording (None: no recording),
+    `write_summary(out)` writes --summary-json before the recording is closed with it."""
+    set_title("skycell hub")
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING,
         format="%(asctime)s hub %(levelname)s %(message)s",
     )
-    scenario = _scenario_from_args(args)
     listen = args.listen if args.listen is not None else ["tcp/127.0.0.1:7447"]
-    cfg = zenoh_config(
-        args.mode, listen=listen, connect=args.connect or [], lease_s=scenario.swarm.lease_s
-    )
+    cfg = zenoh_config(args.mode, listen=listen, connect=args.connect or [], lease_s=swarm.lease_s)
     bus = ZenohBus.open(cfg)
     recorder = None
     hub: HubProcess | None = None
@@ -527,10 +509,13 @@ def run_hub(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     try:
-        recorder = _make_recorder(args.log, scenario)
+        recorder = open_recorder() if open_recorder is not None else None
         hub = HubProcess(
+            world,
+            swarm,
             scenario,
             bus,
+            summarise=summarise,
             trajectory=bool(args.trajectory),
             barrier=args.barrier,
             recorder=recorder,
@@ -549,9 +534,8 @@ def run_hub(args: argparse.Namespace) -> int:
         out = hub.summary()
         if args.trajectory:
             np.save(args.trajectory, np.asarray([p for _e, _s, p in hub.trajectory]))
-        from skycell.tools.summary import write_json
-
-        write_json(args.summary_json, out)
+        if write_summary is not None:
+            write_summary(out)
         if recorder is not None:
             recorder.close(out)
         if not args.progress and not args.quiet:
@@ -588,94 +572,3 @@ def run_hub(args: argparse.Namespace) -> int:
         bus.close()
     fast_exit(rc)
     return rc
-
-
-def fast_exit(rc: int) -> None:
-    """End the process now: everything is written and the session closed, and the
-    interpreter's own teardown (torch, the Zenoh runtime) costs about a second per process."""
-    sys.stdout.flush()
-    sys.stderr.flush()
-    logging.shutdown()
-    os._exit(rc)
-
-
-def add_zenoh_args(
-    p: argparse.ArgumentParser, mode: str, listen: list[str] | None, connect: list[str] | None
-) -> None:
-    p.add_argument(
-        "--mode",
-        choices=["peer", "client", "router"],
-        default=mode,
-        help=f"Zenoh session mode (default {mode})",
-    )
-    p.add_argument(
-        "--listen",
-        action="append",
-        default=listen,
-        metavar="ENDPOINT",
-        help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
-    )
-    p.add_argument(
-        "--connect",
-        action="append",
-        default=connect,
-        metavar="ENDPOINT",
-        help="Zenoh endpoint to connect to (repeatable)",
-    )
-    p.add_argument("--verbose", action="store_true", help="log membership and timing")
-
-
-def register(sub: Any) -> None:
-    from skycell.tools.cli import _scenario_args
-
-    p = sub.add_parser("hub", help="the hub process: world, clock, membership (Zenoh)")
-    _scenario_args(p)
-    p.add_argument("--agents", type=int, default=8, help="agents to wait for (UAV count)")
-    p.add_argument(
-        "--method", choices=["cmad", "mad", "maddpg", "random", "hover"], default="random"
-    )
-    p.add_argument("--episodes", type=int, default=1)
-    p.add_argument("--log", default=None, metavar="PATH.mcap", help="record the run to MCAP")
-    p.add_argument(
-        "--scenario-json",
-        default=None,
-        metavar="PATH",
-        help="a scenario already resolved (what `skycell up` hands its hub)",
-    )
-    p.add_argument(
-        "--trajectory",
-        default=None,
-        metavar="PATH.npy",
-        help="write the UAV positions of every step (tests)",
-    )
-    p.add_argument(
-        "--barrier",
-        default=None,
-        metavar="DIR",
-        help="test hook: hold before step 0 and after the last step",
-    )
-    p.add_argument(
-        "--ready-file",
-        default=None,
-        metavar="PATH",
-        help="write the hub's Zenoh id here once it listens",
-    )
-    p.add_argument(
-        "--pace",
-        type=float,
-        default=0.0,
-        metavar="S",
-        help="at most one step every S seconds (demos, fault tests; default 0)",
-    )
-    p.add_argument(
-        "--progress",
-        action="store_true",
-        help="print '@progress episode step total' lines (for `skycell up`)",
-    )
-    p.add_argument(
-        "--exit-with-parent",
-        action="store_true",
-        help="stop when the process that started the hub is gone",
-    )
-    add_zenoh_args(p, "peer", None, None)
-    p.set_defaults(func=run_hub)

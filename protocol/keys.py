@@ -12,6 +12,9 @@ agents, tests and the byte accounting agreeing on the exact strings.
     hub -> joiner        welcome       {prefix}/w/{session}
     hub -> all           end           {prefix}/e
     agent j              liveliness    {prefix}/l/{j}
+    the hub              liveliness    {prefix}/h       (agents leave when it is gone)
+    agent j -> hub       reports       {prefix}/x/{j}   (telemetry rows, end-of-run report:
+                                                         protocol/reports.py; Zenoh only)
 """
 
 from __future__ import annotations
@@ -74,6 +77,12 @@ class Keys:
     def live(self, j: int) -> str:
         return f"{self.prefix}/l/{_check_id(j)}"
 
+    def hub_live(self) -> str:
+        return f"{self.prefix}/h"
+
+    def report(self, j: int) -> str:
+        return f"{self.prefix}/x/{_check_id(j)}"
+
     # Subscriptions that cover every agent (the hub's side); "/**" is the one wildcard form the
     # in-process bus supports, and it means the same in Zenoh.
     def all_obs(self) -> str:
@@ -88,8 +97,11 @@ class Keys:
     def all_live(self) -> str:
         return f"{self.prefix}/l/**"
 
+    def all_reports(self) -> str:
+        return f"{self.prefix}/x/**"
+
     def agent_of(self, key: str, channel: str) -> int | None:
-        """The agent id in a per-agent key of `channel` ("o", "a", "t", "l"), or None.
+        """The agent id in a per-agent key of `channel` ("o", "a", "t", "l", "x"), or None.
 
         Receivers cross-check it against the id inside the payload, so one agent cannot speak
         on another's key unnoticed."""

@@ -221,7 +221,7 @@ _coord = st.one_of(
 
 @st.composite
 def _cmad_case(draw):
-    from skycell.agent.state import _received
+    from skycell.agent.state import fresh_neighbours
 
     k = draw(st.integers(0, 7))
     cfg = StateConfig(
@@ -243,7 +243,7 @@ def _cmad_case(draw):
     o = obs(pos=own, score=draw(st.integers(0, 500)), energy=draw(st.floats(0.0, 1e7)),
             neighbours=tuple(ids) + draw(st.sampled_from([(), (99,)])),
             n_users=draw(st.sampled_from([400, 1, 0, 7])))  # fmt: skip
-    return o, inbox, cfg, _received(o, inbox)
+    return o, inbox, cfg, fresh_neighbours(o, inbox)
 
 
 @settings(max_examples=400, deadline=None)
@@ -268,12 +268,12 @@ def test_cmad_scalar_path_bit_identical_to_array_core(case):
 
 
 def test_cmad_scalar_path_is_taken_for_wire_messages():
-    from skycell.agent.state import _cmad_state_scalar, _received
+    from skycell.agent.state import _cmad_state_scalar, fresh_neighbours
 
     o = obs(pos=(500.0, 250.0, 100.0), neighbours=(3, 1))
     inbox = {1: tel(1, (510.0, 250.0, 100.0)), 3: tel(3, (500.0, 260.0, 90.0))}
-    assert _cmad_state_scalar(o, _received(o, inbox), CFG) is not None
+    assert _cmad_state_scalar(o, fresh_neighbours(o, inbox), CFG) is not None
     # an int where the wire has floats: the array path, same answer
     o2 = obs(pos=(500, 250, 100), neighbours=(3, 1))
-    assert _cmad_state_scalar(o2, _received(o2, inbox), CFG) is None
+    assert _cmad_state_scalar(o2, fresh_neighbours(o2, inbox), CFG) is None
     assert cmad_state(o2, inbox, CFG).tobytes() == cmad_state(o, inbox, CFG).tobytes()

@@ -123,10 +123,10 @@ def test_up_survives_a_crashed_agent_and_leaves_nothing(tmp_path):
     parents = {pid: ppid(pid) for pid in pids}
     agents = [pid for pid, pp in parents.items() if list(parents.values()).count(pp) == 3]
     assert len(agents) == 3
-    # wait until all three are ready (the swarm's folder is in the hub's command line)
-    hub = next(pid for pid in pids if b"hub" in Path(f"/proc/{pid}/cmdline").read_bytes())
-    argv = Path(f"/proc/{hub}/cmdline").read_bytes().split(b"\0")
-    workdir = Path(argv[argv.index(b"--scenario-json") + 1].decode()).parent
+    # wait until all three are ready (the swarm's folder holds the hub's stderr, hub.log; its
+    # command line reads only "skycell hub", its process title)
+    hub = next(pid for pid in pids if b"skycell hub" in Path(f"/proc/{pid}/cmdline").read_bytes())
+    workdir = Path(os.readlink(f"/proc/{hub}/fd/2")).parent
     t_end = time.monotonic() + 60
     while len(list(workdir.glob("agent-*.id"))) < 3:
         assert time.monotonic() < t_end, "agents never became ready"

@@ -11,71 +11,29 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from skycell.protocol.config import ConfigError
+from skycell.tools.args import add_model_mismatch_flag, load_scenario, scenario_args
 
-# Modules that add their own subcommands: each has `register(subparsers)`, which adds a parser
-# whose `func(args) -> int` runs the command. Imports stay inside the command functions so
-# `skycell --help` starts fast.
-PLUGIN_COMMANDS: list[str] = [
-    "skycell.hub.process",
-    "skycell.agent.process",
-    "skycell.tools.replay",
-    "skycell.tools.overhead",
-    "skycell.tools.experiment",
-    "skycell.tools.channel_map",
-    "skycell.tools.model_facts",
-]
-
-
-def _scenario_args(p: argparse.ArgumentParser, default: str = "paper-gmm") -> None:
-    p.add_argument(
-        "--scenario",
-        default=default,
-        help=f"a shipped scenario name or a TOML file (default {default})",
-    )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a scenario field, e.g. --set uavs.count=12 (repeatable)",
-    )
-    p.add_argument(
-        "--csv", default=None, help="real user positions for the scenario's csv user group(s)"
-    )
-    p.add_argument("--seed", type=int, default=None, help="run seed (default: the scenario's)")
-    p.add_argument("--steps", type=int, default=None, help="steps per episode")
-    p.add_argument(
-        "--summary-json", default=None, metavar="PATH", help="write the run's summary as JSON"
-    )
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-
-
-def add_model_mismatch_flag(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--allow-model-mismatch",
-        action="store_true",
-        help="run a checkpoint trained on another world model (channel, energy, SPEC "
-        "version) anyway, with a warning",
-    )
-
-
-def _load(args: argparse.Namespace, extra: Sequence[str] = (), data: dict | None = None):
-    """The scenario of --scenario (or, when that is not given, `data`: a checkpoint's),
-    with --steps, --seed, --set and `extra` applied."""
-    from skycell.tools import scenario as sc
-
-    overrides = list(args.overrides)
-    if args.steps is not None:
-        overrides.append(f"steps={args.steps}")
-    if args.seed is not None:
-        overrides.append(f"seed={args.seed}")
-    overrides.extend(extra)
-    if args.scenario is None:
-        return sc.load(None, overrides, csv=args.csv, data=data)
-    return sc.load(args.scenario, overrides, csv=args.csv)
+# Every subcommand, in `skycell --help` order, and the module that adds it: that module's
+# `register(subparsers)` adds a parser whose `func(args) -> int` runs the command (this module's
+# own are below). build_parser checks the table against what each module added, so it cannot
+# go stale. Imports stay inside the command functions so `skycell --help` starts fast.
+COMMANDS: dict[str, str] = {
+    "scenarios": "skycell.tools.cli",
+    "simulate": "skycell.tools.cli",
+    "up": "skycell.tools.cli",
+    "train": "skycell.tools.cli",
+    "eval": "skycell.tools.cli",
+    "hub": "skycell.tools.processes",
+    "agent": "skycell.tools.processes",
+    "replay": "skycell.tools.replay",
+    "overhead": "skycell.tools.overhead",
+    "experiment": "skycell.tools.experiment",
+    "channel-map": "skycell.tools.channel_map",
+    "model-facts": "skycell.tools.model_facts",
+}
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
@@ -92,7 +50,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from skycell.tools.simulate import simulate
     from skycell.tools.summary import format_table, write_json
 
-    scenario = _load(args)
+    scenario = load_scenario(args)
     out = simulate(scenario, runs=args.runs, policy=args.policy, progress=not args.quiet)
     print(format_table(out, f"simulate {scenario.name}: {args.runs} run(s), {args.policy}"))
     write_json(args.summary_json, out)
@@ -106,7 +64,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     extra = [f"uavs.count={args.agents}", f"method={args.method}"]
     if args.episodes is not None:
         extra.append(f"episodes={args.episodes}")
-    scenario = _load(args, extra)
+    scenario = load_scenario(args, extra)
     if args.checkpoint:
         from skycell.agent.checkpoint import load_checkpoint
         from skycell.tools.scenario import check_checkpoint_model
@@ -141,7 +99,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     extra = [f"method={args.method}"]
     if args.episodes is not None:
         extra.append(f"episodes={args.episodes}")
-    scenario = _load(args, extra)
+    scenario = load_scenario(args, extra)
     out = args.out or f"runs/train-{args.method}-{time.strftime('%Y%m%d-%H%M%S')}"
     last = train(scenario, out, progress=not args.quiet, stop_after=args.stop_after)
     print(
@@ -172,7 +130,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             # an older checkpoint's own scenario names models this version no longer has
             ckpt.check_world_model({"world_model": WORLD_MODEL_VERSION}, args.allow_model_mismatch)
         # by default, evaluate in the world it was trained in
-        scenario = _load(args, [f"method={ckpt.method}"], data=ckpt.scenario)
+        scenario = load_scenario(args, [f"method={ckpt.method}"], data=ckpt.scenario)
         check_checkpoint_model(ckpt, scenario, args.allow_model_mismatch)
         policies = ckpt.policies(scenario.agent)
         if len(policies) != scenario.world.uavs.count:
@@ -182,7 +140,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
                 f"the checkpoint holds {len(policies)} agents",
             )
     elif args.method is not None:
-        scenario = _load(args, [f"method={args.method}"])
+        scenario = load_scenario(args, [f"method={args.method}"])
     else:
         raise ConfigError("--method", None, "give --checkpoint DIR or --method random|hover")
     out = evaluate(
@@ -209,18 +167,30 @@ def build_parser() -> argparse.ArgumentParser:
         "(CMAD-DDQN and baselines) as a swarm of processes.",
     )
     sub = parser.add_subparsers(dest="command", required=True)
+    for module in dict.fromkeys(COMMANDS.values()):
+        before = set(sub.choices)
+        own = module == "skycell.tools.cli"
+        (register if own else importlib.import_module(module).register)(sub)
+        added = set(sub.choices) - before
+        listed = {name for name, m in COMMANDS.items() if m == module}
+        if added != listed:
+            raise RuntimeError(f"{module} adds {sorted(added)}; COMMANDS lists {sorted(listed)}")
+    return parser
 
+
+def register(sub: Any) -> None:
+    """The subcommands this module runs itself."""
     p = sub.add_parser("scenarios", help="list the shipped scenarios")
     p.set_defaults(func=cmd_scenarios)
 
     p = sub.add_parser("simulate", help="the world alone, R runs in one batch")
-    _scenario_args(p)
+    scenario_args(p)
     p.add_argument("--runs", type=int, default=1)
     p.add_argument("--policy", choices=["random", "hover"], default="random")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("up", help="run a swarm: one hub and N agents")
-    _scenario_args(p)
+    scenario_args(p)
     p.add_argument(
         "--transport",
         choices=["zenoh", "local"],
@@ -254,7 +224,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("train", help="train a method through the in-process swarm")
-    _scenario_args(p)
+    scenario_args(p)
     p.add_argument("--method", choices=["cmad", "mad", "maddpg"], default="cmad")
     p.add_argument("--episodes", type=int, default=None, help="default: the scenario's")
     p.add_argument(
@@ -273,7 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("eval", help="evaluate trained agents over R runs in one batch")
-    _scenario_args(p, default=None)
+    scenario_args(p, default=None)
     p.add_argument("--checkpoint", default=None, metavar="DIR")
     add_model_mismatch_flag(p)
     p.add_argument(
@@ -291,10 +261,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--device", default="cpu", help="torch device for inference")
     p.set_defaults(func=cmd_eval)
-
-    for module in PLUGIN_COMMANDS:
-        importlib.import_module(module).register(sub)
-    return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:

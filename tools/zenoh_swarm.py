@@ -168,7 +168,7 @@ class Swarm:
         if self.pgid is not None and self._group_alive():
             kw["process_group"] = self.pgid
         self.forkserver = subprocess.Popen(
-            [sys.executable, "-m", "skycell.agent.process", "--forkserver"],
+            [sys.executable, "-m", "skycell.tools.forkserver"],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
             stderr=open(self.dir / "forkserver.log", "wb"), **kw,  # noqa: SIM115
         )  # fmt: skip

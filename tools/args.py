@@ -1,0 +1,86 @@
+"""Flags and scenario loading that several subcommands share (`skycell simulate`, `up`, `train`,
+`eval`, `hub`, `agent`, `experiment`, ...), so each front adds them the same way and none
+reaches into another module's private helpers."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+
+
+def scenario_args(p: argparse.ArgumentParser, default: str | None = "paper-gmm") -> None:
+    """--scenario, --set, --csv, --seed, --steps, --summary-json and --quiet."""
+    p.add_argument(
+        "--scenario",
+        default=default,
+        help=f"a shipped scenario name or a TOML file (default {default})",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scenario field, e.g. --set uavs.count=12 (repeatable)",
+    )
+    p.add_argument(
+        "--csv", default=None, help="real user positions for the scenario's csv user group(s)"
+    )
+    p.add_argument("--seed", type=int, default=None, help="run seed (default: the scenario's)")
+    p.add_argument("--steps", type=int, default=None, help="steps per episode")
+    p.add_argument(
+        "--summary-json", default=None, metavar="PATH", help="write the run's summary as JSON"
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def add_model_mismatch_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--allow-model-mismatch",
+        action="store_true",
+        help="run a checkpoint trained on another world model (channel, energy, SPEC "
+        "version) anyway, with a warning",
+    )
+
+
+def add_zenoh_args(
+    p: argparse.ArgumentParser, mode: str, listen: list[str] | None, connect: list[str] | None
+) -> None:
+    """--mode, --listen, --connect and --verbose of the Zenoh processes (hub, agent)."""
+    p.add_argument(
+        "--mode",
+        choices=["peer", "client", "router"],
+        default=mode,
+        help=f"Zenoh session mode (default {mode})",
+    )
+    p.add_argument(
+        "--listen",
+        action="append",
+        default=listen,
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=connect,
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to connect to (repeatable)",
+    )
+    p.add_argument("--verbose", action="store_true", help="log membership and timing")
+
+
+def load_scenario(args: argparse.Namespace, extra: Sequence[str] = (), data: dict | None = None):
+    """The scenario of --scenario (or, when that is not given, `data`: a checkpoint's),
+    with --steps, --seed, --set and `extra` applied."""
+    from skycell.tools import scenario as sc
+
+    overrides = list(args.overrides)
+    if args.steps is not None:
+        overrides.append(f"steps={args.steps}")
+    if args.seed is not None:
+        overrides.append(f"seed={args.seed}")
+    overrides.extend(extra)
+    if args.scenario is None:
+        return sc.load(None, overrides, csv=args.csv, data=data)
+    return sc.load(args.scenario, overrides, csv=args.csv)
