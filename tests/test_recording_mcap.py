@@ -1,4 +1,4 @@
-"""MCAP recording by the hub (hub/recorder.py) read back by the project's reader and by the
+"""MCAP recording by the hub (hub/recording/) read back by the project's reader and by the
 rerun CLI: real runs of the in-process swarm, real files, a real hub process killed mid-run."""
 
 from __future__ import annotations
@@ -288,7 +288,7 @@ def test_world_records_hold_every_step_across_small_chunks(tmp_path, writer):
     or the hub's thread."""
     import numpy as np
 
-    from skycell.hub.recorder import Recorder
+    from skycell.hub.recording import Recorder
     from skycell.tools.local_swarm import run_local
 
     scenario = sc.load(
@@ -345,7 +345,7 @@ def test_docs_print_the_schemas_the_recorder_writes():
     import json
     import re
 
-    from skycell.hub.recorder import SCHEMAS
+    from skycell.protocol.recording import SCHEMAS
 
     doc = (Path(__file__).resolve().parents[1] / "docs" / "RECORDING.md").read_text()
     for name, schema in SCHEMAS.items():
@@ -357,7 +357,7 @@ def test_docs_print_the_schemas_the_recorder_writes():
 def test_a_recording_path_that_cannot_be_written_fails_at_once(tmp_path):
     """The file is opened in the hub before the writer starts: a bad path is an OSError that
     names it, not a writer that dies later."""
-    from skycell.hub.recorder import Recorder
+    from skycell.hub.recording import Recorder
 
     target = tmp_path / "a-directory.mcap"
     target.mkdir()

@@ -16,7 +16,7 @@ from skycell.agent.methods import make_policy
 from skycell.agent.policy import Policy
 from skycell.agent.runtime import AgentMachine
 from skycell.hub.coordinator import Coordinator
-from skycell.hub.recorder import Recorder
+from skycell.hub.recording import Recorder
 from skycell.hub.world import StepInfo, World
 from skycell.protocol import keys
 from skycell.protocol.accounting import Ledger
@@ -72,7 +72,7 @@ def run_local(
     key the world's random streams, so a training run resumed at episode k sees exactly the
     episodes an uninterrupted one would.
 
-    With a `recorder` (hub/recorder.py) the hub records what it would see over Zenoh: every
+    With a `recorder` (hub/recording/) the hub records what it would see over Zenoh: every
     observation it sends and action it gets (the very bytes), each step's world, and the
     agents' telemetry accounting; the caller closes it."""
     n = scenario.world.uavs.count

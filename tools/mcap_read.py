@@ -1,4 +1,5 @@
-"""The project's reader of skycell MCAP recordings (hub/recorder.py writes them).
+"""The project's reader of skycell MCAP recordings (hub/recording/ writes them; their contract,
+topics and schemas, is protocol/recording.py).
 
 It streams: records are read one by one in file order, each zstd chunk is decompressed when
 reached, so a recording of any length costs the memory of one chunk. It also reads a file whose
@@ -11,6 +12,10 @@ footer.
     rec.scenario            # the scenario attachment, as a dict
     for topic, obj in rec.decoded(["/world", "/metrics"]): ...
     rec.counts()            # messages per channel
+
+msgpack channels decode to dicts and lists; the Foxglove channels (/viz/...) to their protobuf
+classes (foxglove-schemas-protobuf). A file of a recording version this code does not read is
+refused by `open_recording` with an error that names the version (RecordingVersionError).
 """
 
 from __future__ import annotations
@@ -30,6 +35,17 @@ from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, Chunk, Footer, Metadata, Schema
 from mcap.stream_reader import StreamReader
+from mcap.well_known import MessageEncoding
+
+from skycell.protocol.recording import (
+    METADATA_NAME,
+    SCENARIO_ATTACHMENT,
+    WORLD,
+    RecordingVersionError,
+    check_version,
+)
+
+__all__ = ["RawMessage", "Recording", "RecordingVersionError", "episode_figures", "open_recording"]
 
 _MAGIC = b"\x89MCAP0\r\n"
 _MSG = struct.Struct("<HIQQ")
@@ -43,6 +59,29 @@ class RawMessage:
     publish_time: int
     sequence: int
     data: bytes
+    encoding: str = MessageEncoding.MessagePack
+
+
+def _protobuf_class(schema: str) -> Any:
+    """The foxglove-schemas-protobuf class of a Foxglove schema name (foxglove.PointCloud)."""
+    import importlib
+
+    if not schema.startswith("foxglove."):
+        raise McapError(f"no decoder for protobuf schema {schema!r}")
+    name = schema.split(".", 1)[1]
+    mod = importlib.import_module(f"foxglove_schemas_protobuf.{name}_pb2")
+    return getattr(mod, name)
+
+
+def decode_message(m: RawMessage) -> Any:
+    """A message's object: msgpack as dicts and lists, Foxglove protobuf as its class."""
+    if m.encoding == MessageEncoding.Protobuf:
+        obj = _protobuf_class(m.schema)()
+        obj.ParseFromString(m.data)
+        return obj
+    if m.encoding != MessageEncoding.MessagePack:
+        raise McapError(f"{m.topic}: unknown message encoding {m.encoding!r}")
+    return _unpack(m.data)
 
 
 def _unpack(data: bytes) -> Any:
@@ -100,7 +139,7 @@ class Recording:
             elif isinstance(rec, Channel):
                 self.channels[rec.id] = rec
             elif isinstance(rec, Metadata):
-                if rec.name == "skycell.run":
+                if rec.name == METADATA_NAME:
                     self._identity = dict(rec.metadata)
             elif isinstance(rec, Attachment):
                 if self._attachments is None:
@@ -141,6 +180,7 @@ class Recording:
                     pub,
                     seq,
                     bytes(view[body + 22 : pos]),
+                    ch.message_encoding,
                 )
             elif op == Opcode.CHANNEL:
                 ch = Channel.read(ReadDataStream(BytesIO(data[body:pos])))
@@ -150,9 +190,9 @@ class Recording:
                 self.schemas[sch.id] = sch
 
     def decoded(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, Any]]:
-        """(topic, msgpack-decoded object) for every message of `topics`."""
+        """(topic, decoded object) for every message of `topics` (decode_message)."""
         for m in self.messages(topics):
-            yield m.topic, _unpack(m.data)
+            yield m.topic, decode_message(m)
 
     # -- conveniences -----------------------------------------------------------------------
     def _head(self) -> None:
@@ -161,7 +201,7 @@ class Recording:
             return
         self._attachments = self._attachments or {}
         for rec in self.records():
-            if isinstance(rec, Metadata) and rec.name == "skycell.run":
+            if isinstance(rec, Metadata) and rec.name == METADATA_NAME:
                 self._identity = dict(rec.metadata)
             elif isinstance(rec, Attachment):
                 self._attachments[rec.name] = rec.data
@@ -184,7 +224,7 @@ class Recording:
 
     @property
     def scenario(self) -> dict[str, Any]:
-        data = self.attachments.get("scenario.json")
+        data = self.attachments.get(SCENARIO_ATTACHMENT)
         return json.loads(data) if data else {}
 
     def counts(self) -> dict[str, int]:
@@ -219,7 +259,7 @@ class Recording:
     def last_step(self) -> tuple[int, int] | None:
         """(episode, step) of the last /world record."""
         last = None
-        for _, w in self.decoded(["/world"]):
+        for _, w in self.decoded([WORLD]):
             last = (w["episode"], w["step"])
         return last
 
@@ -231,7 +271,13 @@ def open_recording(path: str | Path) -> Recording:
     with open(p, "rb") as f:
         if f.read(8) != _MAGIC:
             raise McapError(f"{p} is not an MCAP file (bad magic)")
-    return Recording(p)
+    rec = Recording(p)
+    ident = rec.identity
+    if ident:
+        check_version(ident, p)
+    elif not rec.truncated:  # a finished file that skycell did not write
+        raise McapError(f"{p}: an MCAP file without the metadata record {METADATA_NAME!r}")
+    return rec  # (a file still being started has no identity yet: readable as it is)
 
 
 def episode_figures(metrics: list[dict[str, Any]]) -> dict[str, float]:

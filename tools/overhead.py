@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from skycell.protocol.accounting import paper_bound_bits
+from skycell.protocol.recording import EVENTS, TELEMETRY, WORLD
 from skycell.tools.mcap_read import open_recording
 
 GLOBAL_METHODS = {"maddpg"}
@@ -46,11 +47,11 @@ def report(path: str | Path) -> dict[str, Any]:
     recv = np.zeros((n, 3), dtype=np.int64)
     peak_payload = np.zeros(n, dtype=np.int64)
     problems: list[dict[str, Any]] = []
-    for topic, m in rec.decoded(["/world", "/telemetry", "/events"]):
-        if topic == "/world":
+    for topic, m in rec.decoded([WORLD, TELEMETRY, EVENTS]):
+        if topic == WORLD:
             world_steps += 1  # an exchange: telemetry flows at the reset snapshot too
             continue
-        if topic == "/events":
+        if topic == EVENTS:
             if m.get("kind") in REPORT_PROBLEMS:
                 problems.append({k: v for k, v in m.items() if k != "wall_time"})
             continue

@@ -31,7 +31,8 @@ from typing import Any
 
 import numpy as np
 
-from skycell.tools.mcap_read import open_recording
+from skycell.protocol.recording import EPISODE, EVENTS, METRICS, TELEMETRY, WORLD
+from skycell.tools.mcap_read import decode_message, open_recording
 
 PALETTE = np.array(
     [
@@ -55,7 +56,7 @@ PALETTE = np.array(
 )
 GREY = np.array((150, 150, 150), dtype=np.uint8)
 DEAD = np.array((40, 40, 40), dtype=np.uint8)
-TOPICS = ["/world", "/metrics", "/telemetry", "/events", "/episode"]
+TOPICS = [WORLD, METRICS, TELEMETRY, EVENTS, EPISODE]
 
 
 def uav_colors(n: int) -> np.ndarray:
@@ -204,15 +205,22 @@ def convert(
     global_step = -1
     cur_step = 0
     last_episode = None
-    for topic, m in recording.decoded(TOPICS):
+    # the step index (the `step` timeline) of every world record seen, by (episode, step):
+    # a /telemetry record is placed at its own step, however late it was written (over
+    # Zenoh the rows of a step arrive with an agent's batched report, up to 20 steps later)
+    index_of: dict[tuple[int, int], int] = {}
+    tel: dict[int, list[int]] = {}  # step index -> [payload bits, wire bits], summed
+    for raw in recording.messages(TOPICS):
+        topic, m = raw.topic, decode_message(raw)
         ep = m.get("episode", -1)
-        if episode is not None and topic != "/events" and ep != episode:
+        if episode is not None and topic != EVENTS and ep != episode:
             continue
-        if topic == "/world":
+        if topic == WORLD:
             if ep != last_episode:
                 last_episode = ep
             global_step += 1
             cur_step = m["step"] if episode is not None else global_step
+            index_of[(ep, m["step"])] = cur_step
             t = cur_step * dt
             rr.set_time("step", sequence=cur_step, recording=rec)
             rr.set_time("sim_time", duration=t, recording=rec)
@@ -226,7 +234,7 @@ def convert(
             series.tick()
             stats["steps"] += 1
             stats["episodes"].add(ep)
-        elif topic == "/metrics":
+        elif topic == METRICS:
             s = cur_step if episode is None else m["step"]
             t = s * dt
             series.add("metrics/ee/step", s, t, m["ee"])
@@ -235,13 +243,14 @@ def convert(
             series.add("metrics/coverage/mean", s, t, m["coverage_pct_mean"])
             series.add("metrics/fairness/users", s, t, m["fairness_users"])
             series.add("metrics/fairness/load", s, t, m["fairness_load"])
-        elif topic == "/telemetry":
-            # written just before the next step's world record: cur_step is still its step
-            s = m["step"] if episode is not None else cur_step
-            t = s * dt
-            series.add("overhead/payload_bits", s, t, m["payload_bits"])
-            series.add("overhead/wire_bits", s, t, m["wire_bits"])
-        elif topic == "/events":
+        elif topic == TELEMETRY:
+            s = index_of.get((ep, m["step"]))
+            if s is None:  # its world record is not in the file: its publish time says where
+                s = m["step"] if episode is not None else round(raw.publish_time / (dt * 1e9))
+            acc = tel.setdefault(s, [0, 0])
+            acc[0] += m["payload_bits"]
+            acc[1] += m["wire_bits"]
+        elif topic == EVENTS:
             if episode is not None and ep not in (episode, -1):
                 continue
             kind = m.get("kind", "?")
@@ -268,6 +277,9 @@ def convert(
             )
             rr.log("events", rr.TextLog(text, level=level), recording=rec)
             stats["events"] += 1
+    for s, (payload, wire) in sorted(tel.items()):  # one point per step: its rows added up
+        series.add("overhead/payload_bits", s, s * dt, payload)
+        series.add("overhead/wire_bits", s, s * dt, wire)
     series.flush()
     stats["episodes"] = sorted(stats["episodes"])
     stats["truncated"] = recording.truncated
@@ -535,5 +547,5 @@ def register(sub: Any) -> None:
 
 def iter_steps(path: str | Path) -> Iterator[dict[str, Any]]:
     """The /world records of a recording, streamed."""
-    for _, m in open_recording(path).decoded(["/world"]):
+    for _, m in open_recording(path).decoded([WORLD]):
         yield m

@@ -128,13 +128,13 @@ def default_log_path(root: str | Path = "runs") -> Path:
 
 
 def open_recorder(scenario: Scenario, log: str | Path | None, transport: str, signals: bool = True):
-    """The run's MCAP Recorder (hub/recorder.py), or None when `log` is None (--no-log).
+    """The run's MCAP Recorder (hub/recording/), or None when `log` is None (--no-log).
 
     `log` "auto" records to default_log_path(). SIGTERM/SIGINT then close the file properly.
     Both transports' hubs open theirs here."""
     if log is None:
         return None
-    from skycell.hub.recorder import Recorder
+    from skycell.hub.recording import Recorder
 
     path = default_log_path() if str(log) == "auto" else Path(log)
     rec = Recorder(

@@ -14,8 +14,9 @@
     python -m skycell.tools.bench.record [--quick] [--reps N] [--steps N]
         [--baseline OLD_recorder.py]    # also run another Recorder, side by side
 
-`--baseline` loads a Recorder class from a file (`git show HEAD:hub/recorder.py > old.py`)
-and runs it interleaved with the current one, so a change is judged in one run.
+`--baseline` loads the Recorder of another checkout (`git worktree add /tmp/rec-before
+<commit>`; `--baseline /tmp/rec-before/hub/recorder.py`) and runs it interleaved with the
+current one, so a change is judged in one run.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from skycell.hub.recorder import Recorder
+from skycell.hub.recording import Recorder
 
 
 def _scenario(method: str, steps: int, agents: int = 8):
@@ -40,12 +41,44 @@ def _scenario(method: str, steps: int, agents: int = 8):
 
 
 def load_recorder(path: str | Path) -> type:
-    """The Recorder class of another hub/recorder.py (a baseline to compare against)."""
+    """The Recorder class of another checkout's recorder module (a baseline to compare
+    against: `git worktree add /tmp/rec-before <commit>`, then
+    `--baseline /tmp/rec-before/hub/recorder.py`).
+
+    The module is loaded from its file; the writer process it starts (`python -m
+    skycell.hub...`) must import that checkout too, not this one, so its construction runs
+    with PYTHONPATH on a `skycell` package whose sub-packages link to the other checkout."""
+    import os
+
+    path = Path(path).resolve()
+    root = path.parents[1]  # the checkout: hub/recorder.py or hub/recording/__init__.py
+    if path.name == "__init__.py":
+        root = path.parents[2]
+    shim = Path(tempfile.mkdtemp(prefix="skycell-baseline-"))
+    (shim / "skycell").mkdir()
+    (shim / "skycell" / "__init__.py").write_text("")
+    for sub in ("hub", "agent", "protocol", "tools", "scenarios"):
+        if (root / sub).is_dir():
+            (shim / "skycell" / sub).symlink_to(root / sub)
     spec = importlib.util.spec_from_file_location(f"baseline_recorder_{abs(hash(path))}", path)
     mod = importlib.util.module_from_spec(spec)
     assert spec.loader is not None
     spec.loader.exec_module(mod)
-    return mod.Recorder
+    base = mod.Recorder
+
+    class Baseline(base):  # type: ignore[misc, valid-type]
+        def __init__(self, *a: Any, **k: Any) -> None:
+            old = os.environ.get("PYTHONPATH")
+            os.environ["PYTHONPATH"] = str(shim)  # for the writer process it starts
+            try:
+                super().__init__(*a, **k)
+            finally:
+                if old is None:
+                    del os.environ["PYTHONPATH"]
+                else:
+                    os.environ["PYTHONPATH"] = old
+
+    return Baseline
 
 
 def timed(cls: type) -> type:
@@ -203,9 +236,9 @@ def run(
     tmp = Path(tempfile.mkdtemp(prefix="skycell-bench-record-"))
     steps = steps or (300 if quick else 1500)
     reps = reps or (3 if quick else 15)
-    variants: dict[str, type | None] = {"no recording": None, "recording": Recorder}
+    variants: dict[str, type | None] = {"no recording": None, "recording (mcap Writer)": Recorder}
     if baseline is not None:
-        variants["baseline recording"] = load_recorder(baseline)
+        variants["before: hand-written writer"] = load_recorder(baseline)
     lines = ["## Recording and replay", ""]
     rows = []
     for method in ("random",) if quick else ("random", "cmad"):
