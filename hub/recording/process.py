@@ -213,9 +213,20 @@ def writer_main() -> int:
     error: str | None = None
     cpu0 = time.process_time()  # the writer's own work, its start-up (imports) left out
 
+    hub_gone = False
+
     def reply(obj: Any) -> None:
-        out.write(_frame(obj))
-        out.flush()
+        # A SIGKILLed hub closes the pipe's reading end: a reply then raises BrokenPipeError.
+        # The writer must not die of it (the file would stay unfinished): it stops replying
+        # and finishes the file when its input ends, as it does for a hub lost between frames.
+        nonlocal hub_gone
+        if hub_gone:
+            return
+        try:
+            out.write(_frame(obj))
+            out.flush()
+        except OSError:  # BrokenPipeError included
+            hub_gone = True
 
     while True:
         msg = _read_frame(rin)
