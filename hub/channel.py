@@ -308,16 +308,13 @@ def path_loss_db(
     alpha. For tests, pictures and docs; the world never needs dB."""
     k = ChannelConstants.from_config(cfg)
     h, r = np.broadcast_arrays(np.asarray(h, np.float64), np.asarray(r, np.float64))
-    shape = h.shape
-    d2 = (h * h + r * r).reshape(1, 1, -1)
-    pos = np.zeros((1, 1, 3))
-    flat_h = h.reshape(-1)
-    # one "UAV" per link: the a2g term reads each link's altitude from pos
-    pos = np.zeros((1, flat_h.size, 3))
-    pos[0, :, 2] = flat_h
-    d2 = d2.reshape(1, -1, 1)
-    lu = None if los_u is None else np.asarray(los_u, CHANNEL_DTYPE).reshape(1, -1, 1)
-    g = _gains(d2, k, pos, np.ones((1, flat_h.size), bool), True, lu, out=None)
+    shape, n = h.shape, h.size
+    # one "UAV" per link, one user each: the a2g term reads each link's altitude from pos
+    pos = np.zeros((1, n, 3))
+    pos[0, :, 2] = h.reshape(-1)
+    d2 = (h * h + r * r).reshape(1, n, 1)
+    lu = None if los_u is None else np.asarray(los_u, CHANNEL_DTYPE).reshape(1, n, 1)
+    g = _gains(d2, k, pos, np.ones((1, n), bool), True, lu)
     scale = cfg.beta * (1.0 if not k.a2g else db_to_linear(-cfg.a2g[3]))
     with np.errstate(divide="ignore"):
         return (-10.0 * np.log10(g.astype(np.float64) * scale)).reshape(shape)
