@@ -48,7 +48,7 @@ class StepEnergy:
         self.climb = cfg.model == "zeng2019"
         self.mg = cfg.mass_kg * cfg.gravity
         self._memo: dict[bytes, float] = {}
-        self._hover = float(self._formula(np.zeros(1), np.zeros(1))[0])
+        self._hover = float(self.of(np.zeros(3))[()])
         self._actions: tuple[np.ndarray, np.ndarray] | None = None
 
     def _level(self, d2: np.ndarray) -> np.ndarray:
@@ -62,6 +62,11 @@ class StepEnergy:
         if not self.climb:
             return self._level(h2 + dz * dz)
         return self._level(h2) + self.mg * np.maximum(dz, 0.0)
+
+    def of(self, d: np.ndarray) -> np.ndarray:
+        """The energy of each executed displacement d (..., 3), m."""
+        d = np.asarray(d, dtype=np.float64)
+        return self._formula(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1], d[..., 2])
 
     def __call__(self, moves: np.ndarray, executed: np.ndarray) -> tuple[np.ndarray, float]:
         """(energy in J, its maximum) for (R, U, 3) float64 moves of which `executed`
@@ -95,25 +100,21 @@ class StepEnergy:
         __call__: the formula's operations are correctly rounded, elementwise)."""
         per = self._actions
         if per is None or per[0] is not table:
-            e = self._formula(table[:, 0] * table[:, 0] + table[:, 1] * table[:, 1], table[:, 2])
-            per = self._actions = (table, e)
+            per = self._actions = (table, self.of(table))
         e = np.where(executed, per[1].take(index), self._hover)
         return e, float(np.maximum.reduce(e, None)) if e.size else 0.0
 
     def _one(self, key: bytes) -> float:
-        x, y, z = np.frombuffer(key, dtype=np.float64).tolist()
-        e = float(self._formula(np.array([x * x + y * y]), np.array([z]))[0])
+        e = float(self.of(np.frombuffer(key, dtype=np.float64))[()])
         if len(self._memo) < self.MEMO_LIMIT:
             self._memo[key] = e
         return e
 
     def largest(self, moves: np.ndarray) -> float:
         """The largest energy any of the (n, 3) displacements costs in one step."""
-        d = np.asarray(moves, dtype=np.float64).reshape(-1, 3)
-        return float(self._formula(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1], d[:, 2]).max())
+        return float(self.of(np.reshape(moves, (-1, 3))).max())
 
 
 def step_energy(displacement: np.ndarray, dt: float, cfg: EnergyConfig) -> np.ndarray:
     """Energy (J) of one step of length dt for executed displacements (..., 3)."""
-    d = np.asarray(displacement, dtype=np.float64)
-    return StepEnergy(dt, cfg)._formula(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1], d[..., 2])
+    return StepEnergy(dt, cfg).of(displacement)

@@ -65,14 +65,6 @@ def _others(U: int) -> np.ndarray:
     return m
 
 
-def resolve_moves(
-    pos: np.ndarray, moves: np.ndarray, alive: np.ndarray, cfg: WorldConfig
-) -> tuple[np.ndarray, np.ndarray]:
-    """New positions (R, U, 3) and executed (R, U) for desired displacements `moves`."""
-    new, executed, _ = resolve_moves_n2(pos, moves, alive, cfg)
-    return new, executed
-
-
 def clear_separation(cfg: WorldConfig) -> float:
     """A separation of alive UAVs beyond which no move can be contested: every target is
     within max_step of its UAV, so two UAVs more than d_col + 2 max_step apart can neither
@@ -100,7 +92,7 @@ class MoveLimits:
         return MoveLimits(lo, hi, ms * ms, d * d, clear_separation(cfg))
 
 
-def resolve_moves_n2(
+def resolve_moves(
     pos: np.ndarray,
     moves: np.ndarray,
     alive: np.ndarray,
@@ -108,9 +100,8 @@ def resolve_moves_n2(
     all_alive: bool | None = None,
     min_separation: float = 0.0,
     limits: MoveLimits | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """resolve_moves, plus the (R, U) squared norms of the desired moves (the executed
-    displacement of UAV j is its move when executed, else 0: speed = sqrt(norm2 executed)).
+) -> tuple[np.ndarray, np.ndarray]:
+    """New positions (R, U, 3) and executed (R, U) for desired displacements `moves`.
 
     `min_separation`: a lower bound on the distance between any two alive UAVs of every
     run at `pos`, when the caller knows one (the world has it from the neighbour lists);
@@ -135,7 +126,7 @@ def resolve_moves_n2(
     d2col = lim.d2col
     R, U, _ = pos.shape
     if U == 1 or d2col == 0.0 or min_separation > lim.clear:
-        return np.where(ok[..., None], target, pos), ok, norm2
+        return np.where(ok[..., None], target, pos), ok
     # Contested: j's target within d_col of another alive k's current or target position.
     both = np.concatenate((pos, target), axis=1)  # (R, 2U, 3)
     dd = target[:, :, None, :] - both[:, None, :, :]
@@ -156,7 +147,7 @@ def resolve_moves_n2(
         )
         new[runs] = p_new
         executed[runs] = ex
-    return new, executed, norm2
+    return new, executed
 
 
 def _sequential(

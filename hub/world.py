@@ -34,7 +34,7 @@ import numpy as np
 from skycell.hub import channel as ch
 from skycell.hub.config import WorldConfig
 from skycell.hub.energy import StepEnergy, propulsion_power
-from skycell.hub.kinematics import MoveLimits, resolve_moves_n2
+from skycell.hub.kinematics import MoveLimits, resolve_moves
 from skycell.hub.metrics import EpisodeMetrics, jain
 from skycell.hub.mobility import MODELS, Mobility
 from skycell.hub.neighbours import neighbour_lists, neighbourhood_score
@@ -249,7 +249,8 @@ class World:
     # ------------------------------------------------------------------ step
     def step_discrete(self, index: np.ndarray) -> StepInfo:
         """step(discrete_moves(index)), the same result bit for bit, with each action's
-        energy looked up instead of computed (the DDQN swarm's and the evaluator's path)."""
+        energy looked up instead of computed (the swarm's path for DDQN agents, and the
+        PettingZoo adapter's)."""
         idx = np.asarray(index)
         return self._step(World.discrete_moves(idx, self.cfg), idx)
 
@@ -263,14 +264,13 @@ class World:
         cfg, prof = self.cfg, self.profile
         if prof:
             t0 = time.perf_counter()
-        new_pos, executed, _ = resolve_moves_n2(
+        new_pos, executed = resolve_moves(
             self.pos, moves, self.alive, cfg, self._all_alive, self._min_separation, self._limits
         )
         self.pos = new_pos
         if prof:
             t1 = time.perf_counter()
-        # the executed displacement is the move when executed, else 0 (where, not a product:
-        # a rejected NaN move is a hover too)
+        # a move not executed costs a hover (a rejected NaN move too)
         if index is None:
             energy, emax = self._step_energy(moves, executed)
         else:
