@@ -9,12 +9,22 @@ learners' hyperparameters, the scenario and the command line that trained it, an
 model's fingerprint (the model version, channel and energy models it was trained on; a plain
 dict the scenario loader computes, so `agent/` never imports the hub), so a checkpoint
 explains itself and a mismatched one is refused with the reason.
+
+Integrity: `manifest.json` beside the files holds each file's SHA-256, written at save and
+checked at load before a file is unpickled, so a flipped bit or an edited file is refused with
+the file's name instead of loading as other weights; every floating-point value of a learner's
+state must be finite (a NaN weight is refused naming the tensor). A checkpoint written before
+manifests existed loads with a warning that it cannot be checked (docs/ZENOH.md, "Limits").
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import logging
+import math
 import re
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,6 +39,10 @@ from skycell.protocol.config import from_mapping, to_mapping
 FORMAT = "skycell-agent-checkpoint"
 VERSION = 1
 _NAME = re.compile(r"^agent-(\d+)\.pt$")
+MANIFEST = "manifest.json"
+MANIFEST_FORMAT = "skycell-checkpoint-manifest"
+
+log = logging.getLogger("skycell.agent.checkpoint")
 
 
 class CheckpointError(ValueError):
@@ -72,14 +86,85 @@ def save_checkpoint(
     leaves a half-written checkpoint that loads)."""
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
+    sums = _manifest(d) or {}
     paths = []
     for p in policies:
         path = agent_file(d, p.agent_id)
         tmp = path.with_suffix(".pt.tmp")
         torch.save(policy_state(p, scenario, command, world_model), tmp)
+        sums[path.name] = _sha256(tmp)
         tmp.replace(path)
         paths.append(path)
+    tmp = d / (MANIFEST + ".tmp")
+    tmp.write_text(json.dumps({"format": MANIFEST_FORMAT, "sha256": sums}, indent=1) + "\n")
+    tmp.replace(d / MANIFEST)
     return paths
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _manifest(d: Path) -> dict[str, str] | None:
+    """File name -> SHA-256 from `d`'s manifest; None where there is none (an older save)."""
+    path = d / MANIFEST
+    if not path.is_file():
+        return None
+    try:
+        m = json.loads(path.read_text())
+        sums = m["sha256"]
+        ok = m.get("format") == MANIFEST_FORMAT and isinstance(sums, dict)
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{path}: not a readable checkpoint manifest ({exc})") from None
+    if not ok or not all(isinstance(v, str) for v in sums.values()):
+        raise CheckpointError(f"{path}: not a skycell checkpoint manifest")
+    return sums
+
+
+def _verify(path: Path, sums: dict[str, str] | None) -> None:
+    """Refuses a file whose SHA-256 is not the manifest's (or that the manifest lacks)."""
+    if sums is None:
+        return
+    want = sums.get(path.name)
+    if want is None:
+        raise CheckpointError(
+            f"{path}: not in {MANIFEST} (saved apart from the others, or added by hand)"
+        )
+    have = _sha256(path)
+    if have != want:
+        raise CheckpointError(
+            f"{path}: checksum mismatch: SHA-256 {have[:16]}..., {MANIFEST} says "
+            f"{want[:16]}...: the file is damaged or was changed since it was saved"
+        )
+
+
+def _floats(v: Any, where: str) -> Iterator[tuple[str, Any]]:
+    """(dotted name, value) of every float tensor and float in a learner's nested state."""
+    if isinstance(v, torch.Tensor):
+        if v.is_floating_point() or v.is_complex():
+            yield where, v
+    elif isinstance(v, float):
+        yield where, v
+    elif isinstance(v, dict):
+        for k, x in v.items():
+            yield from _floats(x, f"{where}.{k}")
+    elif isinstance(v, list | tuple):
+        for i, x in enumerate(v):
+            yield from _floats(x, f"{where}[{i}]")
+
+
+def _check_finite(path: Path, st: dict[str, Any]) -> None:
+    for name, v in _floats(st.get("learner", {}), "learner"):
+        bad = not math.isfinite(v) if isinstance(v, float) else not bool(torch.isfinite(v).all())
+        if bad:
+            raise CheckpointError(
+                f"{path}: {name} holds non-finite values (NaN or inf): refused, it would fly "
+                "as garbage; retrain or resume from an earlier checkpoint"
+            )
 
 
 @dataclass
@@ -163,7 +248,8 @@ def _show(v: Any) -> str:
     return "(none)" if v is _ABSENT else repr(v)
 
 
-def _read(path: Path) -> dict[str, Any]:
+def _read(path: Path, sums: dict[str, str] | None = None) -> dict[str, Any]:
+    _verify(path, sums)
     try:
         st = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any failure to read is the same to the user
@@ -172,6 +258,7 @@ def _read(path: Path) -> dict[str, Any]:
         raise CheckpointError(f"{path}: not a skycell agent checkpoint")
     if st.get("version") != VERSION:
         raise CheckpointError(f"{path}: checkpoint version {st.get('version')}, need {VERSION}")
+    _check_finite(path, st)
     return st
 
 
@@ -203,9 +290,17 @@ def load_checkpoint(
             raise CheckpointError(f"{d}: missing {', '.join(missing)}")
     if not files:
         raise CheckpointError(f"{d}: holds no agent-NNN.pt files")
+    sums = _manifest(d)
+    if sums is None:
+        log.warning(
+            "%s: no %s (saved before checksums existed): its files cannot be checked for "
+            "damage; save it again to add one",
+            d,
+            MANIFEST,
+        )
     states = {}
     for f in files:
-        st = _read(f)
+        st = _read(f, sums)
         states[int(st["agent_id"])] = st
     first = states[min(states)]
     for j, st in states.items():

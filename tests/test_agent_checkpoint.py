@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from skycell.agent.checkpoint import CheckpointError, agent_file, load_checkpoint, save_checkpoint
+from skycell.agent.checkpoint import (
+    MANIFEST,
+    CheckpointError,
+    agent_file,
+    load_checkpoint,
+    save_checkpoint,
+)
 from skycell.agent.config import AgentConfig, DDQNConfig, MADDPGConfig
 from skycell.agent.methods import make_policy
 
@@ -122,7 +128,54 @@ def test_missing_and_inconsistent_files(tmp_path):
     with pytest.raises(CheckpointError, match="files disagree on method"):
         load_checkpoint(tmp_path)
     agent_file(tmp_path, 0).write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="agent-000.pt: checksum mismatch"):
+        load_checkpoint(tmp_path)
+    (tmp_path / MANIFEST).unlink()  # an older save, without checksums: read, and refused
     with pytest.raises(CheckpointError, match="not a readable checkpoint"):
         load_checkpoint(tmp_path)
     with pytest.raises(CheckpointError, match="no such checkpoint directory"):
         load_checkpoint(tmp_path / "nope")
+
+
+def test_flipped_bits_are_refused_by_file_name(tmp_path):
+    save_checkpoint(tmp_path, trained("cmad", 3), {}, "cmd")
+    f = agent_file(tmp_path, 1)
+    data = bytearray(f.read_bytes())
+    for at in (len(data) // 3, len(data) // 2):  # inside the pickled weights
+        data[at] ^= 0x10
+    f.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match=r"agent-001\.pt: checksum mismatch"):
+        load_checkpoint(tmp_path)
+    with pytest.raises(CheckpointError, match=r"agent-001\.pt: checksum mismatch"):
+        load_checkpoint(tmp_path, agents=[1])  # what the agent process loads
+    assert load_checkpoint(tmp_path, agents=[0, 2]).policy(2).agent_id == 2  # the others load
+
+
+def test_a_file_outside_the_manifest_is_refused(tmp_path):
+    save_checkpoint(tmp_path, trained("cmad", 3), {}, "cmd")
+    other = tmp_path / "other"
+    save_checkpoint(other, trained("mad", 3)[2:], {}, "cmd")
+    agent_file(other, 2).replace(agent_file(tmp_path, 2))  # a file of another save
+    with pytest.raises(CheckpointError, match=r"agent-002\.pt: checksum mismatch"):
+        load_checkpoint(tmp_path)
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+def test_non_finite_weights_are_refused_naming_the_tensor(tmp_path, value):
+    pols = trained("cmad", 2)
+    with torch.no_grad():
+        next(pols[1].learner.q.parameters()).view(-1)[0] = value
+    save_checkpoint(tmp_path, pols, {}, "cmd")  # the checksum is right: the weights are not
+    with pytest.raises(CheckpointError, match=r"agent-001\.pt: learner\.q\.\S+ holds non-finite"):
+        load_checkpoint(tmp_path)
+    assert load_checkpoint(tmp_path, agents=[0]).policy(0).agent_id == 0
+
+
+def test_a_checkpoint_without_manifest_loads_with_a_warning(tmp_path, caplog):
+    pols = trained("mad", 2)
+    save_checkpoint(tmp_path, pols, {}, "cmd")
+    (tmp_path / MANIFEST).unlink()
+    with caplog.at_level("WARNING", logger="skycell.agent.checkpoint"):
+        ck = load_checkpoint(tmp_path)
+    assert "cannot be checked" in caplog.text
+    _assert_same(_states(ck.policy(1)), _states(pols[1]))
