@@ -17,9 +17,11 @@ from skycell.protocol import messages as pm
 from skycell.protocol.codec import SCHEMA_VERSION, TAGS
 
 # 2: the world also as Foxglove protobuf (/viz/...); /metrics' running figures read from the
-# world's own metrics. Version 1 files hold the same msgpack channels and read the same way.
-RECORDING_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+# world's own metrics. 3: the protocol messages of a step in one /protocol bundle instead of
+# one MCAP message per Zenoh key (a writer's cost is per message: docs/BENCHMARKS.md). Readers
+# expand bundles back into per-key messages, so version 1 and 2 files read the same way.
+RECORDING_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
 PROFILE = "skycell"
 METADATA_NAME = "skycell.run"
 SCENARIO_ATTACHMENT = "scenario.json"
@@ -31,6 +33,8 @@ TELEMETRY = "/telemetry"
 EVENTS = "/events"
 EPISODE = "/episode"
 SUMMARY = "/summary"
+# the protocol messages the hub sent and got, as bundles (skycell.ProtocolBundle)
+PROTOCOL = "/protocol"
 
 # the world again in Foxglove's well-known protobuf schemas: the Rerun viewer (its MCAP
 # loader makes Points3D and InstancePoses3D of them) and Foxglove show these without skycell
@@ -168,6 +172,21 @@ SCHEMAS: dict[str, dict] = {
         {},
         extra=True,
     ),
+    "skycell.ProtocolBundle": _obj(
+        "skycell.ProtocolBundle",
+        "Protocol messages the hub sent or got, in the order it saw them (usually one step's "
+        "actions, then its observations), each the codec's bytes exactly as on the wire. "
+        "Message i is data[sum(lens[:i]) : sum(lens[:i + 1])], Zenoh key keys[i], wall time "
+        "log_ns[i] and sim time pub_ns[i] (an observation belongs to the step after the "
+        "bundle's). tools/mcap_read.py yields them as one message per key.",
+        {
+            "keys": _arr({"type": "string"}) | {"description": "the Zenoh key of each message"},
+            "lens": _BIN | {"description": "byte length of each: little-endian uint32"},
+            "data": _BIN | {"description": "the messages' bytes, one after another"},
+            "log_ns": _BIN | {"description": "wall time of each, ns: little-endian int64"},
+            "pub_ns": _BIN | {"description": "sim time of each, ns: little-endian int64"},
+        },
+    ),
 }
 
 CHANNELS = {  # topic -> schema name (msgpack, JSON Schema)
@@ -177,6 +196,7 @@ CHANNELS = {  # topic -> schema name (msgpack, JSON Schema)
     EVENTS: "skycell.Event",
     EPISODE: "skycell.Episode",
     SUMMARY: "skycell.Summary",
+    PROTOCOL: "skycell.ProtocolBundle",
 }
 
 

@@ -259,7 +259,7 @@ def test_mcap_library_reads_it_through_the_summary_and_indexes(cmad_run):
     from mcap.stream_reader import StreamReader
 
     path = cmad_run[2]
-    ours = open_recording(path).counts()
+    ours = open_recording(path).counts(bundled=True)
     with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
@@ -365,3 +365,33 @@ def test_a_recording_path_that_cannot_be_written_fails_at_once(tmp_path):
         Recorder(target, {}, {})
     with pytest.raises(ValueError, match="writer"):
         Recorder(tmp_path / "x.mcap", {}, {}, writer="thread")
+
+
+@pytest.mark.parametrize("transport", ["local", "zenoh"])
+def test_protocol_bundles_read_back_per_key_with_their_sim_time(tmp_path, transport):
+    """Recording version 3 writes each step's protocol messages as one /protocol bundle: the
+    in-process hub hands them over as a batch, the Zenoh hub one by one as they arrive. On
+    both, the reader gives them back per key, in order, with the very bytes, a sequence number
+    per key and the sim time of the step they belong to (an observation of step t and the
+    action answering it both at t * dt)."""
+    scenario = _scenario("cmad", agents=3, steps=12, episodes=1)
+    path = tmp_path / f"{transport}.mcap"
+    run_up(scenario, transport=transport, progress=False, log=str(path))
+    rec = open_recording(path)
+    dt_ns = round(scenario.world.dt * 1e9)
+    bundled = rec.counts(bundled=True)
+    assert 0 < bundled["/protocol"] < sum(rec.counts()[f"sc/o/{j}"] for j in range(3))
+    assert not any(k.startswith("sc/") for k in bundled)  # no per-key channels any more
+    for j in range(3):
+        got = list(rec.messages([f"sc/o/{j}", f"sc/a/{j}"]))
+        obs = [(m, decode(m.data)) for m in got if m.topic == f"sc/o/{j}"]
+        acts = [(m, decode(m.data)) for m in got if m.topic == f"sc/a/{j}"]
+        assert [o.step for _, o in obs] == list(range(scenario.world.steps + 1))
+        assert all(isinstance(o, Observation) and o.agent == j for _, o in obs)
+        assert all(isinstance(a, Action) and a.agent == j for _, a in acts)
+        assert {a.step for _, a in acts} == set(range(scenario.world.steps + 1))
+        for m, msg in obs + acts:
+            assert m.publish_time == msg.step * dt_ns, (m.topic, msg.step)
+        assert [m.sequence for m, _ in obs] == list(range(len(obs)))
+    assert rec.topics()["sc/o/1"] == "skycell.protocol.Observation"
+    assert rec.topics()["sc/a/1"] == "skycell.protocol.Action"

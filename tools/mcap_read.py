@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import msgpack
+import numpy as np
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
@@ -38,16 +39,22 @@ from mcap.stream_reader import StreamReader
 from mcap.well_known import MessageEncoding
 
 from skycell.protocol.recording import (
+    CHANNELS,
     METADATA_NAME,
+    PROTOCOL,
     SCENARIO_ATTACHMENT,
+    VIZ_CHANNELS,
     WORLD,
     RecordingVersionError,
     check_version,
+    raw_kind,
+    raw_schema_name,
 )
 
 __all__ = ["RawMessage", "Recording", "RecordingVersionError", "episode_figures", "open_recording"]
 
 _MAGIC = b"\x89MCAP0\r\n"
+_HUB_TOPICS = frozenset(CHANNELS) | frozenset(VIZ_CHANNELS)  # all but the protocol keys
 _MSG = struct.Struct("<HIQQ")
 
 
@@ -99,6 +106,8 @@ class Recording:
         self._attachments: dict[str, bytes] | None = None
         self.channels: dict[int, Channel] = {}
         self.schemas: dict[int, Schema] = {}
+        self._raw_topics: dict[str, str] = {}  # protocol keys seen in bundles -> schema name
+        self._raw_seq: dict[str, int] = {}
 
     # -- low level --------------------------------------------------------------------------
     def records(self) -> Iterator[Any]:
@@ -130,8 +139,34 @@ class Recording:
                     return
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[RawMessage]:
-        """Every message (optionally of `topics` only), in file order."""
+        """Every message (optionally of `topics` only), in file order. A /protocol bundle
+        comes out as the protocol messages it holds, one per Zenoh key, as version 1 and 2
+        files hold them (ask for PROTOCOL itself to get the bundles)."""
         wanted = set(topics) if topics is not None else None
+        self._raw_seq: dict[str, int] = {}
+        bundles = wanted is not None and PROTOCOL in wanted
+        if wanted is not None and not bundles and not wanted <= _HUB_TOPICS:
+            wanted = wanted | {PROTOCOL}  # protocol keys asked for: open the bundles
+        for m in self._file_messages(wanted):
+            if m.topic != PROTOCOL or bundles:
+                yield m
+            else:
+                yield from self._unbundle(m, wanted)
+
+    def _unbundle(self, m: RawMessage, wanted: set[str] | None) -> Iterator[RawMessage]:
+        b = _unpack(m.data)
+        ends = np.cumsum(np.frombuffer(b["lens"], dtype="<u4")).tolist()
+        log = np.frombuffer(b["log_ns"], dtype="<i8").tolist()
+        pub = np.frombuffer(b["pub_ns"], dtype="<i8").tolist()
+        data, seq, start = b["data"], self._raw_seq, 0
+        for key, end, lt, pt in zip(b["keys"], ends, log, pub, strict=True):
+            s = seq[key] = seq.get(key, -1) + 1
+            if wanted is None or key in wanted:
+                self._raw_topics.setdefault(key, raw_schema_name(raw_kind(key)[0]))
+                yield RawMessage(key, self._raw_topics[key], lt, pt, s, data[start:end])
+            start = end
+
+    def _file_messages(self, wanted: set[str] | None) -> Iterator[RawMessage]:
         dctx = zstandard.ZstdDecompressor()
         for rec in self.records():
             if isinstance(rec, Schema):
@@ -227,19 +262,21 @@ class Recording:
         data = self.attachments.get(SCENARIO_ATTACHMENT)
         return json.loads(data) if data else {}
 
-    def counts(self) -> dict[str, int]:
-        """Messages per topic (reads the whole file)."""
+    def counts(self, bundled: bool = False) -> dict[str, int]:
+        """Messages per topic (reads the whole file): per protocol key, or with `bundled` as
+        the file holds them (the /protocol bundles counted as such)."""
         out: dict[str, int] = {}
-        for m in self.messages():
+        for m in self._file_messages(None) if bundled else self.messages():
             out[m.topic] = out.get(m.topic, 0) + 1
         return out
 
     def topics(self) -> dict[str, str]:
-        """topic -> schema name of every channel seen so far (after an iteration)."""
+        """topic -> schema name of every channel seen so far (after an iteration), the
+        protocol keys of the bundles read so far included."""
         return {
             c.topic: (self.schemas[c.schema_id].name if c.schema_id in self.schemas else "")
             for c in self.channels.values()
-        }
+        } | self._raw_topics
 
     def metrics(self, episode: int | None = None) -> list[dict[str, Any]]:
         """The /metrics records (of one episode or all), in order."""

@@ -5,7 +5,9 @@ It lives in the writer process (hub/recording/process.py, the default) or, with
 call order (topic, bytes or a placeholder, wall time, world index; or a batch of (key, bytes)
 pairs), the chunk's world rows (numpy arrays in shared memory, one row per step) and its
 telemetry rows. The payloads of the hub's own channels are built for the whole chunk at once
-(hub/recording/records.py, hub/recording/viz.py); sequence numbers and strictly increasing log
+(hub/recording/records.py, hub/recording/viz.py); each run of protocol messages within one
+step becomes one /protocol bundle (the library costs about 6 us of Python per message, and a
+step has 16 of them: docs/RECORDING.md); sequence numbers and strictly increasing log
 times are numpy arrays; then every message goes to `mcap.writer.Writer.add_message` and the
 chunk is closed and flushed (`Writer.flush`), so each hand-over is one zstd chunk on disk with
 its message indexes and CRC, written by the library. Why the library: schemas, channels,
@@ -44,6 +46,7 @@ from skycell.protocol.recording import (
     METADATA_NAME,
     METRICS,
     PROFILE,
+    PROTOCOL,
     RECORDING_VERSION,
     SCENARIO_ATTACHMENT,
     SCHEMAS,
@@ -52,9 +55,7 @@ from skycell.protocol.recording import (
     VIZ_UAVS,
     VIZ_USERS,
     WORLD,
-    message_schema,
     raw_kind,
-    raw_schema_name,
 )
 
 # the pending entry that stands for the /telemetry records of the rows queued since the last
@@ -106,7 +107,8 @@ class RunFile:
         self._topic_of: list[str] = [""]
         self._ahead = np.zeros(1, dtype=np.int64)
         self._seq = np.zeros(1, dtype=np.int64)  # next sequence number per channel id
-        self._batch_cids: dict[tuple[str, ...], np.ndarray] = {}  # a batch's keys -> cids
+        self._ahead_of: dict[tuple[str, ...], np.ndarray] = {}  # a bundle's keys -> aheads
+        self._raw_counts: dict[str, int] = {}  # protocol messages bundled, per key
         for name, schema in SCHEMAS.items():
             self._schema(name, SchemaEncoding.JSONSchema, json.dumps(schema).encode())
         for topic, name in CHANNELS.items():
@@ -141,22 +143,44 @@ class RunFile:
         self._ahead = np.append(self._ahead, ahead)
         return cid
 
-    def _raw_channel(self, key: str) -> int:
-        cls, direction, agent = raw_kind(key)
-        name = raw_schema_name(cls)
-        if name not in self._schema_ids:
-            schema = message_schema(cls) if cls else {"description": "undecoded bytes"}
-            self._schema(name, SchemaEncoding.JSONSchema, json.dumps(schema).encode())
-        meta = {"kind": "raw", "key": key, "direction": direction}
-        if agent is not None:
-            meta["agent"] = agent
-        # an observation is sent just before the on_step of the step it belongs to
-        ahead = 1 if cls is Observation else 0
-        return self._channel(key, name, MessageEncoding.MessagePack, meta, ahead)
+    def _aheads(self, ks: tuple[str, ...]) -> np.ndarray:
+        """Steps ahead of its bundle's world record at which each key's message belongs in
+        sim time: an observation is sent just before the on_step of the step it is for."""
+        a = self._ahead_of.get(ks)
+        if a is None:
+            if len(self._ahead_of) > 256:
+                self._ahead_of.clear()
+            a = self._ahead_of[ks] = np.array(
+                [1 if raw_kind(k)[0] is Observation else 0 for k in ks], dtype=np.int64
+            )
+        return a
+
+    def _bundle(self, parts: list, g: int) -> bytes:
+        """One /protocol record (skycell.ProtocolBundle) of the raw entries in `parts`: each
+        (keys, joined bytes, little-endian uint32 lengths, wall time ns)."""
+        ks: tuple[str, ...] = ()
+        log = []
+        for k, _, _, t in parts:
+            ks += k
+            log += [t] * len(k)
+        raw = self._raw_counts
+        for k in ks:
+            raw[k] = raw.get(k, 0) + 1
+        pub = np.rint((g + self._aheads(ks)).clip(0) * (self.dt * 1e9)).astype("<i8")
+        return self._pack64(
+            {
+                "keys": ks,
+                "lens": b"".join(p[2] for p in parts),
+                "data": b"".join(p[1] for p in parts),
+                "log_ns": np.array(log, dtype="<i8").tobytes(),
+                "pub_ns": pub.tobytes(),
+            }
+        )
 
     def counts(self) -> dict[str, int]:
-        """Messages written per topic."""
-        return {self._topic_of[c]: int(n) for c, n in enumerate(self._seq.tolist()) if n}
+        """Messages written per topic, and the protocol messages in the bundles per key."""
+        out = {self._topic_of[c]: int(n) for c, n in enumerate(self._seq.tolist()) if n}
+        return {**out, **self._raw_counts}
 
     def arena(self, fields: list[tuple[str, str, tuple[int, ...]]], buf: Any) -> list[dict]:
         """The world buffers of the Recorder's two slots as arrays over `buf` (shared
@@ -167,13 +191,35 @@ class RunFile:
     def write_chunk(self, job: tuple[list, tuple | None, np.ndarray | None]) -> None:
         """Builds one chunk's messages and writes them as one chunk."""
         items, world, tel = job
-        cid_of, batch_cids = self._cid_of, self._batch_cids
+        cid_of = self._cid_of
         cids: list[Any] = []
         payloads: list[Any] = []
         counts: list[int] = []
         e_time: list[int] = []
         e_world: list[int] = []
+        raw: list[tuple] = []  # the raw entries of the bundle in progress, and its world index
+        raw_g = -1
+
+        def close_bundle() -> None:
+            if raw:
+                cids.append(cid_of[PROTOCOL])
+                payloads.append(self._bundle(raw, raw_g))
+                counts.append(1)
+                e_time.append(raw[0][3])
+                e_world.append(raw_g)
+                raw.clear()
+
         for key, data, t_, g_ in items:
+            if key is None or key not in cid_of and key != TEL:  # protocol messages
+                if raw and g_ != raw_g:
+                    close_bundle()
+                raw_g = g_
+                if key is None:  # a batch from Recorder.messages(): keys, joined bytes, lengths
+                    raw.append((*data, t_))
+                else:
+                    raw.append(((key,), data, array("I", (len(data),)).tobytes(), t_))
+                continue
+            close_bundle()
             if key == TEL:  # telemetry: 0, 1 or more /telemetry records
                 start, end, before, ref = data
                 rows = tel[start:end] if tel is not None else np.zeros((0, 6), np.int64)
@@ -186,30 +232,15 @@ class RunFile:
                 continue
             e_time.append(t_)
             e_world.append(g_)
-            if key is None:  # a batch from Recorder.messages(): keys, joined payloads, lengths
-                ks, blob, lens_b = data
-                ends = np.cumsum(np.frombuffer(lens_b, dtype=np.uint32)).tolist()
-                mv = memoryview(blob)
-                ps = [mv[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
-                c = batch_cids.get(ks)
-                if c is None:
-                    if len(batch_cids) > 256:
-                        batch_cids.clear()
-                    c = batch_cids[ks] = np.array(
-                        [cid_of.get(k) or self._raw_channel(k) for k in ks], dtype=np.int64
-                    )
-                cids.append(c)
-                payloads += ps
-                counts.append(len(ps))
-            elif key == WORLD:  # the world record and its /viz messages, filled below
+            if key == WORLD:  # the world record and its /viz messages, filled below
                 cids.append(self._world_cids)
                 payloads += (None, None, None, None)
                 counts.append(4)
             else:
-                c = cid_of.get(key)
-                cids.append(c if c is not None else self._raw_channel(key))
+                cids.append(cid_of[key])
                 payloads.append(data)
                 counts.append(1)
+        close_bundle()
         n = len(payloads)
         if not n:
             return

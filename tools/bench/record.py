@@ -238,7 +238,7 @@ def run(
     reps = reps or (3 if quick else 15)
     variants: dict[str, type | None] = {"no recording": None, "recording (mcap Writer)": Recorder}
     if baseline is not None:
-        variants["before: hand-written writer"] = load_recorder(baseline)
+        variants[f"baseline: {Path(baseline).parents[2].name}"] = load_recorder(baseline)
     lines = ["## Recording and replay", ""]
     rows = []
     for method in ("random",) if quick else ("random", "cmad"):
