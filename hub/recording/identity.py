@@ -17,7 +17,8 @@ from skycell.protocol.codec import SCHEMA_VERSION
 from skycell.protocol.recording import RECORDING_VERSION
 
 
-def _git_commit() -> str:
+def git_commit() -> str:
+    """HEAD of the checkout this code runs from, "-dirty" when tracked files differ."""
     root = Path(__file__).resolve().parents[2]
     try:
         out = subprocess.run(
@@ -57,7 +58,7 @@ def run_identity(scenario: Mapping[str, Any] | None = None, **extra: Any) -> dic
         "method": str(sc.get("method", "")),
         "episodes": str(sc.get("episodes", "")),
         "agents": str(sc.get("world", {}).get("uavs", {}).get("count", "")),
-        "git_commit": _git_commit(),
+        "git_commit": git_commit(),
         "skycell": _version("skycell"),
         "python": platform.python_version(),
         "numpy": np.__version__,

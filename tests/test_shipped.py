@@ -1,0 +1,101 @@
+"""Shipped agents (agent/shipped.py, tools/ship.py): how a trained run becomes one, which runs
+they fit and which they refuse by name, and that the ones in checkpoints/ are what they say."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from skycell.agent import shipped
+from skycell.agent.checkpoint import load_checkpoint
+from skycell.tools import scenario as sc
+from skycell.tools.ship import ship
+from skycell.tools.train import train
+
+TINY = ["uavs.count=3", "steps=25", "users.0.count=40", "users.1.count=40", "episodes=2"]
+FAST = ["ddqn.batch_size=32", "ddqn.buffer_size=500", "ddqn.learning_starts=32"]
+
+
+@pytest.fixture(scope="module")
+def shipped_tiny(tmp_path_factory):
+    """A tiny CMAD run trained, then shipped into a folder of its own."""
+    root = tmp_path_factory.mktemp("ship")
+    s = sc.load("paper-gmm", [*TINY, *FAST, "method=cmad"])
+    train(s, root / "train", progress=False, command="skycell train --tiny")
+    base = root / "checkpoints"
+    folder = ship(root / "train", dest=base, runs=4, progress=False)
+    return s, base, folder
+
+
+def test_ship_writes_the_manifest_a_user_needs(shipped_tiny):
+    s, base, folder = shipped_tiny
+    assert folder == base / "paper-gmm" / "cmad"
+    info = json.loads((folder / shipped.SHIPPED_INFO).read_text())
+    assert info["train_command"] == "skycell train --tiny"
+    assert info["episodes"] == 2 and info["steps_per_episode"] == 25
+    assert info["world_model"] == s.world.model_fingerprint()
+    assert info["scenario"]["world"]["uavs"]["count"] == 3
+    assert len(info["commit"]) >= 40 or info["commit"] == "unknown"
+    ev, rnd = info["evaluation"], info["random_on_the_same_runs"]
+    assert ev["runs"] == rnd["runs"] == 4 and ev["seed"] == rnd["seed"]
+    key = "energy_efficiency_bits_per_joule"
+    assert ev[key]["mean"] > 0 and ev[key]["ci95"] >= 0
+    assert ev[key]["mean"] != rnd[key]["mean"]
+    # what was shipped flies: the files load, checksums checked, as the trained ones
+    ck = load_checkpoint(folder, expect_method="cmad", n_agents=3)
+    trained = load_checkpoint(folder.parents[2] / "train")
+    for j in range(3):
+        a = ck.agents[j]["learner"]["q"]
+        b = trained.agents[j]["learner"]["q"]
+        assert all((a[k] == b[k]).all() for k in a)
+
+
+def test_a_run_fits_only_the_same_method_fleet_and_world(shipped_tiny):
+    s, base, folder = shipped_tiny
+    fp = s.world.model_fingerprint()
+    found, why = shipped.find("cmad", s.to_dict(), fp, base=base)
+    assert found is not None and found.path == folder and why == ""
+    # episode length and seeds do not matter to a trained policy
+    longer = sc.load("paper-gmm", [*TINY, *FAST, "method=cmad", "steps=400", "seed=9"])
+    assert shipped.find("cmad", longer.to_dict(), fp, base=base)[0] is not None
+    # another fleet size, another world model, another method: refused, naming what differs
+    bigger = sc.load("paper-gmm", [*TINY, *FAST, "method=cmad", "uavs.count=4"])
+    found, why = shipped.find("cmad", bigger.to_dict(), bigger.world.model_fingerprint(), base)
+    assert found is None and "world.uavs.count: shipped 3, this run 4" in why
+    los = sc.load("paper-gmm", [*TINY, *FAST, "method=cmad", "channel.model=los"])
+    found, why = shipped.find("cmad", los.to_dict(), los.world.model_fingerprint(), base)
+    assert found is None and "world_model.channel" in why and "'los'" in why
+    found, why = shipped.find("mad", s.to_dict(), fp, base=base)
+    assert found is None and why == "no shipped mad agents (shipped methods: cmad)"
+
+
+def test_up_flies_what_fits_and_says_so(shipped_tiny, monkeypatch, capsys):
+    from skycell.tools.up import shipped_checkpoint
+
+    s, base, folder = shipped_tiny
+    monkeypatch.setattr(shipped, "root", lambda: base)
+    assert shipped_checkpoint(s) == str(folder)
+    assert "flying the shipped cmad agents (checkpoints/paper-gmm/cmad" in capsys.readouterr().err
+    other = sc.load("paper-gmm", [*TINY, *FAST, "method=cmad", "uavs.count=5"])
+    assert shipped_checkpoint(other) is None
+    err = capsys.readouterr().err
+    assert "do not fit: world.uavs.count: shipped 3, this run 5" in err
+    assert "flying untrained cmad networks" in err
+    rnd = sc.load("paper-gmm", [*TINY, "method=random"])
+    assert shipped_checkpoint(rnd) is None and capsys.readouterr().err == ""
+
+
+def test_ship_refuses_bad_input_by_name(tmp_path):
+    out = subprocess.run(
+        [sys.executable, "-m", "skycell.tools.cli", "ship", str(tmp_path / "nothing")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 2 and "no such checkpoint directory" in out.stderr
+    assert "Traceback" not in out.stderr
+    assert not (Path(shipped.root()) / "paper-gmm" / "nothing").exists()

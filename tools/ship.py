@@ -1,0 +1,127 @@
+"""`skycell ship OUT`: make a trained run one of the agents the project ships.
+
+It reads the checkpoint that `skycell train --out OUT` wrote, evaluates it greedily on seeded
+runs that training never saw (tools/evaluate.py; the random policy on the very same runs
+beside it, so the comparison is paired), and writes `checkpoints/<scenario>/<method>/`: the
+agents' files as they fly (agent/checkpoint.py `save_checkpoint` of the loaded policies, with
+its manifest of checksums) and `shipped.json` (agent/shipped.py): the exact train command, the
+commit, the scenario, the world-model fingerprint, the episodes and both evaluations with their
+95 % CI. `skycell up`, `skycell agent` and the Docker image then fly them wherever the run fits
+(agent/shipped.py says what "fits" means).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+from skycell.agent import shipped
+from skycell.agent.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from skycell.hub.recording.identity import git_commit
+from skycell.tools.evaluate import evaluate
+
+EVAL_KEYS = (
+    "energy_efficiency_bits_per_joule",
+    "coverage_pct",
+    "total_energy_j",
+    "fairness_users",
+    "fairness_load",
+    "deaths",
+    "overhead_bits_per_uav_step",
+)
+
+
+def _figures(ev: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {"runs": ev["runs"], "seed": ev["seed"], "steps": ev["steps"]}
+    for k in EVAL_KEYS:
+        out[k] = {"mean": ev[k], "ci95": ev.get(f"{k}_ci95", 0.0)}
+    return out
+
+
+def ship(
+    train_out: str | Path,
+    dest: str | Path | None = None,
+    runs: int = 100,
+    seed: int | None = None,
+    progress: bool = True,
+) -> Path:
+    """Evaluate the checkpoint in `train_out` and write it under `dest` (default: the
+    package's checkpoints folder); returns the folder written."""
+    from skycell.tools import scenario as sc
+
+    if runs < 1:
+        raise ValueError(f"--runs {runs}: must be >= 1")
+    src = Path(train_out)
+    ck = load_checkpoint(src)
+    scenario = sc.load(data=ck.scenario)
+    scenario.method = ck.method
+    ck.check_world_model(scenario.world.model_fingerprint())
+    policies = ck.policies()
+    trained = evaluate(scenario, policies, runs=runs, seed=seed, progress=progress)
+    scenario_random = sc.load(data=ck.scenario)
+    scenario_random.method = "random"
+    rand = evaluate(scenario_random, None, runs=runs, seed=trained["seed"], progress=progress)
+    progress_file = src / "progress.json"
+    episodes = (
+        json.loads(progress_file.read_text())["episodes_done"] if progress_file.is_file() else None
+    )
+    base = Path(dest) if dest is not None else shipped.root()
+    folder = base / scenario.name / ck.method
+    tmp = folder.with_name(folder.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    save_checkpoint(tmp, policies, ck.scenario, ck.command, ck.world_model)
+    info = {
+        "format": shipped.SHIPPED_FORMAT,
+        "method": ck.method,
+        "train_command": ck.command,
+        "commit": git_commit(),
+        "shipped_utc": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "episodes": episodes,
+        "steps_per_episode": scenario.world.steps,
+        "scenario": ck.scenario,
+        "world_model": ck.world_model,
+        "evaluation": _figures(trained),
+        "random_on_the_same_runs": _figures(rand),
+        "ship_command": " ".join(sys.argv) if sys.argv and "skycell" in sys.argv[0] else "",
+    }
+    (tmp / shipped.SHIPPED_INFO).write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
+    if folder.exists():
+        shutil.rmtree(folder)
+    tmp.rename(folder)
+    return folder
+
+
+def cmd_ship(args: Any) -> int:
+    try:
+        folder = ship(args.train_out, args.dest, args.runs, args.eval_seed, not args.quiet)
+    except (CheckpointError, ValueError) as exc:
+        print(f"skycell ship: {exc}", file=sys.stderr)
+        return 2
+    info = json.loads((folder / shipped.SHIPPED_INFO).read_text())
+    ev, rnd = info["evaluation"], info["random_on_the_same_runs"]
+    key = "energy_efficiency_bits_per_joule"
+    print(
+        f"shipped {info['method']} to {folder}: EE {ev[key]['mean']:,.0f} ± {ev[key]['ci95']:,.0f}"
+        f" bit/J (random {rnd[key]['mean']:,.0f} ± {rnd[key]['ci95']:,.0f}) over "
+        f"{ev['runs']} runs; coverage {ev['coverage_pct']['mean']:.1f} %"
+    )
+    return 0
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("ship", help="evaluate a trained run and make it one of the shipped agents")
+    p.add_argument("train_out", help="the folder `skycell train --out` wrote")
+    p.add_argument("--dest", default=None, help="default: the package's checkpoints/ folder")
+    p.add_argument("--runs", type=int, default=100, help="evaluation runs (default 100)")
+    p.add_argument(
+        "--eval-seed",
+        type=int,
+        default=None,
+        help="run r is seeded EVAL_SEED + r (default: scenario seed + 1000000)",
+    )
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_ship)
