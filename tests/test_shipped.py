@@ -99,3 +99,22 @@ def test_ship_refuses_bad_input_by_name(tmp_path):
     assert out.returncode == 2 and "no such checkpoint directory" in out.stderr
     assert "Traceback" not in out.stderr
     assert not (Path(shipped.root()) / "paper-gmm" / "nothing").exists()
+
+
+def test_compare_puts_every_shipped_method_beside_random_on_the_same_runs(
+    shipped_tiny, monkeypatch, tmp_path
+):
+    from skycell.tools.compare import compare, plot, table
+
+    s, base, _ = shipped_tiny
+    monkeypatch.setattr(shipped, "root", lambda: base)
+    rows = compare(s, runs=3, seed=500, progress=False)
+    assert [r["method"] for r in rows] == ["cmad", "random", "hover"]  # mad/maddpg not shipped
+    assert {r["seed"] for r in rows} == {500} and {r["runs"] for r in rows} == {3}
+    text = table(rows)
+    ee = {r["method"]: r["energy_efficiency_bits_per_joule"] for r in rows}
+    rel = 100 * (ee["random"] / ee["cmad"] - 1)
+    line = next(x for x in text.splitlines() if x.startswith("| random |"))
+    assert line.endswith(f"| {rel:+.1f} % |")
+    plot(rows, tmp_path / "c.png", "t")
+    assert (tmp_path / "c.png").stat().st_size > 10_000
