@@ -18,6 +18,10 @@ Decisions the paper leaves open, settled here:
   the agent's seed, so two agents with the same seed start bit-identical; replay sampling and
   epsilon draws use numpy Generators derived from the same seed. torch runs on fixed threads
   (`torch_threads`): a different thread count may change reduction order, hence the bits.
+- In-process training (`skycell train`) runs the gradient steps of all agents of a run stacked
+  in one `DdqnGroup` (agent/grouped.py); a learner in a group queues its step there and reads
+  the stacked weights through views. `update` below is the per-agent path (agent processes,
+  `skycell up --learn`, `train --per-agent-updates`); both compute the same step.
 """
 
 from __future__ import annotations
@@ -129,6 +133,10 @@ class DDQN:
         self.episode = 0  # completed training episodes: drives epsilon
         self.last_loss = float("nan")
         self._fast: tuple[nn.Module, _FastForward | None] | None = None
+        # set while the learner trains inside a DdqnGroup (agent/grouped.py): its updates
+        # run there, stacked with the other agents'
+        self._group = None
+        self._slot = -1
 
     # ------------------------------------------------------------ acting
     @property
@@ -137,6 +145,9 @@ class DDQN:
         return linear_schedule(c.eps_start, c.eps_end, c.episodes, self.episode)
 
     def greedy(self, state: np.ndarray) -> int:
+        group = self._group
+        if group is not None and group.queued.any():
+            group.flush()  # act with the weights of this step's update, as the paper does
         fast = self._fast
         if fast is None or fast[0] is not self.q:
             fast = self._fast = _FastForward.build(self.q, self.state_size, self.device)
@@ -160,7 +171,8 @@ class DDQN:
 
     # ------------------------------------------------------------ learning
     def observe(self, state, action: int, reward: float, next_state, terminal: bool) -> bool:
-        """Store one transition, then take a gradient step when due. True if it learned."""
+        """Store one transition, then take a gradient step when due. True if it learned
+        (in a group: queued its step, which runs before this learner's next greedy action)."""
         self.replay.add(
             state=state,
             action=action,
@@ -172,12 +184,20 @@ class DDQN:
         if len(self.replay) >= self.cfg.learning_starts and (
             self.env_steps % self.cfg.train_every == 0
         ):
-            self.update(self.replay.sample(self.cfg.batch_size))
+            if self._group is not None:
+                self._group.due(self._slot)
+            else:
+                self.update(self.replay.sample(self.cfg.batch_size))
             return True
         return False
 
     def update(self, batch: dict[str, np.ndarray]) -> float:
         """One gradient step on a minibatch (numpy arrays, as `ReplayBuffer.sample` gives)."""
+        if self._group is not None:
+            raise RuntimeError(
+                "this learner trains in a DdqnGroup (agent/grouped.py): its steps run in "
+                "the group's flush(); call group.release() to train it on its own"
+            )
         dev = self.device
         s = torch.as_tensor(batch["state"], device=dev)
         a = torch.as_tensor(batch["action"], device=dev)
@@ -202,9 +222,16 @@ class DDQN:
     # ------------------------------------------------------------ checkpoints
     def learner_state(self) -> dict:
         """Everything but the replay: weights, optimiser, counters and RNG states."""
+        if self._group is not None:
+            self._group.export(self._slot)  # runs a queued step first
+        q, q_target = self.q.state_dict(), self.q_target.state_dict()
+        if self._group is not None:
+            for sd in (q, q_target):  # views of the group's storage: save this agent's own
+                for k, v in sd.items():
+                    sd[k] = v.clone()
         return {
-            "q": self.q.state_dict(),
-            "q_target": self.q_target.state_dict(),
+            "q": q,
+            "q_target": q_target,
             "optimizer": self.optimizer.state_dict(),
             "env_steps": self.env_steps,
             "grad_steps": self.grad_steps,
@@ -226,6 +253,8 @@ class DDQN:
         self.torch_gen.set_state(st["torch_rng"])
         self.replay.rng.bit_generator.state = st["replay_rng"]
         self.explore_rng.bit_generator.state = st["explore_rng"]
+        if self._group is not None:
+            self._group.reload(self._slot)
 
 
 class _FastForward:

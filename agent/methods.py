@@ -61,6 +61,7 @@ class DdqnPolicy(Policy):
         self.state_size = self._state_size()
         self.learner = DDQN(self.state_size, N_ACTIONS, cfg.ddqn, seed, agent_id)
         self.last_reward: RewardTerms | None = None
+        self._state: tuple[Observation, np.ndarray] | None = None  # prepare -> act_prepared
         self._reset()
 
     def _state_size(self) -> int:
@@ -101,7 +102,19 @@ class DdqnPolicy(Policy):
         return state
 
     def act(self, obs: Observation, inbox: Mapping[int, Telemetry]) -> Action:
-        state = self._close(obs, inbox)
+        self.prepare(obs, inbox)
+        return self.act_prepared(obs)
+
+    def prepare(self, obs: Observation, inbox: Mapping[int, Telemetry]) -> None:
+        """Score and store the open transition (the learner may queue its update)."""
+        self._state = (obs, self._close(obs, inbox))
+
+    def act_prepared(self, obs: Observation) -> Action:
+        """Choose the action from the state `prepare` built (after the update it queued)."""
+        prepared, self._state = self._state, None
+        if prepared is None or prepared[0] is not obs:
+            raise RuntimeError(f"agent {self.agent_id}: act_prepared without prepare")
+        state = prepared[1]
         if self._dead:
             self._prev = None
             return hover(obs)

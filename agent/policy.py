@@ -34,6 +34,7 @@ class Policy(ABC):
         self.n_agents = n_agents
         self.seed = seed
         self.learning = False
+        self._prepared: tuple[Observation, Mapping[int, Telemetry]] | None = None
 
     def telemetry(self, obs: Observation) -> Telemetry | None:
         """What this agent tells its audience this step (None: nothing is sent). A dead UAV
@@ -61,6 +62,20 @@ class Policy(ABC):
         sender id; a neighbour whose message missed the deadline is simply absent), score
         the previous transition, store and learn when `self.learning`, and choose an action
         for step obs.step."""
+
+    def prepare(self, obs: Observation, inbox: Mapping[int, Telemetry]) -> None:
+        """The first half of `act`, for a runtime that acts in two phases (in-process grouped
+        training, tools/local_swarm.py): every agent prepares, the learners' stacked update
+        runs, then every agent calls `act_prepared(obs)`. The pair must mean exactly `act`.
+        Default: remember the arguments; a learner overrides it to store its transition."""
+        self._prepared = (obs, inbox)
+
+    def act_prepared(self, obs: Observation) -> Action:
+        """The second half of `act` for the `obs` last given to `prepare`."""
+        prepared, self._prepared = self._prepared, None
+        if prepared is None or prepared[0] is not obs:
+            raise RuntimeError(f"agent {self.agent_id}: act_prepared without prepare")
+        return self.act(*prepared)
 
     def end_episode(self, obs: Observation, inbox: Mapping[int, Telemetry]) -> None:
         """The episode ended at `obs` (obs.done): close the last transition (truncation),

@@ -59,6 +59,11 @@ class AgentMachine:
         self._early: dict[tuple[int, int], dict[int, Telemetry]] = {}
         self._action_key = keys.action(self.agent_id, prefix)
         self._tel_keys: dict[int, str] = {}  # receiver -> its telemetry key
+        # two-phase acting (in-process grouped training): when the step's telemetry is in, the
+        # policy only prepares; the transport calls `complete()` once every agent has, after
+        # the learners' stacked update (tools/local_swarm.py)
+        self.two_phase = False
+        self.prepared: Observation | None = None
 
     @property
     def busy(self) -> bool:
@@ -133,12 +138,22 @@ class AgentMachine:
         self.waiting = set()
         self._finish()
 
+    def complete(self) -> None:
+        """Second phase of a two-phase step: act on the prepared observation and reply."""
+        obs, self.prepared = self.prepared, None
+        if obs is not None:
+            self.send(self._action_key, encode(self.policy.act_prepared(obs)))
+
     def _finish(self) -> None:
         obs = self.obs
         assert obs is not None
         if obs.done:
             self.policy.end_episode(obs, self.inbox)
             action = Action(agent=self.agent_id, episode=obs.episode, step=obs.step, index=6)
+        elif self.two_phase:
+            self.policy.prepare(obs, self.inbox)
+            self.prepared = obs
+            return
         else:
             action = self.policy.act(obs, self.inbox)
         self.send(self._action_key, encode(action))

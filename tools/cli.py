@@ -99,9 +99,17 @@ def cmd_train(args: argparse.Namespace) -> int:
     extra = [f"method={args.method}"]
     if args.episodes is not None:
         extra.append(f"episodes={args.episodes}")
+    if args.device is not None:
+        extra += [f"ddqn.device={args.device}", f"maddpg.device={args.device}"]
     scenario = load_scenario(args, extra)
     out = args.out or f"runs/train-{args.method}-{time.strftime('%Y%m%d-%H%M%S')}"
-    last = train(scenario, out, progress=not args.quiet, stop_after=args.stop_after)
+    last = train(
+        scenario,
+        out,
+        progress=not args.quiet,
+        stop_after=args.stop_after,
+        grouped=not args.per_agent_updates,
+    )
     print(
         f"train: {scenario.episodes} episode(s) of {scenario.method} on {scenario.name}; "
         f"checkpoint in {out}/checkpoint, curves in {out}/curves.csv and curves.png"
@@ -239,6 +247,17 @@ def register(sub: Any) -> None:
         default=None,
         metavar="N",
         help="stop once N episodes are done (run the same command again to go on)",
+    )
+    p.add_argument(
+        "--device",
+        default=None,
+        help="torch device of the learners, e.g. cuda (default: the scenario's, cpu)",
+    )
+    p.add_argument(
+        "--per-agent-updates",
+        action="store_true",
+        help="run each DDQN agent's gradient step on its own instead of all agents' stacked "
+        "in one (the default; same math, results agree to float rounding)",
     )
     p.set_defaults(func=cmd_train)
 

@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from skycell.agent.grouped import DdqnGroup
 from skycell.agent.methods import make_policy
 from skycell.agent.policy import Policy
 from skycell.agent.runtime import AgentMachine
@@ -66,6 +67,7 @@ def run_local(
     recorder: Recorder | None = None,
     first_episode: int = 0,
     n_episodes: int | None = None,
+    group: DdqnGroup | None = None,
 ) -> SwarmRun:
     """Run episodes `first_episode` .. `first_episode + n_episodes - 1` (default: all of
     `scenario.episodes`) of `scenario.world.steps` steps in this process. Episode numbers
@@ -74,13 +76,23 @@ def run_local(
 
     With a `recorder` (hub/recording/) the hub records what it would see over Zenoh: every
     observation it sends and action it gets (the very bytes), each step's world, and the
-    agents' telemetry accounting; the caller closes it."""
+    agents' telemetry accounting; the caller closes it.
+
+    With a `group` (agent/grouped.py, the policies' DDQN learners trained together) the
+    agents act in two phases: once every agent has built its state and stored its transition,
+    the group runs the step's gradient steps as one stacked update, then every agent acts,
+    with the updated weights as on the per-agent path. The hub sees the same actions; only
+    their order on the bus follows the agent ids."""
     n = scenario.world.uavs.count
     prefix = scenario.swarm.key_prefix
     if policies is None:
         policies = build_policies(scenario, n, learn)
     if len(policies) != n:
         raise ValueError(f"{len(policies)} policies for {n} UAVs")
+    if group is not None and [id(getattr(p, "learner", None)) for p in policies] != [
+        id(lr) for lr in group.learners
+    ]:
+        raise ValueError("group: its learners are not these policies' learners, in order")
     bus = LocalBus()
     ledger = Ledger()
     if recorder is not None:
@@ -92,7 +104,18 @@ def run_local(
         machine = AgentMachine(policy, ep.publish, n, prefix=prefix, ledger=ledger, rejects=rejects)
         ep.subscribe(keys.obs(j, prefix), lambda _k, b, m=machine: m.on_observation(b))
         ep.subscribe(keys.telemetry(j, prefix), lambda _k, b, m=machine: m.on_telemetry(b))
+        machine.two_phase = group is not None
         agents.append(machine)
+
+    def pump() -> None:
+        bus.pump()
+        if group is not None:
+            group.flush()
+            if any(a.prepared is not None for a in agents):
+                for a in agents:
+                    a.complete()
+                bus.pump()
+
     trajectory: list = []
 
     def step_hook(hub: Coordinator, info: StepInfo) -> None:
@@ -128,15 +151,15 @@ def run_local(
     t0 = time.perf_counter()
     hub.start_episode()
     while not hub.finished:
-        bus.pump()
+        pump()
         if any(a.busy for a in agents):
             for a in agents:
                 a.on_deadline()
-            bus.pump()
+            pump()
         if not hub.ready:
             hub.on_deadline()
         hub.advance()
-    bus.pump()
+    pump()
     if recorder is not None:  # what came after the last step: its actions and End
         recorder.messages(hub.log)
         hub.log.clear()

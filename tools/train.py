@@ -27,6 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from skycell.agent.checkpoint import load_checkpoint, save_checkpoint
+from skycell.agent.grouped import DdqnGroup
 from skycell.agent.policy import Policy
 from skycell.hub.coordinator import Coordinator
 from skycell.hub.world import StepInfo
@@ -104,10 +105,17 @@ def train(
     progress: bool = True,
     command: str | None = None,
     stop_after: int | None = None,
+    grouped: bool = True,
 ) -> dict[str, Any]:
     """Train `scenario.method` for `scenario.episodes` episodes (or stop once `stop_after`
     of them are done, to go on later: the schedules still span all of them); returns the
-    last episode's row."""
+    last episode's row.
+
+    `grouped` (the default) trains the DDQN methods' learners together, one stacked update
+    per step (agent/grouped.py); False runs each agent's own update, for comparison. Both
+    give each agent its own networks, replay and optimiser; their results agree to float
+    rounding, and each is bit-for-bit reproducible (a resumed run included). MADDPG always
+    trains per agent."""
     out = Path(out)
     ckpt_dir = out / "checkpoint"
     out.mkdir(parents=True, exist_ok=True)
@@ -132,6 +140,7 @@ def train(
         policies = build_policies(scenario, n, learn=True)
     for p in policies:
         p.learning = True
+    group = DdqnGroup.of(policies) if grouped else None
     rows = _read_rows(out / "curves.csv") if first else []
     end = scenario.episodes if stop_after is None else min(stop_after, scenario.episodes)
     total = max(0, end - first) * scenario.world.steps
@@ -148,7 +157,12 @@ def train(
         epsilon = _epsilon(policies[0])  # the exploration this episode runs with
         t0 = time.perf_counter()
         run = run_local(
-            scenario, policies=policies, on_step=hook, first_episode=episode, n_episodes=1
+            scenario,
+            policies=policies,
+            on_step=hook,
+            first_episode=episode,
+            n_episodes=1,
+            group=group,
         )
         tracker.finish(policies)
         summary = run.hub.counters.episode_summaries[-1]

@@ -1,13 +1,20 @@
-"""Learner throughput: is skycell's DDQN update as fast as bare torch, and what does batching
-all agents buy? Prints a Markdown section (also returned by `run`, for tools/bench/__init__.py).
+"""Learner throughput: does `skycell train` run at the speed of the math? Prints a Markdown
+section (also returned by `run`, for tools/bench/__init__.py).
 
-Run: `python -m skycell.tools.bench.learn [--quick] [--cuda]`. Measured side by side in one
-process, interleaved rounds, median of rounds, one torch thread (the agents' setting):
-1. `DDQN.update` at batch 1024 (23-128-64-7, RMSprop, Double-DQN target) vs a bare torch loop
-   written inline doing the same math on the same minibatch;
-2. one batched update of 8 agents (`BatchedDDQN`) vs 8 per-agent `DDQN.update` calls;
-3. the paper's full schedule (250 episodes x 1500 steps, one update per step, 8 agents)
-   projected from each.
+Run: `python -m skycell.tools.bench.learn [--quick] [--cuda]`. Everything is measured side by
+side in one process, in interleaved rounds (median of rounds), one torch thread (the agents'
+setting), 8 agents, 23-128-64-7, RMSprop, Double-DQN target, at minibatch 128 and 1024:
+1. the bare per-agent loop: 8 plain torch updates (nn.Sequential, autograd, torch's RMSprop)
+   on fixed minibatches, nothing of skycell in it: the reference;
+2. the update alone: 8 `DDQN.update` calls (the per-agent path), and one `DdqnGroup.flush`
+   (agent/grouped.py: the 8 gradient steps stacked), on minibatches drawn from full replays;
+3. the whole training loop per environment step once learning has started: the loop
+   `skycell train` runs (tools/train.py: the in-process swarm with every message encoded and
+   decoded, state building, rewards, replay, epsilon-greedy acting, the episode tracker),
+   grouped (the default) and per agent (`--per-agent-updates`), on paper-gmm with 8 UAVs and
+   `learning_starts` = the minibatch, timed from the step after learning started;
+4. one agent's `DDQN.update` against the bare update at 1024 (skycell's own overhead).
+The paper's schedule (250 x 1500 steps) is projected from the whole-loop rows.
 """
 
 from __future__ import annotations
@@ -15,17 +22,19 @@ from __future__ import annotations
 import platform
 import statistics
 import time
+from collections.abc import Callable
 
 import numpy as np
 import torch
 from torch import nn
 
-from skycell.agent.batched import BatchedDDQN
 from skycell.agent.config import DDQNConfig
 from skycell.agent.ddqn import DDQN
+from skycell.agent.grouped import DdqnGroup
 
 STATE, ACTIONS, AGENTS = 23, 7, 8
 SCHEDULE_STEPS = 250 * 1500
+BATCHES = (128, 1024)
 
 
 def _batch(rng: np.random.Generator, b: int) -> dict[str, np.ndarray]:
@@ -71,6 +80,20 @@ def _bare(cfg: DDQNConfig):
     return update
 
 
+def _filled(cfg: DDQNConfig, rng: np.random.Generator) -> list[DDQN]:
+    """8 learners whose replays hold `buffer_size` random transitions."""
+    out = []
+    for j in range(AGENTS):
+        lr = DDQN(STATE, ACTIONS, cfg, seed=0, agent_id=j)
+        n = cfg.buffer_size
+        b = _batch(rng, n)
+        for k, v in b.items():
+            lr.replay.data[k][:] = v
+        lr.replay.size, lr.replay.pos = n, 0
+        out.append(lr)
+    return out
+
+
 def _sync() -> None:
     if torch.cuda.is_available():
         torch.cuda.synchronize()
@@ -85,71 +108,162 @@ def _time(fn, n: int) -> float:
     return (time.perf_counter() - t0) / n
 
 
-def _interleaved(fns: dict[str, callable], n: int, rounds: int) -> dict[str, float]:
-    for fn in fns.values():  # warm-up
-        _time(fn, 3)
-    samples = {k: [] for k in fns}
+class _TrainLoop:
+    """One measurement of the training loop: a fresh 8-agent paper-gmm run whose replays
+    reach `learning_starts` = the minibatch after `batch` steps; the per-step time of the
+    `steps` steps after that, as train() runs them (its EpisodeTracker hook included)."""
+
+    def __init__(self, batch: int, steps: int, grouped: bool, device: str):
+        from skycell.tools import scenario as sc
+
+        self.batch, self.steps, self.grouped = batch, steps, grouped
+        self.scenario = sc.load(
+            "paper-gmm",
+            [
+                "uavs.count=8",
+                "method=cmad",
+                "episodes=2",  # epsilon 1 -> 0.01: episode 1 acts greedily (forward passes)
+                f"steps={batch + 2 + steps}",
+                f"ddqn.batch_size={batch}",
+                f"ddqn.learning_starts={batch}",
+                f"ddqn.device={device}",
+            ],
+        )
+
+    def __call__(self) -> float:
+        from skycell.tools.local_swarm import build_policies, run_local
+        from skycell.tools.train import EpisodeTracker
+
+        s = self.scenario
+        pols = build_policies(s, AGENTS, learn=True)
+        for p in pols:
+            p.learner.episode = 1  # the last episode's epsilon: greedy actions, as late training
+        group = DdqnGroup.of(pols) if self.grouped else None
+        tracker = EpisodeTracker(AGENTS)
+        first, last = self.batch + 2, self.batch + 2 + self.steps
+        marks: dict[int, float] = {}
+
+        def hook(hub, info) -> None:
+            tracker.on_step(pols, info)
+            if info.step in (first, last):
+                _sync()
+                marks[int(info.step)] = time.perf_counter()
+
+        run_local(s, policies=pols, on_step=hook, first_episode=0, n_episodes=1, group=group)
+        learned = [p.learner.grad_steps for p in pols]
+        if min(learned) < self.steps:
+            raise RuntimeError(f"bench: learning did not run every step ({learned})")
+        return (marks[last] - marks[first]) / self.steps
+
+
+def _interleaved(fns: dict[str, tuple[Callable, int]], rounds: int) -> dict[str, float]:
+    """Median per call over `rounds`; each round runs every case once, in turn."""
+    samples: dict[str, list[float]] = {k: [] for k in fns}
+    for fn, n in fns.values():  # warm-up
+        if not isinstance(fn, _TrainLoop):
+            _time(fn, min(n, 3))
     for _ in range(rounds):
-        for k, fn in fns.items():
-            samples[k].append(_time(fn, n))
+        for k, (fn, n) in fns.items():
+            samples[k].append(fn() if isinstance(fn, _TrainLoop) else _time(fn, n))
     return {k: statistics.median(v) for k, v in samples.items()}
 
 
 def _hours(seconds: float) -> str:
-    return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.1f} min"
+    return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
+
+
+def measure(quick: bool = False, device: str = "cpu") -> dict[str, float]:
+    """Seconds per call of every case, keyed `<case>@<batch>`."""
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(0)
+    rounds = 3 if quick else 5
+    train_steps = {128: 40 if quick else 150, 1024: 10 if quick else 40}
+    fns: dict[str, tuple[Callable, int]] = {}
+    for b in BATCHES:
+        cfg = DDQNConfig(device=device, batch_size=b, learning_starts=b)
+        n = max(2, (24 if quick else 60) * 128 // b)
+        bares = [_bare(cfg) for _ in range(AGENTS)]
+        fixed = [_batch(rng, b) for _ in range(AGENTS)]
+        per = _filled(cfg, rng)
+        grp_learners = _filled(cfg, rng)
+        group = DdqnGroup(grp_learners)
+
+        def bare_loop(bares=bares, fixed=fixed):
+            for upd, mb in zip(bares, fixed, strict=True):
+                upd(mb)
+
+        def per_agent(per=per, b=b):
+            for lr in per:
+                lr.update(lr.replay.sample(b))
+
+        def grouped(group=group):
+            for u in range(AGENTS):
+                group.due(u)
+            group.flush()
+
+        fns[f"bare@{b}"] = (bare_loop, n)
+        fns[f"update_per_agent@{b}"] = (per_agent, n)
+        fns[f"update_grouped@{b}"] = (grouped, n)
+        fns[f"train_grouped@{b}"] = (_TrainLoop(b, train_steps[b], True, device), 1)
+        fns[f"train_per_agent@{b}"] = (_TrainLoop(b, train_steps[b], False, device), 1)
+    cfg = DDQNConfig(device=device)
+    one, bare1 = DDQN(STATE, ACTIONS, cfg, seed=0), _bare(cfg)
+    mb = _batch(rng, cfg.batch_size)
+    fns["one_ddqn@1024"] = (lambda: one.update(mb), 10 if quick else 40)
+    fns["one_bare@1024"] = (lambda: bare1(mb), 10 if quick else 40)
+    return _interleaved(fns, rounds) | {"rounds": rounds}
 
 
 def run(quick: bool = False, device: str = "cpu") -> str:
-    """`device` "cuda" measures the same on a GPU (the batched path is meant for one)."""
-    torch.set_num_threads(1)
-    cfg = DDQNConfig(device=device)
-    rng = np.random.default_rng(0)
-    n, rounds = (8, 3) if quick else (40, 7)
-
-    # 1. one agent: skycell vs bare torch, same minibatch
-    agent = DDQN(STATE, ACTIONS, cfg, seed=0)
-    bare = _bare(cfg)
-    b = _batch(rng, cfg.batch_size)
-    one = _interleaved({"skycell": lambda: agent.update(b), "bare": lambda: bare(b)}, n, rounds)
-    overhead = one["skycell"] / one["bare"] - 1.0
-
-    # 2. 8 agents: batched vs per-agent loop, the same 8 minibatches
-    learners = [DDQN(STATE, ACTIONS, cfg, seed=0, agent_id=j) for j in range(AGENTS)]
-    batched = BatchedDDQN([DDQN(STATE, ACTIONS, cfg, seed=0, agent_id=j) for j in range(AGENTS)])
-    per = [_batch(rng, cfg.batch_size) for _ in range(AGENTS)]
-    stacked = {k: np.stack([p[k] for p in per]) for k in per[0]}
-
-    def loop():
-        for lr, pb in zip(learners, per, strict=True):
-            lr.update(pb)
-
-    multi = _interleaved(
-        {"loop": loop, "batched": lambda: batched.update(stacked)}, max(2, n // 4), rounds
-    )
-
-    loop_total = multi["loop"] * SCHEDULE_STEPS
-    batched_total = multi["batched"] * SCHEDULE_STEPS
+    """`device` "cuda" measures the same on a GPU."""
+    t = measure(quick, device)
+    ms = {k: v * 1e3 for k, v in t.items() if k != "rounds"}
     lines = [
-        f"## Learner throughput (DDQN, batch 1024, 23-128-64-7, RMSprop, 1 torch thread, {device})",
+        f"## Learner throughput and the training loop (DDQN, 8 agents, 23-128-64-7, RMSprop, "
+        f"1 torch thread, {device})",
         "",
-        f"Machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
-        f"{'quick' if quick else 'full'} run ({rounds} interleaved rounds, median).",
+        f"Machine: {platform.processor() or platform.machine()}, torch {torch.__version__}; "
+        f"{'quick' if quick else 'full'} run, {int(t['rounds'])} interleaved rounds, median. "
+        "Command: `python -m skycell.tools.bench.learn` (part of `make bench`). Per environment "
+        "step of 8 agents; the training-loop rows are the whole `skycell train` loop on "
+        "paper-gmm (8 UAVs, 400 users; world, messages, states, replay, acting and the 8 "
+        "gradient steps) once learning has started, with `--set ddqn.batch_size=B --set "
+        "ddqn.learning_starts=B`.",
         "",
-        "| what | ms per update | updates/s |",
+        "| per environment step, 8 agents | ms at minibatch 128 | ms at minibatch 1024 |",
         "| --- | ---: | ---: |",
-        f"| `DDQN.update`, 1 agent | {one['skycell'] * 1e3:.2f} | {1 / one['skycell']:.0f} |",
-        f"| bare torch loop, same math | {one['bare'] * 1e3:.2f} | {1 / one['bare']:.0f} |",
-        f"| 8 agents, per-agent loop | {multi['loop'] * 1e3:.2f} | {1 / multi['loop']:.1f} |",
-        f"| 8 agents, `BatchedDDQN` | {multi['batched'] * 1e3:.2f} | {1 / multi['batched']:.1f} |",
+    ]
+    rows = [
+        ("bare per-agent torch loop (updates only, the reference)", "bare"),
+        ("updates only: 8 x `DDQN.update` (per-agent path)", "update_per_agent"),
+        ("updates only: one `DdqnGroup.flush` (8 agents stacked)", "update_grouped"),
+        ("**whole `skycell train` loop, grouped (default)**", "train_grouped"),
+        ("whole `skycell train` loop, `--per-agent-updates`", "train_per_agent"),
+    ]
+    for label, key in rows:
+        lines.append(f"| {label} | {ms[f'{key}@128']:.2f} | {ms[f'{key}@1024']:.2f} |")
+    speed128 = ms["bare@128"] / ms["train_grouped@128"]
+    over1024 = ms["train_grouped@1024"] / ms["bare@1024"] - 1.0
+    one = ms["one_ddqn@1024"] / ms["one_bare@1024"] - 1.0
+    ok128, ok1024 = speed128 >= 1.5, over1024 <= 0.25
+    lines += [
         "",
-        f"skycell vs bare torch: {overhead * 100:+.1f}% "
-        f"({'within' if overhead <= 0.10 else 'outside'} the 10% target). "
-        f"Batched vs loop: {multi['loop'] / multi['batched']:.2f}x.",
-        "",
-        f"Paper schedule (250 x 1500 steps, one update per step, 8 agents, updates only): "
-        f"per-agent loop {_hours(loop_total)}, batched {_hours(batched_total)} "
-        f"(one process, one thread; 8 agent processes on 8 cores run the loop's share each "
-        f"in {_hours(loop_total / AGENTS)}).",
+        f"- Minibatch 128: the whole training loop is **{speed128:.2f}x faster** than the bare "
+        f"per-agent updates alone (target >= 1.5x: **{'met' if ok128 else 'not met'}**); "
+        f"grouped vs per-agent training loop: "
+        f"{ms['train_per_agent@128'] / ms['train_grouped@128']:.2f}x.",
+        f"- Minibatch 1024: the whole training loop costs **{over1024 * 100:+.0f} %** against "
+        f"the bare updates alone (target within +25 %: "
+        f"**{'met' if ok1024 else 'not met'}**); grouped vs per-agent training loop: "
+        f"{ms['train_per_agent@1024'] / ms['train_grouped@1024']:.2f}x.",
+        f"- Stacked update vs bare loop, updates only: "
+        f"{ms['bare@128'] / ms['update_grouped@128']:.2f}x at 128, "
+        f"{ms['bare@1024'] / ms['update_grouped@1024']:.2f}x at 1024.",
+        f"- One agent, minibatch 1024: `DDQN.update` {ms['one_ddqn@1024']:.2f} ms vs bare "
+        f"{ms['one_bare@1024']:.2f} ms ({one * 100:+.1f} %).",
+        f"- The paper's schedule (250 x 1500 steps, 8 agents, minibatch 1024) at the grouped "
+        f"loop's rate: {_hours(t['train_grouped@1024'] * SCHEDULE_STEPS)} in one process on "
+        f"one thread (per agent: {_hours(t['train_per_agent@1024'] * SCHEDULE_STEPS)}).",
         "",
     ]
     return "\n".join(lines)
