@@ -146,7 +146,7 @@ class DDQN:
 
     def greedy(self, state: np.ndarray) -> int:
         group = self._group
-        if group is not None and group.queued.any():
+        if group is not None and group.pending:
             group.flush()  # act with the weights of this step's update, as the paper does
         fast = self._fast
         if fast is None or fast[0] is not self.q:

@@ -100,6 +100,7 @@ class DdqnGroup:
         self._sqrt_floor = floor if floor >= 1e-35 else 0.0
         self.opt_steps = np.zeros(U, dtype=np.int64)  # each agent's RMSprop step count
         self.queued = np.zeros(U, dtype=bool)
+        self.pending = False  # queued.any(), kept as a bool: greedy() asks it every action
         # the minibatches, gathered straight from the replays: x holds (s, s') per agent so
         # the online net sees both in one pass
         S = first.state_size
@@ -170,10 +171,6 @@ class DdqnGroup:
         self.opt_steps[u] = int(states[0]["step"])
 
     # ------------------------------------------------------------ learning
-    @property
-    def pending(self) -> bool:
-        return bool(self.queued.any())
-
     def due(self, u: int) -> None:
         """Agent u learns this step: draw its minibatch now (its replay generator, the
         per-agent path's draw) and queue its gradient step."""
@@ -183,12 +180,13 @@ class DdqnGroup:
         data = lr.replay.data
         idx = lr.replay.sample_indices(B)
         x = self._x_host[u]
-        np.take(data["state"], idx, axis=0, out=x[:B])
-        np.take(data["next_state"], idx, axis=0, out=x[B:])
-        np.take(data["action"], idx, out=self._a_host[u, :, 0])
-        np.take(data["reward"], idx, out=self._r_host[u])
-        np.take(data["terminal"], idx, out=self._t_host[u])
+        data["state"].take(idx, 0, out=x[:B])
+        data["next_state"].take(idx, 0, out=x[B:])
+        data["action"].take(idx, out=self._a_host[u, :, 0])
+        data["reward"].take(idx, out=self._r_host[u])
+        data["terminal"].take(idx, out=self._t_host[u])
         self.queued[u] = True
+        self.pending = True
 
     def _mask(self, due: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """(elements not due, per-element alpha: alpha where due, 1 where not), by pattern."""
@@ -207,10 +205,11 @@ class DdqnGroup:
         """One stacked gradient step for every queued agent; the others' weights, square_avg
         and counters stay exactly as they are. Returns the per-agent losses (nan where not
         due), or None when nobody was queued."""
-        due = self.queued.copy()
-        if not due.any():
+        if not self.pending:
             return None
+        due = self.queued.copy()
         self.queued[:] = False
+        self.pending = False
         c, B, L = self.cfg, self.B, len(self._shapes)
         if self.device.type != "cpu":
             for dst, src in zip((self._x, self._a, self._r, self._t),
@@ -301,6 +300,7 @@ class DdqnGroup:
         its optimiser state over, and drop a minibatch queued before the load."""
         lr = self.learners[u]
         self.queued[u] = False
+        self.pending = bool(self.queued.any())
         opt = lr.optimizer
         self._import_optimizer(u, [opt.state.get(p) for g in opt.param_groups for p in g["params"]])
 

@@ -99,13 +99,21 @@ def _sync() -> None:
         torch.cuda.synchronize()
 
 
-def _time(fn, n: int) -> float:
+def _clocks() -> tuple[float, float]:
+    """(CPU time of this thread, wall time). With one torch thread all the work runs on this
+    thread, and its CPU time is not inflated when other processes take the cores of this
+    shared machine; wall time is (and is what counts on a GPU)."""
+    return time.thread_time(), time.perf_counter()
+
+
+def _time(fn, n: int) -> tuple[float, float]:
     _sync()
-    t0 = time.perf_counter()
+    c0, w0 = _clocks()
     for _ in range(n):
         fn()
     _sync()
-    return (time.perf_counter() - t0) / n
+    c1, w1 = _clocks()
+    return (c1 - c0) / n, (w1 - w0) / n
 
 
 class _TrainLoop:
@@ -130,7 +138,7 @@ class _TrainLoop:
             ],
         )
 
-    def __call__(self) -> float:
+    def __call__(self) -> tuple[float, float]:
         from skycell.tools.local_swarm import build_policies, run_local
         from skycell.tools.train import EpisodeTracker
 
@@ -141,39 +149,45 @@ class _TrainLoop:
         group = DdqnGroup.of(pols) if self.grouped else None
         tracker = EpisodeTracker(AGENTS)
         first, last = self.batch + 2, self.batch + 2 + self.steps
-        marks: dict[int, float] = {}
+        marks: dict[int, tuple[float, float]] = {}
 
         def hook(hub, info) -> None:
             tracker.on_step(pols, info)
             if info.step in (first, last):
                 _sync()
-                marks[int(info.step)] = time.perf_counter()
+                marks[int(info.step)] = _clocks()
 
         run_local(s, policies=pols, on_step=hook, first_episode=0, n_episodes=1, group=group)
         learned = [p.learner.grad_steps for p in pols]
         if min(learned) < self.steps:
             raise RuntimeError(f"bench: learning did not run every step ({learned})")
-        return (marks[last] - marks[first]) / self.steps
+        (c0, w0), (c1, w1) = marks[first], marks[last]
+        return (c1 - c0) / self.steps, (w1 - w0) / self.steps
 
 
-def _interleaved(fns: dict[str, tuple[Callable, int]], rounds: int) -> dict[str, float]:
-    """Median per call over `rounds`; each round runs every case once, in turn."""
-    samples: dict[str, list[float]] = {k: [] for k in fns}
+def _interleaved(
+    fns: dict[str, tuple[Callable, int]], rounds: int
+) -> dict[str, tuple[float, float]]:
+    """(CPU, wall) medians per call over `rounds`; each round runs every case once, in turn."""
+    samples: dict[str, list[tuple[float, float]]] = {k: [] for k in fns}
     for fn, n in fns.values():  # warm-up
         if not isinstance(fn, _TrainLoop):
             _time(fn, min(n, 3))
     for _ in range(rounds):
         for k, (fn, n) in fns.items():
             samples[k].append(fn() if isinstance(fn, _TrainLoop) else _time(fn, n))
-    return {k: statistics.median(v) for k, v in samples.items()}
+    return {
+        k: (statistics.median(c for c, _ in v), statistics.median(w for _, w in v))
+        for k, v in samples.items()
+    }
 
 
 def _hours(seconds: float) -> str:
     return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
 
 
-def measure(quick: bool = False, device: str = "cpu") -> dict[str, float]:
-    """Seconds per call of every case, keyed `<case>@<batch>`."""
+def measure(quick: bool = False, device: str = "cpu") -> dict[str, tuple[float, float]]:
+    """(CPU, wall) seconds per call of every case, keyed `<case>@<batch>`."""
     torch.set_num_threads(1)
     rng = np.random.default_rng(0)
     rounds = 3 if quick else 5
@@ -211,27 +225,34 @@ def measure(quick: bool = False, device: str = "cpu") -> dict[str, float]:
     mb = _batch(rng, cfg.batch_size)
     fns["one_ddqn@1024"] = (lambda: one.update(mb), 10 if quick else 40)
     fns["one_bare@1024"] = (lambda: bare1(mb), 10 if quick else 40)
-    return _interleaved(fns, rounds) | {"rounds": rounds}
+    return _interleaved(fns, rounds) | {"rounds": (rounds, rounds)}
 
 
 def run(quick: bool = False, device: str = "cpu") -> str:
-    """`device` "cuda" measures the same on a GPU."""
+    """`device` "cuda" measures the same on a GPU (there wall time is the measure)."""
     t = measure(quick, device)
-    ms = {k: v * 1e3 for k, v in t.items() if k != "rounds"}
+    rounds = t.pop("rounds")[0]
+    pick = 0 if device == "cpu" else 1  # the clock the targets are judged on
+    ms = {k: v[pick] * 1e3 for k, v in t.items()}
+    wall = {k: v[1] * 1e3 for k, v in t.items()}
+    clock = "CPU ms of the measuring thread" if pick == 0 else "wall ms"
     lines = [
         f"## Learner throughput and the training loop (DDQN, 8 agents, 23-128-64-7, RMSprop, "
         f"1 torch thread, {device})",
         "",
         f"Machine: {platform.processor() or platform.machine()}, torch {torch.__version__}; "
-        f"{'quick' if quick else 'full'} run, {int(t['rounds'])} interleaved rounds, median. "
+        f"{'quick' if quick else 'full'} run, {rounds} interleaved rounds, medians. "
         "Command: `python -m skycell.tools.bench.learn` (part of `make bench`). Per environment "
-        "step of 8 agents; the training-loop rows are the whole `skycell train` loop on "
-        "paper-gmm (8 UAVs, 400 users; world, messages, states, replay, acting and the 8 "
-        "gradient steps) once learning has started, with `--set ddqn.batch_size=B --set "
-        "ddqn.learning_starts=B`.",
+        "step of 8 agents. The training-loop rows are the whole `skycell train` loop on "
+        "paper-gmm (8 UAVs, 400 users: world, messages encoded and decoded, states, rewards, "
+        "replay, epsilon-greedy acting and the gradient steps) once learning has started, "
+        "with `--set ddqn.batch_size=B --set ddqn.learning_starts=B`. The bare loop is 8 plain "
+        "torch updates (nn.Sequential, autograd, torch's RMSprop) on fixed minibatches, with "
+        "no sampling: the reference the targets name.",
         "",
-        "| per environment step, 8 agents | ms at minibatch 128 | ms at minibatch 1024 |",
-        "| --- | ---: | ---: |",
+        f"| per environment step, 8 agents ({clock}) | minibatch 128 | minibatch 1024 | "
+        "wall ms, 128 | wall ms, 1024 |",
+        "| --- | ---: | ---: | ---: | ---: |",
     ]
     rows = [
         ("bare per-agent torch loop (updates only, the reference)", "bare"),
@@ -241,29 +262,35 @@ def run(quick: bool = False, device: str = "cpu") -> str:
         ("whole `skycell train` loop, `--per-agent-updates`", "train_per_agent"),
     ]
     for label, key in rows:
-        lines.append(f"| {label} | {ms[f'{key}@128']:.2f} | {ms[f'{key}@1024']:.2f} |")
+        a, b = f"{key}@128", f"{key}@1024"
+        lines.append(f"| {label} | {ms[a]:.2f} | {ms[b]:.2f} | {wall[a]:.2f} | {wall[b]:.2f} |")
     speed128 = ms["bare@128"] / ms["train_grouped@128"]
     over1024 = ms["train_grouped@1024"] / ms["bare@1024"] - 1.0
+    wspeed128 = wall["bare@128"] / wall["train_grouped@128"]
+    wover1024 = wall["train_grouped@1024"] / wall["bare@1024"] - 1.0
     one = ms["one_ddqn@1024"] / ms["one_bare@1024"] - 1.0
     ok128, ok1024 = speed128 >= 1.5, over1024 <= 0.25
     lines += [
         "",
         f"- Minibatch 128: the whole training loop is **{speed128:.2f}x faster** than the bare "
-        f"per-agent updates alone (target >= 1.5x: **{'met' if ok128 else 'not met'}**); "
-        f"grouped vs per-agent training loop: "
+        f"per-agent updates alone (target >= 1.5x: **{'met' if ok128 else 'not met'}**; "
+        f"wall clock {wspeed128:.2f}x); grouped vs per-agent training loop: "
         f"{ms['train_per_agent@128'] / ms['train_grouped@128']:.2f}x.",
         f"- Minibatch 1024: the whole training loop costs **{over1024 * 100:+.0f} %** against "
-        f"the bare updates alone (target within +25 %: "
-        f"**{'met' if ok1024 else 'not met'}**); grouped vs per-agent training loop: "
+        f"the bare updates alone (target within +25 %: **{'met' if ok1024 else 'not met'}**; "
+        f"wall clock {wover1024 * 100:+.0f} %); grouped vs per-agent training loop: "
         f"{ms['train_per_agent@1024'] / ms['train_grouped@1024']:.2f}x.",
-        f"- Stacked update vs bare loop, updates only: "
+        f"- Updates only, stacked vs the bare loop: "
         f"{ms['bare@128'] / ms['update_grouped@128']:.2f}x at 128, "
-        f"{ms['bare@1024'] / ms['update_grouped@1024']:.2f}x at 1024.",
+        f"{ms['bare@1024'] / ms['update_grouped@1024']:.2f}x at 1024. Everything else in the "
+        f"grouped loop (world, messages, states, replay, acting) costs "
+        f"{ms['train_grouped@128'] - ms['update_grouped@128']:.2f} ms per step at 128.",
         f"- One agent, minibatch 1024: `DDQN.update` {ms['one_ddqn@1024']:.2f} ms vs bare "
         f"{ms['one_bare@1024']:.2f} ms ({one * 100:+.1f} %).",
         f"- The paper's schedule (250 x 1500 steps, 8 agents, minibatch 1024) at the grouped "
-        f"loop's rate: {_hours(t['train_grouped@1024'] * SCHEDULE_STEPS)} in one process on "
-        f"one thread (per agent: {_hours(t['train_per_agent@1024'] * SCHEDULE_STEPS)}).",
+        f"loop's rate: {_hours(t['train_grouped@1024'][pick] * SCHEDULE_STEPS)} in one "
+        f"process on one thread (per agent: "
+        f"{_hours(t['train_per_agent@1024'][pick] * SCHEDULE_STEPS)}).",
         "",
     ]
     return "\n".join(lines)
