@@ -1,87 +1,265 @@
-"""`skycell experiment`: a tiny sweep trains, evaluates, tabulates and plots every point."""
+"""`skycell experiment NAME --schedule S`: the smoke schedule end to end, resumable cells,
+report numbers recomputed from the CSV, the overhead bound, and refused input."""
 
 from __future__ import annotations
 
 import csv
+import json
+import shutil
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 from skycell.protocol.config import ConfigError
+from skycell.protocol.sizes import telemetry_sizes
+from skycell.tools import experiment_spec as spec
 from skycell.tools.cli import main
-from skycell.tools.experiment import sweep_points
+from skycell.tools.experiment import run_cell, run_experiment
+from skycell.tools.scenario import SCENARIO_DIR
+from skycell.tools.train import train
 
-TINY = [
-    "--episodes",
-    "2",
-    "--steps",
-    "10",
-    "--runs",
-    "5",
-    "--quiet",
-    "--set",
-    "users.0.count=40",
-    "--set",
-    "users.1.count=40",
-    "--set",
-    "ddqn.batch_size=8",
-    "--set",
-    "ddqn.learning_starts=8",
-]
+DUBLIN_CSV = (SCENARIO_DIR / "../../shared/data/drumcondra_bins_126.csv").resolve()
 
 
-def test_uav_sweep_writes_results_and_figures_and_skips_done_points(tmp_path):
-    out = tmp_path / "exp"
-    args = [
-        "experiment",
-        "--sweep",
-        "uavs",
-        "--values",
-        "2,3",
-        "--methods",
-        "cmad,random",
-        "--out",
-        str(out),
-        *TINY,
-    ]
-    assert main(args) == 0
-    with open(out / "results.csv") as f:
-        rows = list(csv.DictReader(f))
-    assert [(r["point"], r["method"]) for r in rows] == [
-        ("2", "cmad"),
-        ("2", "random"),
-        ("3", "cmad"),
-        ("3", "random"),
-    ]
+def _snapshot(folder: Path) -> dict[str, tuple[int, int]]:
+    return {str(p): (p.stat().st_mtime_ns, p.stat().st_size) for p in folder.rglob("*")}
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    """uav-count at the smoke schedule (points 2, 8, 10; 2 training seeds), two workers."""
+    out = tmp_path_factory.mktemp("exp") / "uav-count-smoke"
+    result = run_experiment("uav-count", "smoke", out=out, workers=2, progress=True)
+    return out, result
+
+
+def test_smoke_writes_the_csv_every_figure_and_the_report_and_a_rerun_recomputes_nothing(
+    smoke, capsys
+):
+    out, result = smoke
+    exp = spec.load_experiment("uav-count")
+    rows = _rows(out / "cells.csv")
+    # 3 points x (3 learners x 2 training seeds + random once)
+    assert result["cells"] == result["computed"] == len(rows) == 21
+    assert {r["point"] for r in rows} == {"2", "8", "10"}
     for r in rows:
-        if r["method"] == "cmad":
-            assert float(r["ee_normalised"]) == 1.0
-            assert float(r["overhead_bits_per_uav_step"]) > 0
-        else:
-            assert float(r["overhead_bits_per_uav_step"]) == 0.0
-        assert float(r["energy_efficiency_bits_per_joule_ci95"]) >= 0
-    for name in (
-        "ee_normalised",
-        "energy_efficiency_bits_per_joule",
-        "coverage_pct",
-        "total_energy_j",
-        "fairness_users",
-        "overhead_bits_per_uav_step",
-    ):
-        assert (out / f"uavs-{name}.png").stat().st_size > 5_000
-    assert (out / "uavs-2" / "cmad" / "checkpoint").is_dir()
-    # a second run reuses every finished point: same table, nothing retrained
-    stamp = (out / "uavs-2" / "cmad" / "eval.json").stat().st_mtime_ns
-    assert main(args) == 0
-    assert (out / "uavs-2" / "cmad" / "eval.json").stat().st_mtime_ns == stamp
-    with open(out / "results.csv") as f:
-        assert list(csv.DictReader(f)) == rows
+        assert r["schedule"] == "smoke" and r["commit"] and int(r["runs"]) == 4
+        assert int(r["eval_seed_first"]) == 1_000_000 and int(r["eval_seed_last"]) == 1_000_003
+        assert float(r["energy_efficiency_bits_per_joule"]) > 0
+    seeds = sorted((r["point"], r["method"], r["seed"]) for r in rows if r["method"] == "cmad")
+    assert seeds == [("10", "cmad", "0"), ("10", "cmad", "1"), ("2", "cmad", "0"),
+                     ("2", "cmad", "1"), ("8", "cmad", "0"), ("8", "cmad", "1")]  # fmt: skip
+    summary = _rows(out / "summary.csv")
+    assert len(summary) == 12 and {s["seeds"] for s in summary} == {"1", "2"}
+    assert all(float(s["ee_normalised"]) == 1.0 for s in summary if s["method"] == "cmad")
+    stems = {
+        "ee_normalised": "fig-ee-normalised",
+        "ee": "fig-ee",
+        "coverage": "fig-coverage",
+        "energy": "fig-energy",
+        "fairness_users": "fig-fairness-users",
+        "fairness_load": "fig-fairness-load",
+        "bits": "fig-bits",
+    }
+    for name in exp.figures:
+        if name != "curves":
+            assert (out / f"{stems[name]}.png").stat().st_size > 5_000, name
+    for point in ("2", "8", "10"):
+        assert (out / "curves" / f"{point}.png").stat().st_size > 5_000
+    report = (out / "report.md").read_text()
+    assert (
+        "## The paper's claims" in report and "| EE of CMAD-DDQN vs MADDPG at 8 | +65 % |" in report
+    )
+    cell = out / "cells" / "8" / "maddpg" / "seed-1"
+    greedy = _rows(cell / "greedy.csv")
+    assert [int(float(g["episode"])) for g in greedy] == [0, 1, 2, 3]
+    assert int(float(greedy[0]["seed"])) == 2_000_000  # greedy runs: neither training nor eval
+    assert len(_rows(cell / "curves.csv")) == 3
+    # the rerun: every cell is done, nothing in cells/ is touched
+    before = _snapshot(out / "cells")
+    capsys.readouterr()
+    again = run_experiment("uav-count", "smoke", out=out, workers=2, progress=True)
+    assert again["computed"] == 0
+    assert _snapshot(out / "cells") == before
+    assert "21 cells, 21 done, nothing to compute" in capsys.readouterr().err
+    assert _rows(out / "cells.csv") == rows
 
 
-def test_mobility_sweep_maps_models_to_scenarios_and_refuses_unknown_ones():
-    pts = sweep_points("mobility", ["static", "gmm"], "paper-gmm")
-    assert [(p.label, p.scenario) for p in pts] == [
-        ("static", "paper-static"),
-        ("gmm", "paper-gmm"),
-    ]
-    with pytest.raises(ConfigError, match="mobility models are"):
-        sweep_points("mobility", ["teleport"], "paper-gmm")
+def test_the_report_s_gain_is_the_csv_s(smoke):
+    out, _ = smoke
+    rows = _rows(out / "cells.csv")
+
+    def ee(method):
+        return np.mean(
+            [
+                float(r["energy_efficiency_bits_per_joule"])
+                for r in rows
+                if r["point"] == "8" and r["method"] == method
+            ]  # fmt: skip
+        )
+
+    gain = 100 * (ee("cmad") / ee("mad") - 1)
+    line = next(ln for ln in (out / "report.md").read_text().splitlines()
+                if ln.startswith("| EE of CMAD-DDQN vs MAD-DDQN at 8 |"))  # fmt: skip
+    assert line.split("|")[3].strip().startswith(f"{gain:+.1f} % (")
+
+
+def test_cmad_overhead_within_its_bound_while_maddpg_s_grows_with_the_fleet(smoke):
+    """From the evaluated runs: a CMAD-DDQN UAV sends to at most K = 6 neighbours, so its bits
+    per step stay under K E whatever the fleet; a MADDPG UAV sends to all U - 1 others."""
+    out, _ = smoke
+    rows = _rows(out / "cells.csv")
+    n_users, steps = 80, 10  # the smoke world
+
+    def bits(method, u):
+        return [float(r["overhead_bits_per_uav_step"]) for r in rows
+                if r["method"] == method and int(r["uavs"]) == u]  # fmt: skip
+
+    for u in (2, 8, 10):
+        e_max = 8 * int(telemetry_sizes(u - 1, 0, steps, n_users))
+        assert 0 < max(bits("cmad", u)) <= min(6, u - 1) * e_max
+        assert bits("mad", u) == [0.0, 0.0] and bits("random", u) == [0.0]
+    maddpg = [np.mean(bits("maddpg", u)) for u in (2, 8, 10)]
+    assert maddpg[0] < maddpg[1] < maddpg[2]
+    e_min = 8 * int(telemetry_sizes(0, 0, 0, 0, n_last_action=0))
+    assert maddpg[2] >= 9 * e_min  # every step, to each of the 9 others
+    assert max(bits("cmad", 10)) < min(bits("maddpg", 10))
+
+
+def test_a_half_trained_cell_resumes_to_the_uninterrupted_result(tmp_path):
+    exp = spec.load_experiment("uav-count")
+    cell = next(c for c in spec.cells(exp, "smoke", ["cmad"]) if c.point == "2" and c.seed == 1)
+    whole = run_cell(cell.recipe(), str(tmp_path / "a"), "test")
+    folder = tmp_path / "b" / cell.folder
+    train(cell.load(), folder, progress=False, command="test", stop_after=2)  # killed here
+    resumed = run_cell(cell.recipe(), str(tmp_path / "b"), "test")
+    assert json.loads((folder / "progress.json").read_text())["episodes_done"] == 3
+    for key in ("energy_efficiency_bits_per_joule", "coverage_pct", "overhead_bits_per_uav_step"):
+        assert resumed[key] == whole[key]
+
+
+def test_every_shipped_experiment_reads_and_its_cells_match_the_paper_s_design():
+    assert spec.available() == ["channel", "cmad-mobility", "dublin", "mobility", "uav-count"]
+    uav = spec.load_experiment("uav-count")
+    assert [p.label for p in uav.points()] == ["2", "4", "6", "8", "10", "12"]
+    assert uav.methods == ["cmad", "mad", "maddpg", "random"]
+    mob = spec.load_experiment("mobility")
+    assert [p.scenario for p in mob.points()] == [
+        "paper-static", "paper-gmm", "paper-rw", "paper-rwp"]  # fmt: skip
+    ch = spec.load_experiment("channel")
+    assert [p.overrides for p in ch.points()] == [
+        ["channel.model=a2g"], ["channel.model=los"], ["channel.model=disk"]]  # fmt: skip
+    cm = spec.load_experiment("cmad-mobility")
+    assert cm.methods == ["cmad"] and len(cm.points()) == 24
+    paper = uav.schedule("paper")
+    assert (paper.episodes, paper.steps, paper.runs, paper.set) == (250, 1500, 2000, [])
+    for name in spec.available():
+        exp = spec.load_experiment(name)
+        for sched in ("cpu", "paper"):
+            assert exp.schedule(sched).seeds >= 3  # at least 3 training seeds at 8 UAVs
+        if name == "dublin" and not DUBLIN_CSV.is_file():
+            continue
+        cells = spec.cells(exp, "cpu")
+        assert {c.point for c in cells} >= {exp.reference}
+        scenarios = {c.point: c.load() for c in cells if c.seed == 0}
+        for c in cells:
+            s = scenarios[c.point]
+            assert s.episodes == 36 and s.world.steps == 200 and s.agent.ddqn.batch_size == 128
+    # the same point's training seeds differ, their evaluation runs do not
+    a, b = [c for c in spec.cells(uav, "smoke", ["mad"]) if c.point == "8"]
+    sa, sb = a.load(), b.load()
+    assert sa.seed != sb.seed and a.eval_seed(sa) == b.eval_seed(sb) == 1_000_000
+
+
+@pytest.mark.skipif(not DUBLIN_CSV.is_file(), reason="the Drumcondra CSV is not at hand")
+def test_dublin_cells_read_the_user_positions_from_the_csv(tmp_path):
+    exp = spec.load_experiment("dublin")
+    cell = spec.cells(exp, "smoke", ["random"])[0]
+    group = cell.load().world.users[0]
+    assert group.placement == "csv" and Path(group.csv_path) == DUBLIN_CSV
+    other = tmp_path / "bins.csv"
+    shutil.copy(DUBLIN_CSV, other)
+    moved = spec.cells(exp, "smoke", ["random"], csv=str(other))[0]
+    assert Path(moved.load().world.users[0].csv_path) == other.resolve()
+
+
+def test_a_missing_csv_is_refused_naming_the_flag(tmp_path):
+    exp = spec.load_experiment("dublin")
+    with pytest.raises(ConfigError, match="--csv"):
+        spec.cells(exp, "smoke", csv=str(tmp_path / "absent.csv"))
+
+
+@pytest.mark.parametrize(
+    "argv, field, allowed",
+    [
+        (["teleport"], "experiment", "uav-count"),
+        (["uav-count", "--schedule", "fast"], "--schedule", "smoke, cpu, paper"),
+        (["uav-count", "--methods", "cmad,ppo"], "--methods", "cmad, mad, maddpg, random"),
+        (["cmad-mobility", "--methods", "mad"], "--methods", "has only: cmad"),
+        (["uav-count", "--workers", "0"], "--workers", ">= 1"),
+    ],
+)
+def test_bad_input_is_refused_naming_the_field_and_nothing_is_written(
+    tmp_path, capsys, argv, field, allowed
+):
+    out = tmp_path / "out"
+    assert main(["experiment", *argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert field in err and allowed in err
+    assert not out.exists()
+
+
+def test_a_folder_of_another_experiment_or_schedule_is_refused_untouched(smoke, capsys):
+    out, _ = smoke
+    before = _snapshot(out)
+    assert main(["experiment", "mobility", "--schedule", "smoke", "--out", str(out)]) == 2
+    assert (
+        "holds the cells of experiment 'uav-count' at schedule 'smoke'" in capsys.readouterr().err
+    )
+    assert main(["experiment", "uav-count", "--schedule", "cpu", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "--out" in err and "not 'uav-count' at 'cpu'" in err
+    assert _snapshot(out) == before
+
+
+def test_a_foreign_folder_or_cell_is_refused_untouched(tmp_path, capsys):
+    other = tmp_path / "mine"
+    other.mkdir()
+    (other / "notes.txt").write_text("keep")
+    before = _snapshot(other)
+    assert main(["experiment", "uav-count", "--out", str(other)]) == 2
+    assert "not an experiment's folder" in capsys.readouterr().err
+    assert _snapshot(other) == before
+    # a cell folder made by another recipe (here: more evaluation runs) is not resumed
+    out = tmp_path / "exp"
+    exp = spec.load_experiment("uav-count")
+    cell = spec.cells(exp, "smoke", ["random"])[0]
+    (out / cell.folder).mkdir(parents=True)
+    (out / "experiment.json").write_text(json.dumps({"experiment": "uav-count",
+                                                     "schedule": "smoke"}))  # fmt: skip
+    (out / cell.folder / "cell.json").write_text(json.dumps({**cell.recipe(), "runs": 99}))
+    before = _snapshot(out)
+    assert main(["experiment", "uav-count", "--methods", "random", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "holds a cell made with other runs" in err
+    assert _snapshot(out) == before
+
+
+def test_an_experiment_file_with_an_unknown_method_or_key_is_refused_by_name(tmp_path):
+    path = tmp_path / "mine.toml"
+    base = 'name = "mine"\n[[axes]]\nname = "uavs"\nkey = "uavs.count"\nvalues = [2]\n'
+    path.write_text('methods = ["cmad", "ppo"]\n' + base)
+    with pytest.raises(ConfigError, match=r"methods\[1\] = 'ppo'.*'cmad', 'mad'"):
+        spec.load_experiment(str(path))
+    path.write_text("colour = 1\n" + base)
+    with pytest.raises(ConfigError, match="colour.*allowed keys here"):
+        spec.load_experiment(str(path))
+    path.write_text('reference = "9"\n' + base)
+    with pytest.raises(ConfigError, match="reference.*points: 2"):
+        spec.load_experiment(str(path))

@@ -23,11 +23,11 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-ROOMS = ("hub", "agent", "protocol", "tools", "scenarios")
+ROOMS = ("hub", "agent", "protocol", "tools", "scenarios", "experiments")
 
 
 def _modules() -> dict[str, Path]:
-    """skycell.<room>.<...> -> its file, for every module under the five rooms."""
+    """skycell.<room>.<...> -> its file, for every module under the rooms."""
     out = {}
     for room in ROOMS:
         for path in sorted((ROOT / room).rglob("*.py")):

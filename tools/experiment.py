@@ -1,217 +1,377 @@
-"""`skycell experiment`: the paper's comparison figures, trained and evaluated end to end.
+"""`skycell experiment NAME --schedule smoke|cpu|paper`: the paper's comparisons, trained and
+evaluated end to end, cell by cell, resumable.
 
-Two sweeps, as in the paper's Sec. VI:
-- `uavs`: number of UAVs (Fig. 5: total EE, connected users, total energy, fairness; Fig. 6:
-  bits exchanged) on one scenario;
-- `mobility`: the user mobility model (Fig. 7: EE and connected users), over the scenarios
-  paper-static, paper-rw, paper-rwp and paper-gmm.
+The experiments are files (`experiments/*.toml`, tools/experiment_spec.py): `uav-count` (Fig.
+5-6), `mobility` (Fig. 7), `cmad-mobility` (Fig. 8), `channel` (not in the paper: does the
+ranking depend on the channel model?) and `dublin` (the Drumcondra positions, `--csv PATH`).
+A cell is (point, method, training seed): `skycell train` into `OUT/cells/POINT/METHOD/seed-K/`
+with a greedy evaluation of the agents every `greedy_every` episodes (`greedy.csv`, the
+markers of the learning curves), then `skycell eval` on the point's evaluation runs
+(`eval.json`, written last: a cell with one is done and never recomputed; one without resumes
+where its training stopped, since train() resumes from its folder). `--workers N` runs
+independent cells in N processes (spawned, one torch thread each), longest first.
 
-For each point and each method the learners are trained (`skycell train`, one folder per
-point: rerunning resumes, and finished points are skipped) and every method is evaluated over
-the same R seeded runs (`skycell eval`). Results land in `OUT/results.csv`, one row per
-(point, method) with mean and 95% CI of every metric and EE normalised to CMAD-DDQN's mean as
-the paper plots it, and in one PNG per figure.
-
-The paper trains 250 episodes of 1500 steps and evaluates 2000 runs; the defaults here are far
-smaller so that a sweep finishes in minutes on a laptop: pass `--episodes 250 --steps 1500
---runs 2000` for the paper's budget (hours of CPU per trained point, docs/BENCHMARKS.md).
+`OUT/experiment.json` says whose cells a folder holds: another experiment's or another
+schedule's folder, or a non-empty folder that is no experiment's, is refused before anything is
+written. Outputs (tools/experiment_report.py): `cells.csv` (one row per cell), `summary.csv`
+(over training seeds), the figures, the learning curves and `report.md`.
 """
 
 from __future__ import annotations
 
-import csv
+import datetime as dt
 import json
+import multiprocessing
+import os
+import subprocess
+import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from skycell.agent.checkpoint import load_checkpoint
 from skycell.protocol.config import ConfigError
-from skycell.tools import scenario as sc
-from skycell.tools.evaluate import evaluate
-from skycell.tools.train import train
+from skycell.tools import experiment_report as report
+from skycell.tools import experiment_spec as spec
+from skycell.tools.experiment_claims import report_markdown
 
-METHODS = ("cmad", "mad", "maddpg", "random")
-LEARNERS = ("cmad", "mad", "maddpg")
-MOBILITY = {"static": "paper-static", "rw": "paper-rw", "rwp": "paper-rwp", "gmm": "paper-gmm"}
-LABEL = {"cmad": "CMAD-DDQN", "mad": "MAD-DDQN", "maddpg": "MADDPG", "random": "Random"}
-METRICS = (
-    ("energy_efficiency_bits_per_joule", "total energy efficiency (bit/J)"),
-    ("coverage_pct", "connected users (%)"),
-    ("total_energy_j", "total energy (J)"),
-    ("fairness_users", "fairness (Jain over users)"),
-    ("overhead_bits_per_uav_step", "bits exchanged per UAV per step"),
+MANIFEST = "experiment.json"
+GREEDY_FIELDS = (
+    "episode",
+    "runs",
+    "seed",
+    "energy_efficiency_bits_per_joule",
+    "energy_efficiency_bits_per_joule_ci95",
+    "coverage_pct",
+    "coverage_pct_ci95",
+    "total_energy_j",
+    "fairness_users",
+    "fairness_load",
 )
 
 
-@dataclass
-class Point:
-    """One x-value of a sweep: its label and the scenario overrides that make it."""
+def git_commit() -> str:
+    """The checkout's commit (short), or "unknown" outside a git clone (an installed copy)."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
 
-    label: str
-    scenario: str
-    overrides: list[str]
+
+def prepare_out(out: Path, exp: spec.Experiment, schedule: str, commit: str) -> None:
+    """Claim `out` for (experiment, schedule), or refuse it naming whose cells it holds;
+    nothing is written unless the folder is new, empty or already this run's."""
+    manifest = out / MANIFEST
+    if manifest.is_file():
+        held = json.loads(manifest.read_text())
+        if (held.get("experiment"), held.get("schedule")) != (exp.name, schedule):
+            raise ConfigError(
+                "--out",
+                str(out),
+                f"holds the cells of experiment {held.get('experiment')!r} at schedule "
+                f"{held.get('schedule')!r}, not {exp.name!r} at {schedule!r}; allowed: a new or "
+                "empty folder, or this folder's own experiment and schedule",
+            )
+        return
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise ConfigError(
+            "--out",
+            str(out),
+            f"is not empty and holds no {MANIFEST} (not an experiment's folder); allowed: a new "
+            "or empty folder, or one an earlier `skycell experiment` wrote",
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    data = {
+        "experiment": exp.name,
+        "schedule": schedule,
+        "source": exp.source,
+        "created": dt.datetime.now().isoformat(timespec="seconds"),
+        "commit": commit,
+    }
+    manifest.write_text(json.dumps(data, indent=1) + "\n")
 
 
-def sweep_points(sweep: str, values: list[str], scenario: str) -> list[Point]:
-    if sweep == "uavs":
-        return [Point(v, scenario, [f"uavs.count={int(v)}"]) for v in values]
-    if sweep == "mobility":
-        unknown = [v for v in values if v not in MOBILITY]
-        if unknown:
-            raise ConfigError("--values", unknown, "mobility models are " + ", ".join(MOBILITY))
-        return [Point(v, MOBILITY[v], []) for v in values]
-    raise ConfigError("--sweep", sweep, "one of: uavs, mobility")
+def check_cell_folder(out: Path, cell: spec.Cell) -> None:
+    """A cell folder made by another recipe (another scenario, override, CSV or budget) is
+    refused by name rather than resumed or overwritten."""
+    path = out / cell.folder / "cell.json"
+    if path.is_file():
+        held = json.loads(path.read_text())
+        if held != cell.recipe():
+            diff = sorted(k for k in cell.recipe() if held.get(k) != cell.recipe()[k])
+            raise ConfigError(
+                "--out",
+                str(out / cell.folder),
+                "holds a cell made with other " + ", ".join(diff) + "; give a new folder",
+            )
+
+
+def _write_json(path: Path, data: Any) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=1) + "\n")
+    tmp.replace(path)  # a killed run never leaves a half-written file
+
+
+def _episodes_done(folder: Path) -> int:
+    path = folder / "progress.json"
+    return int(json.loads(path.read_text())["episodes_done"]) if path.is_file() else 0
+
+
+def _read_greedy(path: Path) -> list[dict[str, float]]:
+    import csv
+
+    if not path.is_file():
+        return []
+    with path.open() as f:
+        return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def _write_greedy(path: Path, rows: list[dict[str, float]]) -> None:
+    import csv
+
+    tmp = path.with_suffix(".tmp")
+    with tmp.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(GREEDY_FIELDS))
+        w.writeheader()
+        w.writerows(rows)
+    tmp.replace(path)
+
+
+def _policies(scenario, folder: Path, episodes_done: int):
+    from skycell.agent.checkpoint import load_checkpoint
+    from skycell.tools.local_swarm import build_policies
+
+    if episodes_done == 0:  # the untrained agents training starts from (same seeds)
+        return build_policies(scenario, scenario.world.uavs.count, learn=False)
+    ck = load_checkpoint(
+        folder / "checkpoint",
+        expect_method=scenario.method,
+        n_agents=scenario.world.uavs.count,
+        world_model=scenario.world.model_fingerprint(),
+    )
+    return ck.policies(scenario.agent)
+
+
+def run_cell(recipe: dict[str, Any], out: str, commit: str) -> dict[str, Any]:
+    """Train (resuming), evaluate greedily along the way, evaluate; returns eval.json's data.
+    Runs in a worker process: everything it needs comes as plain data."""
+    from skycell.tools.evaluate import evaluate
+    from skycell.tools.train import train
+
+    cell = spec.Cell(**recipe)
+    folder = Path(out) / cell.folder
+    folder.mkdir(parents=True, exist_ok=True)
+    _write_json(folder / "cell.json", cell.recipe())
+    scenario = cell.load()
+    t0 = time.perf_counter()
+    policies = None
+    if cell.learner:
+        command = (
+            f"skycell experiment {cell.experiment} --schedule {cell.schedule} --out {out} "
+            f"(cell {cell.point}/{cell.method}/seed-{cell.seed})"
+        )
+        greedy_path = folder / "greedy.csv"
+        greedy = _read_greedy(greedy_path)
+        marks = sorted({*range(0, cell.episodes, cell.greedy_every), cell.episodes})
+        for mark in marks:
+            if _episodes_done(folder) < mark:
+                train(scenario, folder, progress=False, command=command, stop_after=mark)
+            if any(int(r["episode"]) == mark for r in greedy):
+                continue
+            res = evaluate(
+                scenario,
+                _policies(scenario, folder, mark),
+                runs=cell.greedy_runs,
+                seed=cell.greedy_seed(scenario),
+                progress=False,
+            )
+            greedy.append({"episode": mark, **{k: res[k] for k in GREEDY_FIELDS[1:]}})
+            _write_greedy(greedy_path, greedy)
+        policies = _policies(scenario, folder, cell.episodes)
+    result = evaluate(
+        scenario, policies, runs=cell.runs, seed=cell.eval_seed(scenario), progress=False
+    )
+    result.update(
+        cell=cell.recipe(),
+        commit=commit,
+        eval_seeds=[cell.eval_seed(scenario), cell.eval_seed(scenario) + cell.runs - 1],
+        cell_wall_s=time.perf_counter() - t0,
+        finished=dt.datetime.now().isoformat(timespec="seconds"),
+    )
+    _write_json(folder / "eval.json", result)
+    return result
+
+
+def _init_worker() -> None:
+    os.environ["OMP_NUM_THREADS"] = "1"
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _run_task(task: tuple[dict[str, Any], str, str]) -> dict[str, Any]:
+    return run_cell(*task)
+
+
+class Progress:
+    """A tqdm bar over the cells, weighted by their cost so the ETA means something, on a
+    terminal; elsewhere (a log) one line per finished cell with its ETA."""
+
+    def __init__(self, todo: list[spec.Cell], enabled: bool):
+        self.total = sum(c.cost() for c in todo) or 1.0
+        self.n, self.count, self.done = 0, len(todo), 0.0
+        self.t0 = time.perf_counter()
+        self.enabled = enabled
+        self.tty = enabled and sys.stderr.isatty()
+        self.bar = None
+        if self.tty:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=round(self.total), unit="cost", desc="cells", file=sys.stderr)
+            self.bar.set_postfix_str(f"0/{self.count} cells")
+
+    def cell_done(self, cell: spec.Cell, result: dict[str, Any]) -> None:
+        self.n += 1
+        self.done += cell.cost()
+        what = (
+            f"{cell.point} {cell.method} seed {cell.seed}: EE "
+            f"{result['energy_efficiency_bits_per_joule']:,.0f} bit/J, coverage "
+            f"{result['coverage_pct']:.1f} % ({result['cell_wall_s']:.0f} s)"
+        )
+        if self.bar is not None:
+            self.bar.update(round(cell.cost()))
+            self.bar.set_postfix_str(f"{self.n}/{self.count} cells, last {what}")
+        elif self.enabled:
+            el = time.perf_counter() - self.t0
+            eta = el * (self.total - self.done) / self.done
+            print(
+                f"experiment: [{self.n}/{self.count}] {what}; {el:.0f} s elapsed, ETA {eta:.0f} s",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def run_experiment(
-    sweep: str,
-    values: list[str],
-    out: str | Path,
-    scenario: str = "paper-gmm",
-    methods: tuple[str, ...] = METHODS,
-    overrides: tuple[str, ...] = (),
-    runs: int = 100,
+    name: str,
+    schedule: str,
+    out: str | Path | None = None,
+    workers: int = 1,
+    methods: list[str] | None = None,
+    csv: str | None = None,
     progress: bool = True,
-) -> list[dict[str, Any]]:
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    bad = [m for m in methods if m not in METHODS]
-    if bad:
-        raise ConfigError("--methods", bad, "allowed: " + ", ".join(METHODS))
-    rows: list[dict[str, Any]] = []
-    points = sweep_points(sweep, values, scenario)
-    t0 = time.perf_counter()
-    for i, point in enumerate(points):
-        for method in methods:
-            folder = out / f"{sweep}-{point.label}" / method
-            done = folder / "eval.json"
-            s = sc.load(point.scenario, [*overrides, *point.overrides, f"method={method}"])
-            if done.is_file():
-                result = json.loads(done.read_text())
-            else:
-                policies = None
-                if method in LEARNERS:
-                    train(s, folder, progress=progress, command=f"skycell experiment {sweep}")
-                    ck = load_checkpoint(
-                        folder / "checkpoint", world_model=s.world.model_fingerprint()
-                    )
-                    policies = ck.policies(s.agent)
-                result = evaluate(s, policies, runs=runs, progress=progress)
-                folder.mkdir(parents=True, exist_ok=True)
-                done.write_text(json.dumps(result, indent=1) + "\n")
-            row = {"sweep": sweep, "point": point.label, "method": method}
-            for key, _ in METRICS:
-                row[key] = result[key]
-                row[f"{key}_ci95"] = result.get(f"{key}_ci95", 0.0)
-            rows.append(row)
-            if progress:
-                el = time.perf_counter() - t0
-                print(
-                    f"experiment: {sweep}={point.label} {method}: EE "
-                    f"{row['energy_efficiency_bits_per_joule']:,.0f} bit/J, coverage "
-                    f"{row['coverage_pct']:.2f} % ({i + 1}/{len(points)} points, {el:.0f} s)",
-                    flush=True,
-                )
-    normalise(rows)
-    write_csv(out / "results.csv", rows)
-    plot(rows, out, sweep)
-    return rows
+) -> dict[str, Any]:
+    """Run every cell not yet done (in `workers` processes), then write the tables, figures
+    and report from all of them. Returns counts and paths."""
+    if not isinstance(workers, int) or workers < 1:
+        raise ConfigError("--workers", workers, "must be a whole number >= 1 (processes)")
+    exp = spec.load_experiment(name)
+    if schedule not in spec.SCHEDULES:
+        raise ConfigError("--schedule", schedule, "allowed: " + ", ".join(spec.SCHEDULES))
+    all_cells = spec.cells(exp, schedule, methods, csv)
+    out = Path(out) if out is not None else Path("results") / f"{exp.name}-{schedule}"
+    commit = git_commit()
+    prepare_out(out, exp, schedule, commit)
+    for cell in all_cells:
+        check_cell_folder(out, cell)
+    todo = [c for c in all_cells if not (out / c.folder / "eval.json").is_file()]
+    todo.sort(key=lambda c: -c.cost())
+    if progress:
+        done = len(all_cells) - len(todo)
+        state = "nothing to compute" if not todo else f"{len(todo)} to run"
+        print(
+            f"experiment {exp.name} ({schedule}): {len(all_cells)} cells, {done} done, {state}"
+            + (f", {min(workers, len(todo))} worker(s)" if todo else "")
+            + f"; in {out}",
+            file=sys.stderr,
+            flush=True,
+        )
+    bar = Progress(todo, progress)
+    tasks = [(c.recipe(), str(out), commit) for c in todo]
+    try:
+        if workers == 1 or len(todo) <= 1:
+            for cell, task in zip(todo, tasks, strict=True):
+                bar.cell_done(cell, _run_task(task))
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            by_key = {c.folder: c for c in todo}
+            with ctx.Pool(min(workers, len(todo)), initializer=_init_worker) as pool:
+                for result in pool.imap_unordered(_run_task, tasks):
+                    cell = by_key[spec.Cell(**result["cell"]).folder]
+                    bar.cell_done(cell, result)
+    finally:
+        bar.close()
+    results = [json.loads((out / c.folder / "eval.json").read_text()) for c in all_cells]
+    paths = write_outputs(exp, exp.schedule(schedule), out, all_cells, results)
+    return {"cells": len(all_cells), "computed": len(todo), "out": str(out), **paths}
 
 
-def normalise(rows: list[dict[str, Any]]) -> None:
-    """EE relative to CMAD-DDQN's mean at the same point (the paper's Fig. 5a, 7a)."""
-    ref = {r["point"]: r["energy_efficiency_bits_per_joule"] for r in rows if r["method"] == "cmad"}
-    for r in rows:
-        base = ref.get(r["point"])
-        r["ee_normalised"] = r["energy_efficiency_bits_per_joule"] / base if base else float("nan")
-
-
-def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
-    with path.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-
-
-def plot(rows: list[dict[str, Any]], out: Path, sweep: str) -> list[Path]:
-    """Grouped bars (one group per point, one bar per method, 95% CI whiskers)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    points = list(dict.fromkeys(r["point"] for r in rows))
-    methods = list(dict.fromkeys(r["method"] for r in rows))
-    x = np.arange(len(points))
-    width = 0.8 / max(len(methods), 1)
-    xlabel = "number of UAVs" if sweep == "uavs" else "user mobility model"
-    paths = []
-    panels = [("ee_normalised", "EE normalised to CMAD-DDQN"), *METRICS]
-    for key, label in panels:
-        fig, ax = plt.subplots(figsize=(7, 4), constrained_layout=True)
-        for k, m in enumerate(methods):
-            vals = [next(r for r in rows if r["point"] == p and r["method"] == m) for p in points]
-            y = [v[key] for v in vals]
-            err = [v.get(f"{key}_ci95", 0.0) for v in vals]
-            ax.bar(
-                x + (k - (len(methods) - 1) / 2) * width,
-                y,
-                width,
-                yerr=err,
-                capsize=2,
-                label=LABEL.get(m, m),
-            )
-        ax.set_xticks(x, points)
-        ax.set_xlabel(xlabel)
-        ax.set_ylabel(label)
-        ax.grid(axis="y", alpha=0.3)
-        ax.legend(fontsize=8)
-        path = out / f"{sweep}-{key}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
-    return paths
+def write_outputs(
+    exp: spec.Experiment,
+    sched: spec.Schedule,
+    out: Path,
+    cells: list[spec.Cell],
+    results: list[dict[str, Any]],
+) -> dict[str, str]:
+    """cells.csv, then everything else from it read back: summary.csv, figures, report.md
+    (tools/experiment_report.py, tools/experiment_claims.py)."""
+    cells_csv = out / "cells.csv"
+    report.write_csv(cells_csv, report.tidy_rows(exp, cells, results))
+    rows = report.read_csv(cells_csv, tuple(a.name for a in exp.axes))
+    agg = report.aggregate(rows, [a.name for a in exp.axes])
+    summary_csv = out / "summary.csv"
+    report.write_csv(summary_csv, agg)
+    figures = report.plot_figures(exp, agg, out)
+    if "curves" in exp.figures:
+        figures += report.plot_curves(exp, out, cells)
+    report_md = out / "report.md"
+    learning = {p: report.curves(out, cells, p) for p in dict.fromkeys(c.point for c in cells)}
+    report_md.write_text(report_markdown(exp, sched, rows, agg, learning, figures, out))
+    return {
+        "cells_csv": str(cells_csv),
+        "summary_csv": str(summary_csv),
+        "report": str(report_md),
+        "figures": [str(p) for p in figures],
+    }
 
 
 def register(sub) -> None:
     p = sub.add_parser(
         "experiment",
-        help="the paper's comparison figures: train and evaluate every method over a sweep",
+        help="the paper's comparisons (experiments/*.toml): train, evaluate, plot, report",
     )
-    p.add_argument("--sweep", choices=["uavs", "mobility"], default="uavs")
-    p.add_argument(
-        "--values",
-        default=None,
-        help="comma-separated points (default: 2,4,6,8,10,12 or static,rw,rwp,gmm)",
-    )
-    p.add_argument("--methods", default=",".join(METHODS))
-    p.add_argument("--scenario", default="paper-gmm", help="for the uavs sweep")
-    p.add_argument("--episodes", type=int, default=20, help="training episodes per point")
-    p.add_argument("--steps", type=int, default=200, help="steps per episode")
-    p.add_argument("--runs", type=int, default=100, help="evaluation runs per point")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--out", default="runs/experiment")
+    p.add_argument("name", metavar="NAME", help="one of: " + ", ".join(spec.available()))
+    p.add_argument("--schedule", default="smoke", help="smoke, cpu or paper (default: smoke)")
+    p.add_argument("--workers", type=int, default=1, help="cells run in parallel processes")
+    p.add_argument("--out", default=None, help="default: results/NAME-SCHEDULE")
+    p.add_argument("--methods", default=None, help="a comma-separated subset of the file's")
+    p.add_argument("--csv", default=None, metavar="PATH", help="user positions (dublin)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd)
 
 
 def _cmd(args) -> int:
-    default = "2,4,6,8,10,12" if args.sweep == "uavs" else "static,rw,rwp,gmm"
-    values = [v.strip() for v in (args.values or default).split(",") if v.strip()]
-    overrides = [f"episodes={args.episodes}", f"steps={args.steps}", *args.overrides]
-    rows = run_experiment(
-        args.sweep,
-        values,
-        args.out,
-        scenario=args.scenario,
-        methods=tuple(m.strip() for m in args.methods.split(",")),
-        overrides=tuple(overrides),
-        runs=args.runs,
+    methods = [m.strip() for m in args.methods.split(",")] if args.methods else None
+    res = run_experiment(
+        args.name,
+        args.schedule,
+        out=args.out,
+        workers=args.workers,
+        methods=methods,
+        csv=args.csv,
         progress=not args.quiet,
     )
-    print(f"experiment: {len(rows)} rows in {args.out}/results.csv, figures in {args.out}/")
+    print(
+        f"experiment: {res['cells']} cells ({res['computed']} computed now); "
+        f"{res['cells_csv']}, {res['summary_csv']}, {res['report']} and the figures in {res['out']}"
+    )
     return 0
