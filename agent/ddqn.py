@@ -34,6 +34,7 @@ from torch import nn
 
 from skycell.agent.config import DDQNConfig
 from skycell.agent.replay import ReplayBuffer
+from skycell.protocol.config import ConfigError
 
 
 def seed_streams(seed: int, agent_id: int, n: int) -> list[int]:
@@ -41,6 +42,17 @@ def seed_streams(seed: int, agent_id: int, n: int) -> list[int]:
     seed, so the agent id is mixed in: agents of one run never share a stream."""
     ss = np.random.SeedSequence([int(seed) & 0xFFFFFFFFFFFFFFFF, int(agent_id)])
     return [int(s) for s in ss.generate_state(n, dtype=np.uint64) >> np.uint64(1)]
+
+
+def torch_device(name: str, field: str) -> torch.device:
+    """The learners' torch device; a CUDA one only where this torch has a GPU to run it on
+    (else a ConfigError naming the field, not torch's assertion deep in `.to()`)."""
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(
+            field, name, f"no CUDA device here (torch {torch.__version__}); allowed: 'cpu'"
+        )
+    return dev
 
 
 def init_linear_(layer: nn.Linear, gen: torch.Generator) -> None:
@@ -107,7 +119,7 @@ class DDQN:
         self.state_size = state_size
         self.n_actions = n_actions
         torch.set_num_threads(cfg.torch_threads)
-        self.device = torch.device(cfg.device)
+        self.device = torch_device(cfg.device, "ddqn.device")
         s_torch, s_replay, s_explore = seed_streams(seed, agent_id, 3)
         self.torch_gen = torch.Generator().manual_seed(s_torch)
         self.q = QNetwork(state_size, n_actions, cfg.hidden, self.torch_gen).to(self.device)

@@ -32,7 +32,7 @@ import torch
 from torch import nn
 
 from skycell.agent.config import MADDPGConfig
-from skycell.agent.ddqn import linear_schedule, mlp, seed_streams
+from skycell.agent.ddqn import linear_schedule, mlp, seed_streams, torch_device
 from skycell.agent.replay import ReplayBuffer
 
 ACTION_FEATURES = 3  # cos heading, sin heading, distance / max_distance
@@ -74,7 +74,7 @@ class MADDPG:
         self.n_agents = n_agents
         self.agent_id = agent_id
         torch.set_num_threads(cfg.torch_threads)
-        self.device = torch.device(cfg.device)
+        self.device = torch_device(cfg.device, "maddpg.device")
         s_torch, s_replay, s_noise = seed_streams(seed, agent_id, 3)
         self.torch_gen = torch.Generator().manual_seed(s_torch)
         self.critic_in = n_agents * (obs_size + ACTION_FEATURES)

@@ -16,6 +16,7 @@ from skycell.agent.ddqn import DDQN
 from skycell.agent.grouped import DdqnGroup
 from skycell.agent.maddpg import u_to_heading_distance
 from skycell.agent.methods import make_policy
+from skycell.protocol.config import ConfigError
 from skycell.tools import scenario as sc
 from skycell.tools.local_swarm import build_policies, run_local
 from skycell.tools.train import train
@@ -121,7 +122,7 @@ def _feed(ref, grp, group, steps, skip, seed=0):
             idle_checked += 1
         for j in range(U):
             if due[j]:
-                assert losses[j] == pytest.approx(ref[j].last_loss, rel=1e-5)
+                assert losses[j] == pytest.approx(ref[j].last_loss, rel=1e-4)
     return idle_checked
 
 
@@ -320,3 +321,23 @@ def test_a_policy_acting_in_two_phases_acts_as_in_one():
     for p, _ in pairs:
         with pytest.raises(RuntimeError, match="without prepare"):
             p.act_prepared(obs=None)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a GPU")
+def test_a_cuda_device_without_a_gpu_is_refused_naming_the_field():
+    with pytest.raises(ConfigError, match=r"ddqn\.device = 'cuda': no CUDA device"):
+        DDQN(23, 7, cfg(device="cuda"), seed=0)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+def test_grouped_training_on_a_gpu_equals_the_cpu_loop():
+    """`--device cuda` runs the same grouped code; it agrees with the CPU per-agent loop to
+    float rounding (GPU kernels sum in another order)."""
+    ref = [DDQN(23, 7, cfg(), seed=4, agent_id=j) for j in range(U)]
+    gpu = [DDQN(23, 7, cfg(device="cuda"), seed=4, agent_id=j) for j in range(U)]
+    group = DdqnGroup(gpu)
+    _feed(ref, gpu, group, 30, skip=(1, range(18, 22)))
+    for a, b in zip(ref, gpu, strict=True):
+        assert a.grad_steps == b.grad_steps
+        for x, y in zip(a.q.parameters(), b.q.parameters(), strict=True):
+            torch.testing.assert_close(x.detach(), y.detach().cpu(), rtol=1e-4, atol=1e-6)
