@@ -37,10 +37,17 @@ from typing import Any
 from skycell.protocol import keys as K
 from skycell.protocol.codec import encode
 from skycell.protocol.config import ConfigError, from_mapping
-from skycell.protocol.errors import RejectLog
+from skycell.protocol.errors import ProtocolError, RejectLog
 from skycell.protocol.messages import End, Join, Leave, Welcome
 from skycell.protocol.process import fast_exit, set_title
 from skycell.protocol.reports import REPORT_EVERY_S, REPORT_EVERY_STEPS, encode_report
+from skycell.protocol.security import (
+    CredentialError,
+    check_endpoints,
+    default_endpoint,
+    from_args,
+    session_security,
+)
 from skycell.protocol.swarm import SwarmConfig
 from skycell.protocol.zenoh_bus import ZenohBus, zenoh_config
 
@@ -55,8 +62,13 @@ class AgentProcess:
     """One agent's membership and steps on an open `ZenohBus`; `args` carries the
     `skycell agent` flags (tools/processes.py)."""
 
-    def __init__(self, bus: ZenohBus, args: argparse.Namespace):
+    def __init__(self, bus: ZenohBus, args: argparse.Namespace, secure_id: int | None = None):
         self.bus = bus
+        # secure swarm (protocol/security.py): the id is the certificate's, joins go on its own
+        # key, telemetry keys name the sender too
+        self.secure_id = secure_id
+        self.join_key = K.Keys(args.prefix).join()  # secure: its own, set in `join`
+        self.tel_out: dict[str, str] = {}  # telemetry key -> the key it goes on (secure)
         self.args = args
         self.prefix = args.prefix
         self.keys = K.Keys(self.prefix)
@@ -103,10 +115,18 @@ class AgentProcess:
         b, k = self.bus, self.keys
         b.watch_liveliness(k.hub_live(), self.on_hub_live)
         b.watch_liveliness(k.all_live(), self.on_peer_live)
-        b.subscribe_sample(k.welcome(self.zid), self.on_welcome)
+        mine = self.zid if self.secure_id is None else str(self.secure_id)
+        b.subscribe_sample(k.welcome(mine), self.on_welcome)
         wanted = self.args.want_id
         id_file = Path(self.args.id_file) if self.args.id_file else None
-        if wanted < 0 and id_file is not None and id_file.is_file():
+        if self.secure_id is not None:
+            if wanted >= 0 and wanted != self.secure_id:
+                raise ConfigError(
+                    "--want-id", wanted, f"the certificate is agent-{self.secure_id}'s: that id"
+                )
+            wanted = self.secure_id
+            self.join_key = k.join_as(wanted)
+        elif wanted < 0 and id_file is not None and id_file.is_file():
             try:
                 wanted = int(id_file.read_text().strip())
             except ValueError:
@@ -120,7 +140,7 @@ class AgentProcess:
             if now > t_end:
                 raise TimeoutError(f"no Welcome from the hub within {self.args.join_timeout} s")
             if now >= next_join:
-                b.publish(k.join(), msg, attachment=self.att)
+                b.publish(self.join_key, msg, attachment=self.att)
                 next_join = now + JOIN_EVERY_S
             b.pump(0.05)
         if id_file is not None:
@@ -160,7 +180,13 @@ class AgentProcess:
         self.tel_deadline = swarm.telemetry_deadline_s
         b, k = self.bus, self.keys
         b.subscribe_sample(k.obs(j), self.on_obs)
-        b.subscribe_sample(k.telemetry(j), self.on_tel)
+        if self.secure_id is None:
+            b.subscribe_sample(k.telemetry(j), self.on_tel)
+        else:
+            # the key's sender is vouched for by the access control; the payload must agree
+            self.tel_out = {k.telemetry(i): k.telemetry_from(i, j) for i in range(n) if i != j}
+            self.tel_senders = {k.telemetry_from(j, i): i for i in range(n) if i != j}
+            b.subscribe_sample(k.telemetry_for(j), self.on_tel_secure)
         b.subscribe_sample(k.end(), self.on_end)
         b.publisher(self.action_key)
         if policy.sends != "none":
@@ -171,16 +197,16 @@ class AgentProcess:
     def _wait_mesh(self, j: int, n: int) -> None:
         """Until every other agent's telemetry subscriber is known to this session (after
         MESH_WAIT_S: every alive one's), so the first telemetry of step 0 is not lost."""
-        b, k = self.bus, self.keys
+        b = self.bus
         others = [i for i in range(n) if i != j]
         for i in others:
-            b.publisher(k.telemetry(i))
+            b.publisher(self.tel_key(i))
         t0 = time.monotonic()
         t_end = t0 + self.args.join_timeout
         while True:
             self._check_stop()
             b.pump(0.01)
-            missing = [i for i in others if not b.matching(k.telemetry(i))]
+            missing = [i for i in others if not b.matching(self.tel_key(i))]
             if not missing:
                 return
             now = time.monotonic()
@@ -205,8 +231,8 @@ class AgentProcess:
             ):
                 self.report_rows((obs.episode, obs.step))
             self.bus.publish(key, payload, attachment=self.att)
-        else:
-            self.bus.publish(key, payload)
+        else:  # telemetry: on the key naming this agent as its sender, in a secure swarm
+            self.bus.publish(self.tel_out.get(key, key), payload)
 
     def report_rows(self, through: tuple[int, int]) -> None:
         """A batch of telemetry rows for the hub's recording, all of them through step
@@ -247,6 +273,30 @@ class AgentProcess:
             t2 = time.perf_counter()
             self.timing["compute_s"] += t2 - t
             self.timing["telemetry_wait_s"] += t - self.t_obs
+
+    def on_tel_secure(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        sender = self.tel_senders.get(key)
+        if sender is None:  # not a sender of this swarm (a wildcard subscription)
+            self.rejects.reject(
+                ProtocolError(
+                    "Telemetry", "key", "no sender of this swarm", reason="unexpected", value=key
+                )
+            )
+            return
+        m = self.machine
+        was_busy = m.busy
+        t = time.perf_counter()
+        m.on_telemetry(payload, sender)
+        if was_busy and not m.busy:
+            t2 = time.perf_counter()
+            self.timing["compute_s"] += t2 - t
+            self.timing["telemetry_wait_s"] += t - self.t_obs
+
+    def tel_key(self, i: int) -> str:
+        """The key this agent puts its telemetry for agent i on."""
+        if self.secure_id is None:
+            return self.keys.telemetry(i)
+        return self.keys.telemetry_from(i, self.secure_id)
 
     def on_end(self, key: str, payload: bytes, attachment: bytes | None) -> None:
         if self.rejects.safe_decode(payload, expect=End, source=key) is not None:
@@ -320,20 +370,31 @@ def run_agent(args: argparse.Namespace) -> int:
         level=logging.DEBUG if args.verbose else logging.WARNING,
         format="%(asctime)s agent %(levelname)s %(message)s",
     )
+    creds = from_args(args)
+    secure = creds is not None
     listen = args.listen
     if listen is None:
-        listen = ["tcp/127.0.0.1:0"] if args.mode == "peer" else []
+        listen = [default_endpoint("tcp/127.0.0.1:0", secure)] if args.mode == "peer" else []
     listen = [e for e in listen if e != "none"]
-    connect = args.connect if args.connect is not None else ["tcp/127.0.0.1:7447"]
+    connect = args.connect or [default_endpoint("tcp/127.0.0.1:7447", secure)]
+    check_endpoints(listen, secure, "--listen")
+    check_endpoints(connect, secure, "--connect")
+    sec, secure_id = None, None
+    if creds is not None:
+        secure_id = creds.agent_id
+        if secure_id is None:
+            raise CredentialError("--cert", str(creds.cert), "the hub's; an agent needs agent-J's")
+        sec = session_security(creds, K.Keys(args.prefix), creds.agents, args.mode == "client")
     cfg = zenoh_config(
         args.mode,
         listen=listen,
         connect=connect,
         lease_s=args.lease_s,
         connect_timeout_ms=-1 if args.mode == "client" else None,
+        security=sec,
     )
     bus = ZenohBus.open(cfg, retry_s=args.join_timeout if args.mode == "client" else 0.0)
-    agent = AgentProcess(bus, args)
+    agent = AgentProcess(bus, args, secure_id)
 
     def on_signal(signum: int, _frame: Any) -> None:
         agent.stop_reason = signal.Signals(signum).name
@@ -354,7 +415,7 @@ def run_agent(args: argparse.Namespace) -> int:
         if agent.machine is not None and str(exc) != "hub gone":
             agent.report()
             bus.publish(
-                agent.keys.join(),
+                agent.join_key,
                 encode(Leave(agent=agent.machine.agent_id, session=agent.zid)),
                 attachment=agent.att,
             )

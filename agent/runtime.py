@@ -109,9 +109,22 @@ class AgentMachine:
         if not self.waiting:
             self._finish()
 
-    def on_telemetry(self, payload: bytes) -> None:
+    def on_telemetry(self, payload: bytes, sender: int | None = None) -> None:
+        """`sender`: who the transport vouches sent it (a secure swarm's key, which only the
+        sender's certificate may put on; protocol/security.py); the payload must agree."""
         tel = self.rejects.safe_decode(payload, expect=Telemetry, known_agents=self.known)
         if tel is None:
+            return
+        if sender is not None and tel.sender != sender:
+            self.rejects.reject(
+                ProtocolError(
+                    "Telemetry",
+                    "sender",
+                    f"{tel.sender} in a message from agent {sender}",
+                    reason="impostor",
+                    value=tel.sender,
+                )
+            )
             return
         obs = self.obs
         here = (tel.episode, tel.step)

@@ -42,6 +42,14 @@ from skycell.protocol.messages import End, Join, Leave, Welcome
 from skycell.protocol.methods import canonical, sends
 from skycell.protocol.process import fast_exit, set_title
 from skycell.protocol.reports import TelemetryTally, decode_report
+from skycell.protocol.security import (
+    CredentialError,
+    check_endpoints,
+    default_endpoint,
+    from_args,
+    security_bytes,
+    session_security,
+)
 from skycell.protocol.swarm import SwarmConfig
 from skycell.protocol.zenoh_bus import ZenohBus, zenoh_config
 
@@ -83,6 +91,7 @@ class HubProcess:
         progress: bool = False,
         parent_pid: int | None = None,
         pace_s: float = 0.0,
+        secure: bool = False,
     ):
         from skycell.hub.coordinator import Coordinator
         from skycell.hub.world import World
@@ -105,6 +114,9 @@ class HubProcess:
         self.want_trajectory = trajectory
         self.episode_starts: list[float] = []
         self.pace_s = pace_s
+        # secure (protocol/security.py): every agent joins on its own key, which only its
+        # certificate may put on, and gets the id its certificate names
+        self.secure = secure
         self.trajectory: list[tuple[int, int, list]] = []
         self.bound: dict[int, str] = {}  # agent id -> Zenoh session id that joined with it
         self.live: set[int] = set()  # ids whose liveliness token is alive
@@ -169,7 +181,7 @@ class HubProcess:
 
     def setup(self) -> None:
         b, k = self.bus, self.keys
-        b.subscribe_sample(k.join(), self.on_join)
+        b.subscribe_sample(k.all_joins() if self.secure else k.join(), self.on_join)
         b.subscribe_sample(k.all_actions(), self.on_action)
         b.subscribe_sample(k.all_reports(), self.on_report)
         b.watch_liveliness(k.all_live(), self.on_live)
@@ -184,6 +196,12 @@ class HubProcess:
         if msg is None:
             return
         sender = attachment.decode("ascii", "replace") if attachment else None
+        if self.secure:  # the key is the certificate's id (access control); so must the payload
+            j_key = self.keys.agent_of(key, "j")
+            claimed = msg.agent if isinstance(msg, Leave) else msg.wanted
+            if j_key is None or claimed != j_key:
+                self._impostor("Leave" if isinstance(msg, Leave) else "Join", claimed, sender)
+                return
         if isinstance(msg, Leave):
             if self.bound.get(msg.agent) != sender or msg.session != sender:
                 self._impostor("Leave", msg.agent, sender)
@@ -200,7 +218,7 @@ class HubProcess:
             return
         old = self._welcomed.get(msg.session)
         if old is not None:  # a repeated Join: the same answer again
-            self.bus.publish(self.keys.welcome(msg.session), encode(old))
+            self.bus.publish(self._welcome_key(old), encode(old))
             return
         j = self._assign(msg)
         if j is None:
@@ -223,13 +241,20 @@ class HubProcess:
         )
         self._welcomed[msg.session] = w
         self._event("join", agent=j, session=msg.session, rejoin=previous is not None)
-        self.bus.publish(self.keys.welcome(msg.session), encode(w))
+        self.bus.publish(self._welcome_key(w), encode(w))
+
+    def _welcome_key(self, w: Welcome) -> str:
+        """The joiner's Welcome key: its session's, or in a secure swarm its id's (which only
+        its certificate may subscribe to)."""
+        return self.keys.welcome(str(w.agent) if self.secure else w.session)
 
     def _assign(self, msg: Join) -> int | None:
         """The wanted id if it is free or its holder is gone, else the lowest free id."""
         w = msg.wanted
         if 0 <= w < self.n and (w not in self.bound or w not in self.live):
             return w
+        if self.secure:  # a certificate's id or none
+            return None
         for j in range(self.n):
             if j not in self.bound:
                 return j
@@ -461,12 +486,27 @@ class HubProcess:
             ],
             agent_timing_s=agent_timing,
             hub_pid=os.getpid(),
+            **self._security_figures(ledger),
             overhead_links=[
                 [s, r, c["messages"], c["payload_bits"], c["wire_bits"]]
                 for (s, r), c in ledger.per_link().items()
             ],
         )
         return out
+
+    def _security_figures(self, ledger: Any) -> dict[str, Any]:
+        """What security added to the telemetry on the wire, apart from the payload and Zenoh's
+        framing (the `overhead_*` figures, which are the same with security on or off): per
+        message the TLS record and the key's sender suffix (protocol/security.py)."""
+        msgs = bits = 0
+        for (s, _r), c in ledger.per_link().items():
+            msgs += c["messages"]
+            bits += 8 * c["messages"] * security_bytes(s, self.secure)
+        return {
+            "security": "mtls+acl" if self.secure else "off",
+            "overhead_security_bits": bits,
+            "security_bytes_per_message": bits / 8 / msgs if msgs else 0.0,
+        }
 
     def finish(self, reason: str = "done") -> None:
         self._send(self.keys.end(), encode(End(reason=reason)))
@@ -494,8 +534,21 @@ def run_hub(
         level=logging.INFO if args.verbose else logging.WARNING,
         format="%(asctime)s hub %(levelname)s %(message)s",
     )
-    listen = args.listen if args.listen is not None else ["tcp/127.0.0.1:7447"]
-    cfg = zenoh_config(args.mode, listen=listen, connect=args.connect or [], lease_s=swarm.lease_s)
+    creds = from_args(args)
+    secure = creds is not None
+    listen = args.listen or [default_endpoint("tcp/127.0.0.1:7447", secure)]
+    connect = args.connect or []
+    check_endpoints(listen, secure, "--listen")
+    check_endpoints(connect, secure, "--connect")
+    sec = None
+    if creds is not None:
+        if creds.agent_id is not None:
+            raise CredentialError("--cert", str(creds.cert), f"{creds.name}'s; the hub needs hub's")
+        router = args.mode == "router"
+        sec = session_security(creds, K.Keys(swarm.key_prefix), world.uavs.count, router)
+    cfg = zenoh_config(
+        args.mode, listen=listen, connect=connect, lease_s=swarm.lease_s, security=sec
+    )
     bus = ZenohBus.open(cfg)
     recorder = None
     hub: HubProcess | None = None
@@ -522,6 +575,7 @@ def run_hub(
             progress=args.progress,
             parent_pid=os.getppid() if args.exit_with_parent else None,
             pace_s=args.pace,
+            secure=secure,
         )
         hub.setup()
         if args.ready_file:

@@ -8,8 +8,13 @@ agents, tests and the byte accounting agreeing on the exact strings.
     hub -> agent j       observation   {prefix}/o/{j}
     agent j -> hub       action        {prefix}/a/{j}
     any -> agent k       telemetry     {prefix}/t/{k}   (the sender is inside the payload)
+    agent j -> agent k   telemetry     {prefix}/t/{k}/{j}  (secure swarms: the key names the
+                                                         sender too, so access control binds
+                                                         it to agent-j's certificate)
     agent -> hub         join          {prefix}/j
-    hub -> joiner        welcome       {prefix}/w/{session}
+    agent j -> hub       join, leave   {prefix}/j/{j}   (secure swarms: the id is the
+                                                         certificate's; protocol/security.py)
+    hub -> joiner        welcome       {prefix}/w/{session}  (secure swarms: {prefix}/w/{j})
     hub -> all           end           {prefix}/e
     agent j              liveliness    {prefix}/l/{j}
     the hub              liveliness    {prefix}/h       (agents leave when it is gone)
@@ -65,8 +70,31 @@ class Keys:
     def telemetry(self, k: int) -> str:
         return f"{self.prefix}/t/{_check_id(k)}"
 
+    def telemetry_from(self, k: int, j: int) -> str:
+        """Telemetry for k from j (secure swarms: the sender is in the key as well)."""
+        return f"{self.prefix}/t/{_check_id(k)}/{_check_id(j)}"
+
+    def telemetry_for(self, k: int) -> str:
+        """What agent k subscribes to in a secure swarm: its telemetry from every sender."""
+        return f"{self.prefix}/t/{_check_id(k)}/*"
+
+    def sender_of(self, key: str, k: int) -> int | None:
+        """j in a key `telemetry_from(k, j)`, else None."""
+        head = f"{self.prefix}/t/{k}/"
+        if not key.startswith(head):
+            return None
+        return _parse_id(key[len(head) :])
+
     def join(self) -> str:
         return f"{self.prefix}/j"
+
+    def join_as(self, j: int) -> str:
+        """Agent j's join and leave key in a secure swarm (only agent-j's certificate may
+        put on it)."""
+        return f"{self.prefix}/j/{_check_id(j)}"
+
+    def all_joins(self) -> str:
+        return f"{self.prefix}/j/*"
 
     def welcome(self, session: str) -> str:
         return f"{self.prefix}/w/{check_session(session)}"
@@ -101,17 +129,21 @@ class Keys:
         return f"{self.prefix}/x/**"
 
     def agent_of(self, key: str, channel: str) -> int | None:
-        """The agent id in a per-agent key of `channel` ("o", "a", "t", "l", "x"), or None.
+        """The agent id in a per-agent key of `channel` ("o", "a", "t", "l", "x", "j"), or
+        None.
 
         Receivers cross-check it against the id inside the payload, so one agent cannot speak
         on another's key unnoticed."""
         head = f"{self.prefix}/{channel}/"
         if not key.startswith(head):
             return None
-        tail = key[len(head) :]
-        if not tail.isdigit() or not tail.isascii() or (len(tail) > 1 and tail[0] == "0"):
-            return None
-        return int(tail)
+        return _parse_id(key[len(head) :])
+
+
+def _parse_id(tail: str) -> int | None:
+    if not tail.isdigit() or not tail.isascii() or (len(tail) > 1 and tail[0] == "0"):
+        return None
+    return int(tail)
 
 
 DEFAULT_KEYS = Keys()

@@ -15,6 +15,9 @@ agent-to-agent link is its own TCP connection (which is what lets a test hold th
 accounting against the kernel's counters). Client mode against a router-mode hub is the compose
 topology.
 
+A secure swarm (the default of `skycell up`) adds mutual TLS and access control to the same
+configuration (protocol/security.py); nothing else here changes.
+
 Publishers are declared once per key with ``express=True`` (no batching: one put, one frame, as
 the wire-byte model assumes) and the default encoding (a custom encoding string would cost its
 length on every put).
@@ -48,9 +51,14 @@ def zenoh_config(
     *,
     connect_timeout_ms: int | None = None,
     gossip: bool = True,
+    security: dict[str, Any] | None = None,
 ) -> zenoh.Config:
     """An explicit session configuration: no multicast scouting, the endpoints given, the
-    transport lease from the swarm's `lease_s` (Zenoh's keep-alive is a quarter of it)."""
+    transport lease from the swarm's `lease_s` (Zenoh's keep-alive is a quarter of it).
+
+    `security` (protocol/security.session_security) adds mutual TLS
+    (`transport/link/tls`) and the access control rules (`access_control`); the endpoints
+    are then tls/ ones."""
     if mode not in ("peer", "client", "router"):
         raise ValueError(f"zenoh mode must be peer, client or router, got {mode!r}")
     cfg = zenoh.Config()
@@ -64,6 +72,9 @@ def zenoh_config(
     if connect_timeout_ms is not None:
         cfg.insert_json5("connect/timeout_ms", str(int(connect_timeout_ms)))
     cfg.insert_json5("transport/link/tx/lease", str(max(100, int(round(lease_s * 1000)))))
+    if security is not None:
+        cfg.insert_json5("transport/link/tls", json.dumps(security["tls"]))
+        cfg.insert_json5("access_control", json.dumps(security["access_control"]))
     return cfg
 
 

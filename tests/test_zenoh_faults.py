@@ -2,7 +2,8 @@
 within one lease, its UAV hovers, the run completes) and restarted (it gets its id back), an
 agent frozen with SIGSTOP (missed deadlines, not a stuck run), bytes that do not decode
 (counted and dropped), a session claiming another agent's id (rejected and counted), and a
-dead hub (the agents leave on their own)."""
+dead hub (the agents leave on their own). The first runs without credentials, so that a
+foreign session can reach it; the second with (the default)."""
 
 from __future__ import annotations
 
@@ -74,7 +75,10 @@ def _events(out: dict, kind: str, agent: int | None = None) -> list[dict]:
 def test_kill_restart_freeze_garbage_impostor(tmp_path):
     n, steps, lease = 4, 260, 1.0
     s = scenario("cmad", n, steps)
-    with Swarm(s, workdir=tmp_path, hub_args=["--pace", "0.02"]) as sw:
+    # without credentials (--insecure): the foreign session must get in for the garbage and
+    # impostor parts, which test the checks that hold even then; what credentials add is
+    # tests/test_zenoh_security.py
+    with Swarm(s, workdir=tmp_path, hub_args=["--pace", "0.02"], secure=False) as sw:
         sw.start()
         spy = Spy(sw.endpoint)
         try:

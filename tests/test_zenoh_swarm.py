@@ -166,16 +166,19 @@ def _wait_file(p: Path, timeout: float = 60.0) -> None:
         time.sleep(0.01)
 
 
-def test_wire_bytes_match_kernel_tcp_counters(tmp_path):
+@pytest.mark.parametrize("secure", [False, True], ids=["insecure", "secure"])
+def test_wire_bytes_match_kernel_tcp_counters(tmp_path, secure):
     """Each agent-to-agent pair has its own TCP connection (peer mode), and between the
     hub's barrier before step 0 and the one after the last step those connections carry
     telemetry only (observations, actions and reports use the agent-hub connections). So the
     kernel's bytes_sent summed over them is the telemetry on the wire, against which the
-    agents' ledgers (payload + key + 7 per put) must hold within 5 %."""
+    agents' ledgers (payload + key + 7 per put) plus, in a secure swarm, the security bytes
+    (a TLS record and the key's sender suffix per put: protocol/security.py) must hold
+    within 5 %."""
     s = scenario("cmad", 4, 40, ["swarm.lease_s=10.0"])  # keep-alives every 2.5 s
     bar = tmp_path / "barrier"
     bar.mkdir()
-    with Swarm(s, workdir=tmp_path, hub_args=["--barrier", str(bar)]) as sw:
+    with Swarm(s, workdir=tmp_path, hub_args=["--barrier", str(bar)], secure=secure) as sw:
         sw.start()
         _wait_file(bar / "ready")
         pids = {a.pid for a in sw.agents}
@@ -188,8 +191,10 @@ def test_wire_bytes_match_kernel_tcp_counters(tmp_path):
     assert before, "no agent-to-agent TCP connection found"
     assert set(after) == set(before), "connections changed during the run"
     kernel = sum(after[k] - before[k] for k in before)
-    modelled = out["overhead_wire_bits"] // 8
+    modelled = (out["overhead_wire_bits"] + out["overhead_security_bits"]) // 8
     assert out["missed_telemetry"] == 0 and modelled > 0
+    # TLS record 22 + len("/j") + 1 framing byte; exactly what the kernel says (+0.00 %)
+    assert (out["security_bytes_per_message"] == 25.0) == secure
     assert abs(kernel - modelled) <= 0.05 * modelled, (kernel, modelled)
     print(
         f"wire bytes: kernel {kernel}, modelled {modelled} ({(kernel - modelled) / modelled:+.2%})"

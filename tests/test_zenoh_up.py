@@ -114,15 +114,23 @@ def test_up_survives_a_crashed_agent_and_leaves_nothing(tmp_path):
         ],
         tmp_path,
     )
-    pids = wait_count(tag, 6)
-
-    # the agents are the fork server's children
+    # the agents are the fork server's children (up, hub, its recording's writer, the fork
+    # server and 3 agents: 7 processes, and 6 may be there before the third agent is)
     def ppid(pid: int) -> int:
-        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+        try:
+            return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+        except OSError:
+            return -1
 
-    parents = {pid: ppid(pid) for pid in pids}
-    agents = [pid for pid, pp in parents.items() if list(parents.values()).count(pp) == 3]
-    assert len(agents) == 3
+    t_end = time.monotonic() + 60
+    while True:
+        pids = wait_count(tag, 6)
+        parents = {pid: ppid(pid) for pid in pids}
+        agents = [pid for pid, pp in parents.items() if list(parents.values()).count(pp) == 3]
+        if len(agents) == 3:
+            break
+        assert time.monotonic() < t_end, f"no fork server with 3 agents among {parents}"
+        time.sleep(0.05)
     # wait until all three are ready (the swarm's folder holds the hub's stderr, hub.log; its
     # command line reads only "skycell hub", its process title)
     hub = next(pid for pid in pids if b"skycell hub" in Path(f"/proc/{pid}/cmdline").read_bytes())

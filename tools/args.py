@@ -46,7 +46,8 @@ def add_model_mismatch_flag(p: argparse.ArgumentParser) -> None:
 def add_zenoh_args(
     p: argparse.ArgumentParser, mode: str, listen: list[str] | None, connect: list[str] | None
 ) -> None:
-    """--mode, --listen, --connect and --verbose of the Zenoh processes (hub, agent)."""
+    """--mode, --listen, --connect, --verbose and the credentials (--ca, --cert, --key or
+    --insecure) of the Zenoh processes (hub, agent)."""
     p.add_argument(
         "--mode",
         choices=["peer", "client", "router"],
@@ -68,6 +69,22 @@ def add_zenoh_args(
         help="Zenoh endpoint to connect to (repeatable)",
     )
     p.add_argument("--verbose", action="store_true", help="log membership and timing")
+    g = p.add_argument_group(
+        "credentials",
+        "mutual TLS and access control (protocol/security.py); made by "
+        "`skycell credentials init DIR`. Secure is the default: give all three, or --insecure",
+    )
+    g.add_argument("--ca", default=None, metavar="PEM", help="the swarm's CA certificate")
+    g.add_argument(
+        "--cert", default=None, metavar="PEM", help="this process's certificate (hub, agent-J)"
+    )
+    g.add_argument("--key", default=None, metavar="PEM", help="this process's private key")
+    g.add_argument(
+        "--insecure",
+        action="store_true",
+        help="plain TCP, no authentication, no access control (anyone who reaches the "
+        "endpoints can join, read and speak for any member)",
+    )
 
 
 def load_scenario(args: argparse.Namespace, extra: Sequence[str] = (), data: dict | None = None):

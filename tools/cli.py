@@ -28,6 +28,7 @@ COMMANDS: dict[str, str] = {
     "eval": "skycell.tools.cli",
     "hub": "skycell.tools.processes",
     "agent": "skycell.tools.processes",
+    "credentials": "skycell.tools.credentials",
     "replay": "skycell.tools.replay",
     "overhead": "skycell.tools.overhead",
     "experiment": "skycell.tools.experiment",
@@ -80,6 +81,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         log=args.log,
         allow_model_mismatch=args.allow_model_mismatch,
+        secure=not args.insecure,
     )
     print(
         format_table(
@@ -228,6 +230,12 @@ def register(sub: Any) -> None:
     )
     p.add_argument(
         "--no-log", dest="log", action="store_const", const=None, help="do not record the run"
+    )
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="Zenoh without credentials: plain TCP, no access control (for comparison; by "
+        "default every run gets its own CA and certificates, docs/ZENOH.md)",
     )
     p.set_defaults(func=cmd_up)
 

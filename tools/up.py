@@ -52,7 +52,10 @@ def run_up(
     progress: bool = True,
     log: str | None = None,
     allow_model_mismatch: bool = False,
+    secure: bool = True,
 ) -> dict[str, Any]:
+    """`secure` (Zenoh only): mutual TLS and access control with credentials made for this run
+    (docs/ZENOH.md, "Security"); off, plain TCP as before."""
     if transport != "local":
         from skycell.tools.zenoh_swarm import run_zenoh
 
@@ -63,6 +66,7 @@ def run_up(
             progress=progress,
             log=log,
             allow_model_mismatch=allow_model_mismatch,
+            secure=secure,
         )
     from skycell.tools.local_swarm import build_policies, run_local
 

@@ -96,6 +96,7 @@ class Swarm:
         progress: bool = False,
         verbose: bool = False,
         fork: bool = True,
+        secure: bool = True,
     ):
         self.scenario = scenario
         self.n = scenario.world.uavs.count
@@ -104,7 +105,15 @@ class Swarm:
         self.dir.mkdir(parents=True, exist_ok=True)
         self.mode = mode
         self.port = free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        # secure (the default): throw-away credentials for this run (tools/credentials.py),
+        # tls/ endpoints, each process with its own certificate (hub, agent-J)
+        self.secure = secure
+        self.credentials: Path | None = None
+        if secure:
+            from skycell.tools.credentials import init
+
+            self.credentials = init(self.dir / "credentials", self.n, days=1, overwrite=True)
+        self.endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{self.port}"
         self.learn = learn
         self.checkpoint = checkpoint
         self.log = log
@@ -129,7 +138,7 @@ class Swarm:
         cmd = skycell_cmd() + [
             "hub", "--scenario-json", str(scen), "--mode", hub_mode,
             "--listen", self.endpoint, "--summary-json", str(self.summary_path),
-            "--exit-with-parent",
+            "--exit-with-parent", *self.credential_args("hub"),
         ]  # fmt: skip
         if self.progress:
             cmd.append("--progress")
@@ -146,12 +155,27 @@ class Swarm:
         self.pgid = self.hub.pid
         return self.hub
 
-    def agent_cmd(self, extra: Sequence[str] = ()) -> list[str]:
+    def credential_args(self, name: str) -> list[str]:
+        """--ca/--cert/--key of member `name` (hub, agent-J), or --insecure."""
+        d = self.credentials
+        if d is None:
+            return ["--insecure"]
+        if not (d / f"{name}.pem").is_file():
+            raise ValueError(f"no credentials for {name!r} in {d} (the swarm has {self.n} agents)")
+        return ["--ca", str(d / "ca.pem"), "--cert", str(d / f"{name}.pem"),
+                "--key", str(d / f"{name}.key")]  # fmt: skip
+
+    def agent_cmd(self, extra: Sequence[str] = (), index: int = 0) -> list[str]:
+        """The agent's command line; in a secure swarm with agent-J's credentials, J the
+        --want-id in `extra` or else `index` (the J-th agent spawned)."""
+        extra = list(extra)
+        j = int(extra[extra.index("--want-id") + 1]) if "--want-id" in extra else index
         sw = self.scenario.swarm
         cmd = skycell_cmd() + [
             "agent", "--mode", self.mode, "--connect", self.endpoint,
             "--prefix", sw.key_prefix, "--lease-s", str(sw.lease_s),
             "--method", self.scenario.method, "--join-timeout", str(sw.join_timeout_s),
+            *self.credential_args(f"agent-{j}"),
         ]  # fmt: skip
         if self.mode == "client":
             cmd += ["--listen", "none"]
@@ -182,7 +206,7 @@ class Swarm:
         extra = ["--health-file", str(self.dir / f"{name}.id"), *extra]
         fs = self.forkserver
         if self.fork and fs is not None and fs.poll() is None:
-            argv = self.agent_cmd(extra)[len(skycell_cmd()) :]
+            argv = self.agent_cmd(extra, i)[len(skycell_cmd()) :]
             fs.stdin.write(json.dumps({"argv": argv, "log": str(log)}) + "\n")
             fs.stdin.flush()
             child = Child(int(fs.stdout.readline()))
@@ -196,7 +220,7 @@ class Swarm:
             kw["process_group"] = 0
         try:
             p = subprocess.Popen(
-                self.agent_cmd(extra),
+                self.agent_cmd(extra, i),
                 stdout=logf,
                 stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL,
@@ -205,7 +229,7 @@ class Swarm:
         except PermissionError:  # the group vanished between the check and the spawn
             kw.pop("process_group", None)
             p = subprocess.Popen(
-                self.agent_cmd(extra),
+                self.agent_cmd(extra, i),
                 stdout=logf,
                 stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL,
@@ -342,8 +366,10 @@ def run_zenoh(
     mode: str = "peer",
     timeout: float | None = None,
     allow_model_mismatch: bool = False,
+    secure: bool = True,
 ) -> dict[str, Any]:
-    """`skycell up`: start the swarm, stream progress, return the hub's summary."""
+    """`skycell up`: start the swarm, stream progress, return the hub's summary. Secure by
+    default: credentials made for this run only, deleted with its folder."""
     from tqdm import tqdm
 
     swarm = Swarm(
@@ -353,6 +379,7 @@ def run_zenoh(
         log=log,
         mode=mode,
         progress=True,
+        secure=secure,
         agent_args=["--allow-model-mismatch"] if allow_model_mismatch else [],
     )
     old_term = signal.getsignal(signal.SIGTERM)
