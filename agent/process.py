@@ -35,11 +35,12 @@ from pathlib import Path
 from typing import Any
 
 from skycell.protocol import keys as K
+from skycell.protocol.bounds import Bounds
 from skycell.protocol.codec import encode
 from skycell.protocol.config import ConfigError, from_mapping
 from skycell.protocol.errors import ProtocolError, RejectLog
 from skycell.protocol.messages import End, Join, Leave, Welcome
-from skycell.protocol.process import fast_exit, set_title
+from skycell.protocol.process import fast_exit, open_failure, set_title
 from skycell.protocol.reports import REPORT_EVERY_S, REPORT_EVERY_STEPS, encode_report
 from skycell.protocol.security import (
     CredentialError,
@@ -173,8 +174,14 @@ class AgentProcess:
         else:
             policy = make_policy(w.method, j, n, agent_seed(w.seed, j), agent_cfg)
         policy.learning = bool(self.args.learn)
-        self.machine = AgentMachine(policy, self._send, n, prefix=self.prefix, rejects=self.rejects)
+        self.machine = AgentMachine(
+            policy, self._send, n, prefix=self.prefix, rejects=self.rejects,
+            bounds=Bounds.from_welcome(w.scenario),
+        )  # fmt: skip
         self.machine.ledger.rows = []  # every telemetry put, as a row, until it is reported
+        # a batch goes at the latest once it holds REPORT_EVERY_STEPS steps' worth of rows, so
+        # no report is longer than the hub's bound (protocol/reports.report_max_bytes)
+        self.rows_cap = REPORT_EVERY_STEPS * max(n - 1, 1)
         self.report_key = self.keys.report(j)
         self.action_key = self.keys.action(j)
         self.tel_deadline = swarm.telemetry_deadline_s
@@ -228,6 +235,7 @@ class AgentProcess:
                 obs.done
                 or (obs.step + 1) % REPORT_EVERY_STEPS == 0
                 or now - self.report_at >= REPORT_EVERY_S
+                or len(self.machine.ledger.rows) >= self.rows_cap
             ):
                 self.report_rows((obs.episode, obs.step))
             self.bus.publish(key, payload, attachment=self.att)
@@ -313,6 +321,7 @@ class AgentProcess:
             "final", m.agent_id, self.zid, self.report_seq, through, rows,
             ledger=m.ledger.to_dict(), counters=asdict(m.counters),
             rejected=self.rejects.total, timing=self.timing,
+            rejected_by_cause={f"{k}/{r}": c for (k, r), c in self.rejects.counts().items()},
         )  # fmt: skip
         self.report_seq += 1
         self.bus.publish(self.report_key, data, attachment=self.att)
@@ -393,7 +402,11 @@ def run_agent(args: argparse.Namespace) -> int:
         connect_timeout_ms=-1 if args.mode == "client" else None,
         security=sec,
     )
-    bus = ZenohBus.open(cfg, retry_s=args.join_timeout if args.mode == "client" else 0.0)
+    try:
+        bus = ZenohBus.open(cfg, retry_s=args.join_timeout if args.mode == "client" else 0.0)
+    except Exception as exc:  # noqa: BLE001 - zenoh.ZError: a port in use, a bad endpoint
+        print(open_failure("agent", exc, listen), file=sys.stderr)
+        fast_exit(2)
     agent = AgentProcess(bus, args, secure_id)
 
     def on_signal(signum: int, _frame: Any) -> None:

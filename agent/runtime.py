@@ -6,21 +6,39 @@ sender has spoken or the transport calls `on_deadline`), then lets the policy ac
 hub. No blocking calls and no threads: the in-process bus drives it by delivering messages, the
 Zenoh process by feeding it from its subscriber queue. Either way the same bytes arrive in the same
 roles.
+
+What arrives is not trusted to be bounded (docs/ZENOH.md, "Limits"): each (episode, step)
+observation is answered once (a repeated or older one is refused), telemetry ahead of the current
+step is kept only for the next `EARLY_STEPS` steps and one message per sender and step, and with
+the run's `Bounds` (from the Welcome) values no UAV of this run could report are refused. Every
+refusal goes through the `RejectLog`, counted by cause.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from skycell.agent.policy import Policy
 from skycell.protocol import keys
 from skycell.protocol.accounting import Ledger
+from skycell.protocol.bounds import Bounds
 from skycell.protocol.codec import encode
 from skycell.protocol.errors import ProtocolError, RejectLog
 from skycell.protocol.messages import Action, Observation, Telemetry
 
 Send = Callable[[str, bytes], None]
+Step = tuple[int, int]  # (episode, step)
+
+# Telemetry for steps ahead of this agent's observation is kept for this many steps only. In
+# lockstep a neighbour is at most one step ahead (it got the next observation first); two
+# leaves room for a deadline, and bounds the buffer to 2 x (n - 1) messages.
+EARLY_STEPS = 2
+
+
+def _refusal(kind: str, field: str, detail: str, reason: str, value: object) -> ProtocolError:
+    return ProtocolError(kind, field, detail, reason=reason, value=value)
 
 
 @dataclass
@@ -44,8 +62,10 @@ class AgentMachine:
         prefix: str = "sc",
         ledger: Ledger | None = None,
         rejects: RejectLog | None = None,
+        bounds: Bounds | None = None,
     ):
         self.policy = policy
+        self.bounds = bounds
         self.agent_id = policy.agent_id
         self.send = send
         self.prefix = prefix
@@ -56,7 +76,8 @@ class AgentMachine:
         self.obs: Observation | None = None
         self.inbox: dict[int, Telemetry] = {}
         self.waiting: set[int] = set()
-        self._early: dict[tuple[int, int], dict[int, Telemetry]] = {}
+        self._early: dict[Step, dict[int, Telemetry]] = {}
+        self._answered: Step | None = None  # the last observation's (episode, step)
         self._action_key = keys.action(self.agent_id, prefix)
         self._tel_keys: dict[int, str] = {}  # receiver -> its telemetry key
         # two-phase acting (in-process grouped training): when the step's telemetry is in, the
@@ -85,6 +106,17 @@ class AgentMachine:
                 )
             )
             return
+        here = (obs.episode, obs.step)
+        last = self._answered
+        if last is not None and here <= last:  # answered once: a flood of copies costs nothing
+            self.rejects.reject(
+                _refusal("Observation", "step", f"(episode, step) {here} after {last}: "
+                         "each step's observation is answered once", "repeated", here)
+            )  # fmt: skip
+            return
+        if self.bounds is not None and not self._plausible(self.bounds.check_observation, obs):
+            return
+        self._answered = here
         if self.busy:  # a new step began before the old one closed: close it as late
             self.on_deadline()
         self.obs = obs
@@ -117,20 +149,22 @@ class AgentMachine:
             return
         if sender is not None and tel.sender != sender:
             self.rejects.reject(
-                ProtocolError(
-                    "Telemetry",
-                    "sender",
-                    f"{tel.sender} in a message from agent {sender}",
-                    reason="impostor",
-                    value=tel.sender,
-                )
+                _refusal("Telemetry", "sender", f"{tel.sender} in a message from agent {sender}",
+                         "impostor", tel.sender)
+            )  # fmt: skip
+            return
+        if tel.sender == self.agent_id:
+            self.rejects.reject(
+                _refusal("Telemetry", "sender", "is this agent itself", "unexpected", tel.sender)
             )
+            return
+        if self.bounds is not None and not self._plausible(self.bounds.check_telemetry, tel):
             return
         obs = self.obs
         here = (tel.episode, tel.step)
         now = (obs.episode, obs.step) if obs is not None else (-1, -1)
         if here > now:  # a neighbour is ahead of our observation: keep it for that step
-            self._early.setdefault(here, {})[tel.sender] = tel
+            self._keep_early(here, tel)
             return
         if here < now or tel.sender not in self.waiting:
             if here == now and obs is not None and tel.sender not in obs.neighbours:
@@ -142,6 +176,49 @@ class AgentMachine:
         self.waiting.discard(tel.sender)
         if not self.waiting:
             self._finish()
+
+    def _plausible(self, check: Callable[[Any], None], msg: Any) -> bool:
+        """`check(msg)` passed; else its refusal is counted and False."""
+        try:
+            check(msg)
+        except ProtocolError as err:
+            self.rejects.reject(err)
+            return False
+        return True
+
+    def _ahead(self, here: Step) -> bool:
+        """Whether `here` is one of the next EARLY_STEPS steps after the last observation (the
+        next episode's first ones too); before any observation every step is."""
+        last = self._answered
+        if last is None:
+            return True
+        e, s = last
+        return (here[0] == e and s < here[1] <= s + EARLY_STEPS) or (
+            here[0] == e + 1 and here[1] < EARLY_STEPS
+        )
+
+    def _keep_early(self, here: Step, tel: Telemetry) -> None:
+        """Keeps a neighbour's telemetry for a step this agent has not seen yet: at most
+        EARLY_STEPS steps, one message per sender and step; the rest is refused and counted."""
+        last = self._answered
+        if last is not None and here <= last:  # a step already answered (after an episode's end)
+            return  # as late as telemetry can be, and never read: dropped
+        slot = self._early.get(here)
+        if slot is None:
+            if not self._ahead(here) or len(self._early) >= EARLY_STEPS:
+                self.rejects.reject(
+                    _refusal("Telemetry", "step", f"(episode, step) {here} is beyond the next "
+                             f"{EARLY_STEPS} steps after {last}", "window", here)
+                )  # fmt: skip
+                return
+            slot = self._early[here] = {}
+        elif tel.sender in slot:
+            self.rejects.reject(
+                _refusal("Telemetry", "sender", f"{tel.sender} already sent step {here}",
+                         "repeated", tel.sender)
+            )  # fmt: skip
+            return
+        slot[tel.sender] = tel
 
     def on_deadline(self) -> None:
         """The transport's clock ran out for this step: pad the missing neighbours, go on."""

@@ -17,6 +17,7 @@ import numpy as np
 
 from skycell.hub.world import StepInfo, World
 from skycell.protocol import keys
+from skycell.protocol.bounds import Bounds
 from skycell.protocol.codec import encode
 from skycell.protocol.errors import ProtocolError, RejectLog
 from skycell.protocol.messages import Action, End, Observation
@@ -55,6 +56,7 @@ class Coordinator:
         prefix: str = "sc",
         rejects: RejectLog | None = None,
         on_step: Callable[[Coordinator, StepInfo], None] | None = None,
+        bounds: Bounds | None = None,
     ):
         if world.R != 1:
             raise ValueError(f"a live swarm runs one world, got R = {world.R}")
@@ -66,6 +68,7 @@ class Coordinator:
         self.prefix = prefix
         self.rejects = rejects if rejects is not None else RejectLog()
         self.on_step = on_step
+        self.bounds = bounds  # actions outside them are refused (protocol/bounds.py)
         self.counters = HubCounters()
         self.episode = -1
         self.info: StepInfo | None = None
@@ -204,6 +207,12 @@ class Coordinator:
         if act.agent not in self.pending:
             self.counters.duplicate_actions += 1
             return
+        if self.bounds is not None:
+            try:
+                self.bounds.check_action(act)
+            except ProtocolError as err:  # still pending: a corrected one, or the deadline
+                self.rejects.reject(err, source=key)
+                return
         self.actions[act.agent] = act
         self.pending.discard(act.agent)
 

@@ -79,10 +79,18 @@ def load_csv_positions(
     path = _resolve(group.csv_path, base_dir)
     if not path.is_file():
         raise ConfigError("csv_path", str(path), "file not found")
-    with path.open(newline="") as f:
-        reader = csv.DictReader(f)
-        cols = [c.strip() for c in (reader.fieldnames or [])]
-        rows = [{k.strip(): v for k, v in row.items() if k is not None} for row in reader]
+    try:
+        with path.open(newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f)
+            cols = [c.strip() for c in (reader.fieldnames or [])]
+            rows = [{k.strip(): v for k, v in row.items() if k is not None} for row in reader]
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            "csv_path", str(path), f"is not a CSV text file (UTF-8): byte "
+            f"0x{exc.object[exc.start]:02x} at offset {exc.start}",
+        ) from None  # fmt: skip
+    except csv.Error as exc:  # a NUL byte, a field past the size limit
+        raise ConfigError("csv_path", str(path), f"is not a readable CSV file: {exc}") from None
     pairs = (("x", "y"), ("x_norm", "y_norm"), ("lat", "lon"))
     found = next((p for p in pairs if p[0] in cols and p[1] in cols), None)
     if found is None:

@@ -34,14 +34,21 @@ from typing import Any
 
 import numpy as np
 
+from skycell.hub.bounds import bounds_of
 from skycell.hub.config import WorldConfig
 from skycell.protocol import keys as K
+from skycell.protocol.bounds import WELCOME_KEY as BOUNDS_KEY
 from skycell.protocol.codec import encode
 from skycell.protocol.errors import ProtocolError, RejectLog
 from skycell.protocol.messages import End, Join, Leave, Welcome
 from skycell.protocol.methods import canonical, sends
-from skycell.protocol.process import fast_exit, set_title
-from skycell.protocol.reports import TelemetryTally, decode_report
+from skycell.protocol.process import fast_exit, open_failure, set_title
+from skycell.protocol.reports import (
+    TelemetryTally,
+    decode_report,
+    rejections_by_cause,
+    report_max_bytes,
+)
 from skycell.protocol.security import (
     CredentialError,
     check_endpoints,
@@ -75,7 +82,9 @@ class HubProcess:
 
     `scenario` is the mapping every agent is welcomed with (the run's method, seed and episodes,
     the agents' config, the swarm's timing); the hub adds its world model's fingerprint under
-    "world_model", so an agent checks a checkpoint against it without knowing the world."""
+    "world_model", so an agent checks a checkpoint against it without knowing the world, and
+    the run's plausibility bounds under "bounds" (hub/bounds.py), which agents hold telemetry
+    and observations against."""
 
     def __init__(
         self,
@@ -122,6 +131,7 @@ class HubProcess:
         self.live: set[int] = set()  # ids whose liveliness token is alive
         self.reports: dict[str, dict] = {}  # session -> its end-of-run report
         self.tally = TelemetryTally(self.n)  # the telemetry rows the agents reported
+        self.report_max = report_max_bytes(self.n, scenario["episodes"], world.steps)
         self.sessions: dict[str, int] = {}  # every session ever bound -> its agent id
         self.reports_lost: list[dict] = []
         self.collected = False
@@ -130,7 +140,12 @@ class HubProcess:
         self.refused_joins = 0
         self.impostors = 0
         self.stop_reason: str | None = None
-        self._scenario_dict = {**scenario, "world_model": world.model_fingerprint()}
+        self.bounds = bounds_of(world, scenario["episodes"])
+        self._scenario_dict = {
+            **scenario,
+            "world_model": world.model_fingerprint(),
+            BOUNDS_KEY: self.bounds.to_dict(),  # what an agent holds messages' values against
+        }
         self._welcomed: dict[str, Welcome] = {}
         self._last_progress = 0.0
         self._steps_done = 0
@@ -142,7 +157,7 @@ class HubProcess:
         self.coord = Coordinator(
             World(world, seeds=[self.seed]), episodes, self._send,
             "global" if self.sends == "all" else "anr",
-            prefix=self.prefix, rejects=self.rejects, on_step=self._on_step,
+            prefix=self.prefix, rejects=self.rejects, on_step=self._on_step, bounds=self.bounds,
         )  # fmt: skip
         if recorder is not None:
             self.coord.on_step = self._on_step_rec
@@ -302,13 +317,13 @@ class HubProcess:
         recording (one list extend) and tallied; a final report is kept for the summary."""
         j = self.keys.agent_of(key, "x")
         sender = attachment.decode("ascii", "replace") if attachment else None
+        if j is None or sender is None or sender not in self._sessions_of(j):
+            self._impostor("Report", -1 if j is None else j, sender)  # before reading a byte
+            return
         try:
-            rep = decode_report(payload, j, self.n)
+            rep = decode_report(payload, j, self.n, self.report_max)
         except ProtocolError as exc:
             self.rejects.reject(exc, source=key)
-            return
-        if j is None or sender is None or sender not in self._sessions_of(j):
-            self._impostor("Report", -1 if j is None else j, sender)
             return
         if self.recorder is not None and len(rep["rows"]):
             self.recorder.telemetry_block(rep["rows"])
@@ -467,6 +482,7 @@ class HubProcess:
             hub_rejected=self.rejects.total,
             agent_rejected=agent_rejects,
             rejected_by_cause={f"{k}/{r}": n for (k, r), n in self.rejects.counts().items()},
+            agent_rejected_by_cause=rejections_by_cause(self.reports.values()),
             joins=self.joins,
             refused_joins=self.refused_joins,
             agent_reports=len(self.reports),
@@ -549,10 +565,15 @@ def run_hub(
     cfg = zenoh_config(
         args.mode, listen=listen, connect=connect, lease_s=swarm.lease_s, security=sec
     )
-    bus = ZenohBus.open(cfg)
+    try:
+        bus = ZenohBus.open(cfg)
+    except Exception as exc:  # noqa: BLE001 - zenoh.ZError: a port in use, a bad endpoint
+        print(open_failure("hub", exc, listen), file=sys.stderr)
+        fast_exit(2)
     recorder = None
     hub: HubProcess | None = None
     rc = 0
+    stopped = ""  # the signal that stopped the run early
 
     def on_signal(signum: int, _frame: Any) -> None:
         if hub is not None:
@@ -610,6 +631,7 @@ def run_hub(
     except Stop as exc:
         log.warning("hub stopping: %s", exc)
         rc = 143 if str(exc) == "SIGTERM" else 130 if str(exc) == "SIGINT" else 1
+        stopped = str(exc)
     except TimeoutError as exc:
         print(f"skycell hub: {exc}", file=sys.stderr)
         rc = 3
@@ -617,10 +639,17 @@ def run_hub(
         if hub is not None and not hub.coord.finished:
             try:
                 hub.finish("stopped")  # agents leave now, not only once the token goes
-                if recorder is not None and not hub.collected:
+                if (recorder is not None or stopped) and not hub.collected:
                     hub.collect_reports(STOP_REPORT_TIMEOUT_S)  # their last rows, or events
+                if stopped and hub.t_start:  # the summary so far, marked (docs/ZENOH.md)
+                    hub.wall_s = hub.wall_s or time.perf_counter() - hub.t_start
+                    out = {**hub.summary(), "interrupted": stopped}
+                    if write_summary is not None:
+                        write_summary(out)
+                    if recorder is not None:
+                        recorder.close(out)
             except Exception:  # noqa: BLE001
-                pass
+                log.warning("no summary of the stopped run", exc_info=True)
         if recorder is not None and not recorder.closed:
             recorder.close()
         bus.close()

@@ -53,12 +53,16 @@ __all__ = [
     "encode",
     "decode",
     "encoded_size",
+    "max_size",
+    "MAX_AGENTS",
     "ProtocolError",
 ]
 
 N_ACTIONS = 7  # the discrete moves 0..6 (docs/MODEL.md, Kinematics)
 MAX_LAST_ACTION = 3  # the longest continuous action any method reports in telemetry
 MAX_TEXT = 256  # free-text fields (method, End.reason) are short; a bigger one is garbage
+MAX_AGENTS = 1000  # the most UAVs a world allows (hub/config.py UAVConfig): ids below this
+MAX_SCENARIO_BYTES = 1 << 20  # a Welcome's scenario mapping: a few KB in practice
 
 # The tags are part of the wire format: never renumber, only append.
 TAGS: dict[type, int] = {
@@ -81,9 +85,17 @@ Check = Callable[[str, str, Any, Known], Any]
 _FAST_ATTR = "fast"
 
 
-def _fast(check: Check, template: str) -> Check:
+def _fast(check: Check, template: str, size: Callable[[int], int] | int = 9) -> Check:
+    """`template` as above; `size` the most bytes any value this checker accepts can take in
+    msgpack (a constant, or a function of the swarm's agent count), so `max_size` can refuse an
+    oversized payload before msgpack reads it. 9 is the widest int or float (uint64, float64)."""
     check.fast = template  # type: ignore[attr-defined]
+    check.size = size if callable(size) else (lambda _n, _s=size: _s)  # type: ignore[attr-defined]
     return check
+
+
+_ARRAY_HEAD = 5  # the widest msgpack array header (array32); a legal sender may use any width
+_STR_HEAD = 5
 
 
 def _show(v: Any) -> str:
@@ -134,7 +146,7 @@ def _bool(t: str, f: str, v: Any, known: Known) -> bool:
     return v
 
 
-_fast(_bool, "(type({v}) is bool)")
+_fast(_bool, "(type({v}) is bool)", 1)
 
 
 def _float(t: str, f: str, v: Any, allowed: str = "must be a finite float") -> float:
@@ -192,14 +204,14 @@ _VEC3_FAST = (
     "(type({v}) is tuple and len({v}) == 3 and type({v}[0]) is float and type({v}[1]) is float"
     " and type({v}[2]) is float and {v}[0] - {v}[0] + {v}[1] - {v}[1] + {v}[2] - {v}[2] == 0.0)"
 )
-_fast(_vec3, _VEC3_FAST)
+_fast(_vec3, _VEC3_FAST, _ARRAY_HEAD + 3 * 9)
 
 
 def _opt_vec3(t: str, f: str, v: Any, known: Known) -> tuple[float, float, float] | None:
     return None if v is None else _vec3(t, f, v, known)
 
 
-_fast(_opt_vec3, "({v} is None or " + _VEC3_FAST + ")")
+_fast(_opt_vec3, "({v} is None or " + _VEC3_FAST + ")", _ARRAY_HEAD + 3 * 9)
 
 
 def _floats_ok(v: tuple) -> bool:
@@ -220,6 +232,7 @@ def _floats_upto(n: int) -> Check:
     return _fast(
         check,
         f"(type({{v}}) is tuple and (not {{v}} or (len({{v}}) <= {n} and _floats_ok({{v}}))))",
+        _ARRAY_HEAD + 9 * n,
     )
 
 
@@ -240,7 +253,7 @@ def _ids_ok(v: tuple, known: Known) -> bool:
     return len(set(v)) == len(v)
 
 
-_fast(_agent_ids, "(type({v}) is tuple and _ids_ok({v}, known))")
+_fast(_agent_ids, "(type({v}) is tuple and _ids_ok({v}, known))", lambda n: _ARRAY_HEAD + 9 * n)
 
 
 def _text(max_len: int, empty: bool) -> Check:
@@ -253,7 +266,11 @@ def _text(max_len: int, empty: bool) -> Check:
             raise _fail(t, f, v, allowed, "range")
         return v
 
-    return _fast(check, f"(type({{v}}) is str and {0 if empty else 1} <= len({{v}}) <= {max_len})")
+    return _fast(
+        check,
+        f"(type({{v}}) is str and {0 if empty else 1} <= len({{v}}) <= {max_len})",
+        _STR_HEAD + 4 * max_len,  # UTF-8: at most 4 bytes a character
+    )
 
 
 def _session(t: str, f: str, v: Any, known: Known) -> str:
@@ -265,7 +282,7 @@ def _session(t: str, f: str, v: Any, known: Known) -> str:
     return v
 
 
-_fast(_session, "(type({v}) is str and _session_match({v}) is not None)")
+_fast(_session, "(type({v}) is str and _session_match({v}) is not None)", _STR_HEAD + 64)
 
 
 def _plain(v: Any, depth: int = 0) -> bool:
@@ -287,7 +304,7 @@ def _scenario(t: str, f: str, v: Any, known: Known) -> dict:
     return v
 
 
-_fast(_scenario, "False")  # rare (one per join): always the thorough path
+_fast(_scenario, "False", MAX_SCENARIO_BYTES)  # rare (one per join): the thorough path
 
 
 # ---------------------------------------------------------------------------------------------
@@ -467,6 +484,70 @@ _BY_CLS, _BY_TAG = _build()
 
 
 # ---------------------------------------------------------------------------------------------
+# Bounds before decoding: a payload is measured before msgpack reads it, against the largest
+# legal message of the expected type(s) for the swarm's size; msgpack's own limits are a second
+# fence on what it allocates while reading.
+
+
+def max_size(cls: type, n_agents: int = MAX_AGENTS) -> int:
+    """The most bytes a valid `cls` message can take on the wire in a swarm of `n_agents`:
+    every field at its widest legal msgpack encoding (an Observation's neighbour lists hold at
+    most n_agents ids). Anything longer is refused unread."""
+    spec = _BY_CLS[cls]
+    head = _ARRAY_HEAD + 9 + 9  # the array, tag and schema version
+    return head + sum(c.size(n_agents) for c in spec.checks)  # type: ignore[attr-defined]
+
+
+def _n_of(known: Known) -> int:
+    if isinstance(known, range) and known.start == 0 and known.step == 1:
+        return max(len(known), 1)
+    return MAX_AGENTS
+
+
+_Limits = tuple[int, dict[str, int]]
+_LIMITS: dict[tuple[Any, int], _Limits] = {}
+
+
+def _limits(expect: type | tuple[type, ...] | None, n: int) -> _Limits:
+    """(largest payload, msgpack Unpacker limits) for messages of `expect` (None: any type)."""
+    got = _LIMITS.get((expect, n))
+    if got is not None:
+        return got
+    if expect is None:
+        types: tuple[type, ...] = tuple(TAGS)
+    else:
+        types = (expect,) if type(expect) is type else tuple(expect)
+    size = max(max_size(t, n) for t in types)
+    if Welcome in types:  # the scenario: nested maps, lists and strings of its own
+        kw = {"max_str_len": MAX_SCENARIO_BYTES, "max_array_len": 1 << 16, "max_map_len": 1 << 12}
+    else:  # flat arrays of scalars and short strings, id lists, no maps
+        arity = max(len(_BY_CLS[t].names) + 2 for t in types)
+        kw = {
+            "max_str_len": 4 * MAX_TEXT,
+            "max_array_len": max(arity, n, MAX_LAST_ACTION),
+            "max_map_len": 0,
+        }
+    # no message holds bytes or ext values; a short one still decodes, so the field checker
+    # can name the field it is wrong in
+    short = {"max_bin_len": 4 * MAX_TEXT, "max_ext_len": 4 * MAX_TEXT}
+    got = _LIMITS[(expect, n)] = (size, {"use_list": False, "raw": False, **kw, **short})
+    return got
+
+
+_BY_KNOWN: dict[tuple[Any, Any], _Limits] = {}  # (expect, known_agents) -> its limits
+
+
+def _limits_for(expect: type | tuple[type, ...] | None, known: Known) -> _Limits:
+    got = _limits(expect, _n_of(known))
+    try:
+        if len(_BY_KNOWN) < 4096:
+            _BY_KNOWN[(expect, known)] = got
+    except TypeError:  # an unhashable container of ids: looked up again next time
+        pass
+    return got
+
+
+# ---------------------------------------------------------------------------------------------
 # Encoding
 
 
@@ -546,7 +627,7 @@ def _thorough(spec: _Spec, data: bytes, arr: tuple, known: Known) -> Any:
     """Field by field: converts what may be converted (an int in a float field) and raises
     the precise error for the first field that is wrong."""
     if spec.double:  # the scenario may hold lists, which use_list=False made tuples
-        arr = _unpackb(data, use_list=True, raw=False)
+        arr = _unpackb(data, **{**_limits(Welcome, MAX_AGENTS)[1], "use_list": True})
     name = spec.name
     return spec.cls(
         *[
@@ -566,9 +647,24 @@ def decode(
 
     `expect` refuses a valid message of another type (a telemetry inbox holds only Telemetry);
     `known_agents`, when given, refuses agent ids outside it (in every id field, neighbour
-    lists included)."""
+    lists included). A payload longer than the largest legal message of the expected type(s)
+    is refused before msgpack reads a byte of it (reason "too_big"), and msgpack reads with
+    limits on string, array and map lengths from the same bound."""
     try:
-        arr = _unpackb(data, use_list=False, raw=False)
+        limit, unpack_kw = _BY_KNOWN[(expect, known_agents)]
+    except (KeyError, TypeError):
+        limit, unpack_kw = _limits_for(expect, known_agents)
+    sized = type(data) is bytes or isinstance(data, bytearray | memoryview)
+    if sized and len(data) > limit:
+        raise ProtocolError(
+            expect.__name__ if type(expect) is type else "message",
+            "bytes",
+            f"got {len(data)} bytes; at most {limit} allowed (the largest legal message)",
+            reason="too_big",
+            value=len(data),
+        )
+    try:
+        arr = _unpackb(data, **unpack_kw)
     except Exception as e:  # noqa: BLE001 - every unpack failure is the same refusal
         raise ProtocolError(
             "message",

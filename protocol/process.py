@@ -27,3 +27,17 @@ def fast_exit(rc: int) -> None:
     sys.stderr.flush()
     logging.shutdown()
     os._exit(rc)
+
+
+def open_failure(who: str, exc: BaseException, listen: list[str] | None) -> str:
+    """One line for a Zenoh session that would not open (a port already bound is the usual
+    one), instead of Zenoh's error with its Rust source locations."""
+    text = str(exc)
+    if "Address already in use" in text or "os error 98" in text:
+        where = next((e for e in listen or [] if e.split("/")[-1] in text), None) or text
+        return (
+            f"skycell {who}: error: --listen {where}: address already in use (another hub or "
+            "swarm on that port?); give a free port"
+        )
+    first = text.split(" at /")[0].strip()  # Zenoh appends where in its source it failed
+    return f"skycell {who}: error: cannot open the Zenoh session: {first}"

@@ -157,12 +157,66 @@ def encode_report(
     return msgpack.packb(rep, use_bin_type=True)
 
 
-def decode_report(payload: bytes, agent: int | None, n_agents: int) -> dict[str, Any]:
+def rejections_by_cause(reports: Iterable[dict[str, Any]]) -> dict[str, int]:
+    """The agents' rejections by "kind/reason", summed over their final reports (an entry
+    that is not a count is ignored: the total in "rejected" still holds it)."""
+    out: dict[str, int] = {}
+    for r in reports:
+        causes = r.get("rejected_by_cause")
+        if not isinstance(causes, dict):
+            continue
+        for k, n in causes.items():
+            if isinstance(k, str) and len(k) <= 128 and type(n) is int and n >= 0:
+                out[k] = out.get(k, 0) + n
+    return dict(sorted(out.items()))
+
+
+def batch_rows_max(n_agents: int) -> int:
+    """The most rows one report holds: an agent ships a batch once it holds
+    `REPORT_EVERY_STEPS` steps' worth (agent/process.py), and a step adds at most one row per
+    other agent."""
+    return (REPORT_EVERY_STEPS + 1) * max(n_agents - 1, 1)
+
+
+def report_max_bytes(n_agents: int, episodes: int, steps: int) -> int:
+    """The largest legal report of a run of this size, in bytes, bounding every field at
+    msgpack's widest encoding: a batch's rows, and a final report's ledger (per link and per
+    agent sums, and three per-step counters for every step of every episode), counters and
+    timings. The hub refuses a longer payload unread."""
+    rows = 5 + _ROW_BYTES * batch_rows_max(n_agents)
+    ledger = 4096 + 4 * n_agents * 60 + episodes * (32 + 3 * (5 + 9 * (steps + 1)))
+    return 4096 + rows + ledger
+
+
+def _unpack_limits(max_bytes: int) -> dict[str, int]:
+    return {
+        "max_bin_len": max_bytes,
+        "max_str_len": 1024,
+        "max_array_len": max_bytes // 2 + 16,
+        "max_map_len": 256,
+        "max_ext_len": 0,
+    }
+
+
+def decode_report(
+    payload: bytes, agent: int | None, n_agents: int, max_bytes: int | None = None
+) -> dict[str, Any]:
     """A report from the key of `agent`, checked field by field (a ProtocolError of kind
     "Report" names the field); its "rows" become an (m, 6) int64 array. A final report's
-    ledger must load (`Ledger.from_dict`)."""
+    ledger must load (`Ledger.from_dict`). With `max_bytes` (`report_max_bytes` of the run)
+    a longer payload is refused before msgpack reads it, and msgpack reads with limits."""
+    kw: dict[str, int] = {}
+    if max_bytes is not None:
+        if len(payload) > max_bytes:
+            raise _err(
+                "bytes",
+                f"got {len(payload)} bytes; at most {max_bytes} allowed (the largest legal report)",
+                len(payload),
+                reason="too_big",
+            )
+        kw = _unpack_limits(max_bytes)
     try:
-        rep = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+        rep = msgpack.unpackb(payload, raw=False, strict_map_key=False, **kw)
     except Exception as exc:  # noqa: BLE001 - any undecodable report is one rejection
         raise _err("bytes", f"not msgpack: {exc}", reason="malformed") from None
     if not isinstance(rep, dict):

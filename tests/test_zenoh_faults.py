@@ -135,7 +135,8 @@ def test_kill_restart_freeze_garbage_impostor(tmp_path):
     assert out["impostor_actions"] >= 3
     assert out["rejected_by_cause"].get("message/malformed", 0) >= 1  # the Join garbage
     assert out["agent_rejected"] >= 2  # the telemetry and observation garbage
-    assert out["rejected_by_cause"].get("Report/malformed", 0) >= 1
+    # garbage on a report key from no member: refused before a byte of it is read
+    assert out["rejected_by_cause"].get("Report/impostor", 0) >= 1
 
 
 def test_agents_leave_when_the_hub_dies(tmp_path):

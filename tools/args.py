@@ -101,3 +101,15 @@ def load_scenario(args: argparse.Namespace, extra: Sequence[str] = (), data: dic
     if args.scenario is None:
         return sc.load(None, overrides, csv=args.csv, data=data)
     return sc.load(args.scenario, overrides, csv=args.csv)
+
+
+def positive_int(text: str) -> int:
+    """argparse type of a count that must be at least 1 (--runs): argparse then prints one
+    line naming the flag, exit status 2."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an int >= 1, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be an int >= 1, got {n}")
+    return n

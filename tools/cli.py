@@ -14,7 +14,12 @@ from collections.abc import Sequence
 from typing import Any
 
 from skycell.protocol.config import ConfigError
-from skycell.tools.args import add_model_mismatch_flag, load_scenario, scenario_args
+from skycell.tools.args import (
+    add_model_mismatch_flag,
+    load_scenario,
+    positive_int,
+    scenario_args,
+)
 
 # Every subcommand, in `skycell --help` order, and the module that adds it: that module's
 # `register(subparsers)` adds a parser whose `func(args) -> int` runs the command (this module's
@@ -195,7 +200,7 @@ def register(sub: Any) -> None:
 
     p = sub.add_parser("simulate", help="the world alone, R runs in one batch")
     scenario_args(p)
-    p.add_argument("--runs", type=int, default=1)
+    p.add_argument("--runs", type=positive_int, default=1)
     p.add_argument("--policy", choices=["random", "hover"], default="random")
     p.set_defaults(func=cmd_simulate)
 
@@ -279,7 +284,7 @@ def register(sub: Any) -> None:
         default=None,
         help="evaluate a fixed policy instead of a checkpoint",
     )
-    p.add_argument("--runs", type=int, default=20)
+    p.add_argument("--runs", type=positive_int, default=20)
     p.add_argument(
         "--eval-seed",
         type=int,
@@ -305,9 +310,21 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"skycell: error: {exc}", file=sys.stderr)
             return 2
         raise
-    except KeyboardInterrupt:
-        print("skycell: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        from skycell.tools.interrupted import Interrupted
+
+        if not isinstance(exc, Interrupted):
+            print("skycell: interrupted", file=sys.stderr)
+            return 130
+        where = ""
+        if getattr(args, "summary_json", None):
+            from skycell.tools.summary import write_json
+
+            write_json(args.summary_json, exc.summary)
+            where = f"; the summary so far is in {args.summary_json}"
+        steps = exc.summary.get("steps", 0)
+        print(f"skycell: interrupted by {exc.name} after {steps} steps{where}", file=sys.stderr)
+        return exc.exit_status
 
 
 if __name__ == "__main__":

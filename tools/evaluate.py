@@ -23,7 +23,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from skycell.agent.batched import BatchedActor, StackedMLP
 from skycell.agent.ddqn import seed_streams
@@ -35,6 +34,7 @@ from skycell.protocol import keys
 from skycell.protocol.accounting import LONG_PAYLOAD, ZENOH_PUT_OVERHEAD
 from skycell.protocol.sizes import telemetry_sizes
 from skycell.protocol.swarm import agent_seed
+from skycell.tools.progress import progress_bar as tqdm  # a bar on a tty, lines in a log
 from skycell.tools.scenario import Scenario
 from skycell.tools.summary import METRIC_KEYS, mean_ci95
 

@@ -16,12 +16,19 @@ footer.
 msgpack channels decode to dicts and lists; the Foxglove channels (/viz/...) to their protobuf
 classes (foxglove-schemas-protobuf). A file of a recording version this code does not read is
 refused by `open_recording` with an error that names the version (RecordingVersionError).
+
+Integrity: every chunk's CRC-32 (written by mcap's Writer) is checked when the chunk is opened.
+A chunk whose CRC does not match, or that does not decompress, is skipped instead of being read
+as other values, and listed in `corrupt` (a `CorruptChunk`: its place among the file's chunks and
+the steps it held, between the last /world record read before it and the first after it); the
+chunks after it are read as usual. `check()` reads the whole file and returns that list.
 """
 
 from __future__ import annotations
 
 import json
 import struct
+import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from io import BytesIO
@@ -51,7 +58,14 @@ from skycell.protocol.recording import (
     raw_schema_name,
 )
 
-__all__ = ["RawMessage", "Recording", "RecordingVersionError", "episode_figures", "open_recording"]
+__all__ = [
+    "CorruptChunk",
+    "RawMessage",
+    "Recording",
+    "RecordingVersionError",
+    "episode_figures",
+    "open_recording",
+]
 
 _MAGIC = b"\x89MCAP0\r\n"
 _HUB_TOPICS = frozenset(CHANNELS) | frozenset(VIZ_CHANNELS)  # all but the protocol keys
@@ -67,6 +81,55 @@ class RawMessage:
     sequence: int
     data: bytes
     encoding: str = MessageEncoding.MessagePack
+
+
+@dataclass
+class CorruptChunk:
+    """A chunk that failed its CRC (or would not decompress): its messages were not read.
+    `after`: the (episode, step) of the last /world record read before it (None: it came
+    before any), `before`: the first one read after it (None: none came after); the steps it
+    held lie between. Log times are the chunk header's (wall clock, ns)."""
+
+    index: int  # among the file's chunks, from 0
+    reason: str
+    log_start_ns: int
+    log_end_ns: int
+    after: tuple[int, int] | None = None
+    before: tuple[int, int] | None = None
+
+    def steps(self) -> str:
+        a = (
+            f"after episode {self.after[0]} step {self.after[1]}"
+            if self.after
+            else "from the start"
+        )
+        b = (
+            f"before episode {self.before[0]} step {self.before[1]}"
+            if self.before
+            else "to the end"
+        )
+        return f"{a}, {b}"
+
+    def __str__(self) -> str:
+        return f"chunk {self.index} is corrupt ({self.reason}): its steps ({self.steps()}) unread"
+
+
+def _world_step(data: bytes) -> tuple[int, int] | None:
+    """(episode, step) of a /world record from its first fields, without decoding the rest."""
+    u = msgpack.Unpacker(raw=False)
+    u.feed(data[:64])
+    try:
+        got = {}
+        for _ in range(min(u.read_map_header(), 2)):
+            k = u.unpack()
+            got[k] = u.unpack()
+        return int(got["episode"]), int(got["step"])
+    except Exception:  # noqa: BLE001 - not the fixed layout: decode it whole
+        try:
+            m = _unpack(data)
+            return int(m["episode"]), int(m["step"])
+        except Exception:  # noqa: BLE001
+            return None
 
 
 def _protobuf_class(schema: str) -> Any:
@@ -106,6 +169,8 @@ class Recording:
         self._attachments: dict[str, bytes] | None = None
         self.channels: dict[int, Channel] = {}
         self.schemas: dict[int, Schema] = {}
+        self.corrupt: list[CorruptChunk] = []  # of the last full iteration (module docstring)
+        self._at: tuple[int, int] | None = None  # the last /world (episode, step) read
         self._raw_topics: dict[str, str] = {}  # protocol keys seen in bundles -> schema name
         self._raw_seq: dict[str, int] = {}
 
@@ -168,6 +233,7 @@ class Recording:
 
     def _file_messages(self, wanted: set[str] | None) -> Iterator[RawMessage]:
         dctx = zstandard.ZstdDecompressor()
+        self.corrupt, self._at, n_chunks = [], None, 0
         for rec in self.records():
             if isinstance(rec, Schema):
                 self.schemas[rec.id] = rec
@@ -181,18 +247,41 @@ class Recording:
                     self._attachments = {}
                 self._attachments[rec.name] = rec.data
             elif isinstance(rec, Chunk):
-                try:
-                    if rec.compression == "zstd":
-                        data = dctx.decompress(rec.data, max_output_size=rec.uncompressed_size)
-                    elif rec.compression == "":
-                        data = rec.data
-                    else:
-                        raise McapError(f"unsupported chunk compression {rec.compression!r}")
-                except zstandard.ZstdError as exc:
-                    self.truncated = True
-                    self.error = f"bad chunk: {exc}"
-                    return
-                yield from self._chunk_messages(data, wanted)
+                data = self._open_chunk(rec, dctx, n_chunks)
+                n_chunks += 1
+                if data is not None:
+                    yield from self._chunk_messages(data, wanted)
+
+    def _open_chunk(self, rec: Chunk, dctx: Any, index: int) -> bytes | None:
+        """The chunk's records, or None (and an entry in `corrupt`) where it does not
+        decompress or its CRC-32 differs from the one the writer stored (0: none stored)."""
+        reason = ""
+        data = b""
+        try:
+            if rec.compression == "zstd":
+                data = dctx.decompress(rec.data, max_output_size=rec.uncompressed_size)
+            elif rec.compression == "":
+                data = rec.data
+            else:
+                raise McapError(f"unsupported chunk compression {rec.compression!r}")
+        except zstandard.ZstdError as exc:
+            reason = f"zstd: {exc}"
+        if not reason and len(data) != rec.uncompressed_size:
+            reason = f"{len(data)} bytes, the header says {rec.uncompressed_size}"
+        if not reason and rec.uncompressed_crc and zlib.crc32(data) != rec.uncompressed_crc:
+            reason = f"CRC-32 {zlib.crc32(data):08x}, the header says {rec.uncompressed_crc:08x}"
+        if not reason:
+            return data
+        self.corrupt.append(
+            CorruptChunk(index, reason, rec.message_start_time, rec.message_end_time, self._at)
+        )
+        return None
+
+    def check(self) -> list[CorruptChunk]:
+        """Reads the whole file; the chunks that failed (empty: every CRC holds)."""
+        for _ in self._file_messages({WORLD}):
+            pass
+        return list(self.corrupt)
 
     def _chunk_messages(self, data: bytes, wanted: set[str] | None) -> Iterator[RawMessage]:
         view = memoryview(data)
@@ -205,6 +294,11 @@ class Recording:
             if op == Opcode.MESSAGE:
                 cid, seq, log_time, pub = _MSG.unpack_from(data, body)
                 ch = self.channels.get(cid)
+                if ch is not None and ch.topic == WORLD:  # where we are, for `corrupt`
+                    at = self._at = _world_step(bytes(view[body + 22 : pos]))
+                    for c in self.corrupt:
+                        if c.before is None and at is not None:
+                            c.before = at
                 if ch is None or (wanted is not None and ch.topic not in wanted):
                     continue
                 sch = self.schemas.get(ch.schema_id)

@@ -93,7 +93,9 @@ def report(path: str | Path) -> dict[str, Any]:
         "agents": n,
         "steps": steps,  # telemetry exchanges: world records, the reset snapshots included
         "truncated": rec.truncated,
-        "complete": not rec.truncated and not problems,
+        "complete": not rec.truncated and not problems and not rec.corrupt,
+        # chunks whose CRC failed: skipped, their steps named (tools/mcap_read.py)
+        "corrupt_chunks": [str(c) for c in rec.corrupt],
         "report_problems": problems,
         "overhead_messages": messages,
         "overhead_payload_bits": payload_bits,
@@ -126,6 +128,7 @@ def format_report(r: dict[str, Any]) -> str:
         + (", truncated" if r["truncated"] else "")
         + ")",
         *(_problem_line(p) for p in r.get("report_problems", ())),
+        *(f"  corrupt: {c}" for c in r.get("corrupt_chunks", ())),
         f"  messages                   {r['overhead_messages']:,}",
         f"  payload                    {r['overhead_payload_bits']:,} bit",
         f"  on the wire                {r['overhead_wire_bits']:,} bit",

@@ -283,6 +283,7 @@ def convert(
     series.flush()
     stats["episodes"] = sorted(stats["episodes"])
     stats["truncated"] = recording.truncated
+    stats["corrupt_chunks"] = [str(c) for c in recording.corrupt]  # skipped, by step range
     return stats
 
 
@@ -505,6 +506,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 else ""
             )
         )
+        for c in stats["corrupt_chunks"]:
+            print(f"skycell replay: warning: {c}", file=sys.stderr)
         if args.screenshot:
             png = screenshot(out, args.screenshot)
             print(f"wrote {png}")

@@ -77,7 +77,8 @@ class Scenario:
     source: str = field(default="", compare=False)
 
     def validate(self) -> None:
-        check(self.seed >= 0, "seed", self.seed, "must be >= 0")
+        # the seed travels in every Welcome as a msgpack uint64
+        check(0 <= self.seed < 2**64, "seed", self.seed, "must be an int in 0..2**64-1")
         check(self.episodes >= 1, "episodes", self.episodes, "must be >= 1")
 
     def to_dict(self) -> dict[str, Any]:
@@ -132,9 +133,14 @@ def load(
             source = str(path)
             base_dir = path.parent
             try:
-                data = tomllib.loads(path.read_text())
+                data = tomllib.loads(path.read_text(encoding="utf-8"))
             except tomllib.TOMLDecodeError as exc:
                 raise ConfigError("<file>", source, f"is not valid TOML: {exc}") from None
+            except UnicodeDecodeError as exc:
+                raise ConfigError(
+                    "--scenario", source, f"is not a TOML text file (UTF-8): byte "
+                    f"0x{exc.object[exc.start]:02x} at offset {exc.start}",
+                ) from None  # fmt: skip
         _refuse_derived(data, source)
     else:
         data = _deep_copy(data)

@@ -11,10 +11,10 @@ import time
 from typing import Literal
 
 import numpy as np
-from tqdm import tqdm
 
 from skycell.hub.world import World
 from skycell.tools.evaluate import BatchedRandom
+from skycell.tools.progress import progress_bar as tqdm  # a bar on a tty, lines in a log
 from skycell.tools.scenario import Scenario
 from skycell.tools.summary import METRIC_KEYS, mean_ci95
 

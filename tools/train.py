@@ -24,7 +24,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from skycell.agent.checkpoint import load_checkpoint, save_checkpoint
 from skycell.agent.grouped import DdqnGroup
@@ -32,6 +31,7 @@ from skycell.agent.policy import Policy
 from skycell.hub.coordinator import Coordinator
 from skycell.hub.world import StepInfo
 from skycell.tools.local_swarm import build_policies, run_local
+from skycell.tools.progress import progress_bar as tqdm  # a bar on a tty, lines in a log
 from skycell.tools.scenario import Scenario
 
 PLOT_EVERY = 10  # episodes between redraws of curves.png (a redraw costs about a second)

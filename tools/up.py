@@ -11,9 +11,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
-
 from skycell.protocol.accounting import Ledger, paper_bound_bits
+from skycell.tools.progress import progress_bar as tqdm  # a bar on a tty, lines in a log
 from skycell.tools.scenario import Scenario
 from skycell.tools.summary import combine_episodes
 

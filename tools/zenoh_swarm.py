@@ -370,7 +370,7 @@ def run_zenoh(
 ) -> dict[str, Any]:
     """`skycell up`: start the swarm, stream progress, return the hub's summary. Secure by
     default: credentials made for this run only, deleted with its folder."""
-    from tqdm import tqdm
+    from skycell.tools.progress import progress_bar as tqdm  # a bar on a tty, lines in a log
 
     swarm = Swarm(
         scenario,
@@ -385,7 +385,10 @@ def run_zenoh(
     old_term = signal.getsignal(signal.SIGTERM)
     old_int = signal.getsignal(signal.SIGINT)
 
+    got: list[int] = []  # the signal that stopped us
+
     def on_term(signum: int, _frame: Any) -> None:
+        got.append(signum)
         raise KeyboardInterrupt  # run the same clean-up as Ctrl-C
 
     try:
@@ -422,6 +425,13 @@ def run_zenoh(
             raise
         swarm.wait_agents(timeout=5.0)
         return out
+    except KeyboardInterrupt:  # SIGINT or SIGTERM: the hub writes its summary so far
+        from skycell.tools.interrupted import Interrupted, summary_so_far
+
+        signum = got[0] if got else signal.SIGINT
+        bar.close()
+        swarm.terminate()
+        raise Interrupted(signum, summary_so_far(swarm.summary_path, signum)) from None
     finally:
         bar.close()
         swarm.close()
