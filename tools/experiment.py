@@ -233,7 +233,12 @@ class Progress:
         if self.tty:
             from tqdm import tqdm
 
-            self.bar = tqdm(total=round(self.total), unit="cost", desc="cells", file=sys.stderr)
+            self.bar = tqdm(
+                total=self.total,
+                desc="cells",
+                file=sys.stderr,
+                bar_format="{l_bar}{bar}| [{elapsed}<{remaining}{postfix}]",
+            )
             self.bar.set_postfix_str(f"0/{self.count} cells")
 
     def cell_done(self, cell: spec.Cell, result: dict[str, Any]) -> None:
@@ -245,7 +250,7 @@ class Progress:
             f"{result['coverage_pct']:.1f} % ({result['cell_wall_s']:.0f} s)"
         )
         if self.bar is not None:
-            self.bar.update(round(cell.cost()))
+            self.bar.update(cell.cost())
             self.bar.set_postfix_str(f"{self.n}/{self.count} cells, last {what}")
         elif self.enabled:
             el = time.perf_counter() - self.t0
@@ -304,10 +309,16 @@ def run_experiment(
         else:
             ctx = multiprocessing.get_context("spawn")
             by_key = {c.folder: c for c in todo}
-            with ctx.Pool(min(workers, len(todo)), initializer=_init_worker) as pool:
+            pool = ctx.Pool(min(workers, len(todo)), initializer=_init_worker)
+            try:
                 for result in pool.imap_unordered(_run_task, tasks):
-                    cell = by_key[spec.Cell(**result["cell"]).folder]
-                    bar.cell_done(cell, result)
+                    bar.cell_done(by_key[spec.Cell(**result["cell"]).folder], result)
+                pool.close()  # (terminate() would leave the workers' semaphores behind)
+            except BaseException:
+                pool.terminate()  # a failed or interrupted cell resumes on the next run
+                raise
+            finally:
+                pool.join()
     finally:
         bar.close()
     results = [json.loads((out / c.folder / "eval.json").read_text()) for c in all_cells]
