@@ -23,12 +23,12 @@ import datetime as dt
 import json
 import multiprocessing
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
+from skycell.hub.recording.identity import git_commit
 from skycell.protocol.config import ConfigError
 from skycell.tools import experiment_report as report
 from skycell.tools import experiment_spec as spec
@@ -47,21 +47,6 @@ GREEDY_FIELDS = (
     "fairness_users",
     "fairness_load",
 )
-
-
-def git_commit() -> str:
-    """The checkout's commit (short), or "unknown" outside a git clone (an installed copy)."""
-    root = Path(__file__).resolve().parents[1]
-    try:
-        out = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=10,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
 
 
 def prepare_out(out: Path, exp: spec.Experiment, schedule: str, commit: str) -> None:
@@ -284,7 +269,7 @@ def run_experiment(
         raise ConfigError("--schedule", schedule, "allowed: " + ", ".join(spec.SCHEDULES))
     all_cells = spec.cells(exp, schedule, methods, csv)
     out = Path(out) if out is not None else Path("results") / f"{exp.name}-{schedule}"
-    commit = git_commit()
+    commit = git_commit()  # HEAD, with -dirty when tracked files differ
     prepare_out(out, exp, schedule, commit)
     for cell in all_cells:
         check_cell_folder(out, cell)
