@@ -13,6 +13,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 
 from skycell.protocol import keys as K
 from skycell.protocol.codec import decode, encode
@@ -36,6 +37,7 @@ class Hostile:
     def __init__(self, endpoint: str):
         self.bus = ZenohBus.open(zenoh_config("peer", [], [endpoint], lease_s=1.0))
         self.seen: list[bytes] = []
+        self.pubs: dict[str, zenoh.Publisher] = {}
         self.bus.subscribe(K.obs(0), lambda _k, p: self.seen.append(p))
 
     def last(self) -> Observation:
@@ -48,8 +50,15 @@ class Hostile:
             self.bus.pump(0.05)
 
     def put(self, key: str, payload: bytes, times: int = 1) -> None:
+        """Puts that block rather than drop when the link is busy (Zenoh drops by default),
+        so every attack arrives and is counted."""
+        pub = self.pubs.get(key)
+        if pub is None:
+            pub = self.pubs[key] = self.bus.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK
+            )
         for _ in range(times):
-            self.bus.publish(key, payload)
+            pub.put(payload)
         self.bus.pump(0.0)
 
 
@@ -90,7 +99,7 @@ def test_a_hostile_peer_changes_nothing(tmp_path):
             for pos, energy in (((1e30, 1.0, 100.0), 10.0), ((1.0, 1.0, 100.0), 3e38)):
                 bad.put(K.telemetry(1), encode(Telemetry(0, 0, now, pos, 1, energy)))
             forged = bad.last()
-            fake = Observation(**{**_fields(forged), "step": now + 1, "pos": (1e30, 0.0, 100.0)})
+            fake = Observation(**{**_fields(forged), "step": now + 10, "pos": (1e30, 0.0, 100.0)})
             bad.put(K.obs(0), encode(fake))
             out = sw.wait(timeout=120)
         except BaseException:
@@ -106,7 +115,7 @@ def test_a_hostile_peer_changes_nothing(tmp_path):
     assert agent_c.get("Telemetry/too_big", 0) >= 1
     assert agent_c.get("Observation/repeated", 0) >= 300
     # the flood: out of the window, or past the episode's last step (implausible); Zenoh's
-    # congestion control may drop some of a flood before it arrives, never more than half
+    # publishers block instead of dropping, yet an agent that saw End reads no further
     window, implausible = agent_c.get("Telemetry/window", 0), agent_c["Telemetry/implausible"]
     assert window >= N * (N - 1) * 10 and window + implausible >= flood // 2
     assert agent_c.get("Observation/implausible", 0) >= 1
