@@ -260,6 +260,7 @@ def test_a_checkpoint_without_a_world_model_is_world_v1(tmp_path, capsys):
         st = torch.load(f, weights_only=True)
         del st["world_model"]  # as world v1 wrote them
         torch.save(st, f)
+    (out / "checkpoint" / "manifest.json").unlink()  # nor had they checksums
     with pytest.raises(CheckpointError, match="world_model: checkpoint 1, this run 2"):
         load_checkpoint(out, world_model=s.world.model_fingerprint())
     assert main(["eval", "--checkpoint", str(out), "--runs", "2", "--quiet"]) == 2
