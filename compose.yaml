@@ -1,8 +1,14 @@
-# skycell as containers: one router-mode hub (a Python Zenoh session, no zenohd) and N agents
-# that connect only to it.
+# skycell as containers: one router-mode hub (a Python Zenoh session, no zenohd) and 8 agents
+# that connect only to it, over mutual TLS with the swarm's access control (docs/ZENOH.md,
+# "Security"). Make the credentials first; each container gets only its own key:
 #
-#   docker compose up --build                      # 8 agents (SKYCELL_AGENTS must match)
-#   SKYCELL_AGENTS=12 docker compose up --scale agent=12
+#   skycell credentials init credentials --agents 8    # or SKYCELL_CREDENTIALS=DIR
+#   docker compose up --build
+#
+# An agent's id is the one its certificate names (agent-J), so every agent is a service of its
+# own with its own secrets (replicas of one service would share one key). For N agents: make
+# credentials with --agents N, set SKYCELL_AGENTS=N, and give agent-8 ... agent-(N-1) three
+# lines each, like agent-7's. The key files must be readable by uid 1000 (the image's user).
 #
 # Summaries and MCAP logs land in the `runs` volume (/data in the hub). `docker compose down`
 # sends SIGTERM: the hub closes its MCAP file and tells the agents to leave; agents send the
@@ -17,6 +23,40 @@ x-image: &image
   environment:
     PYTHONUNBUFFERED: "1"
 
+x-agent: &agent
+  <<: *image
+  command:
+    - agent
+    - --mode
+    - client
+    - --connect
+    - tls/hub:7447
+    - --listen
+    - none
+    - --method
+    - "${SKYCELL_METHOD:-cmad}"
+    - --join-timeout
+    - "120"
+    - --ca
+    - /run/secrets/ca.pem
+    - --cert
+    - /run/secrets/agent.pem
+    - --key
+    - /run/secrets/agent.key
+    - --health-file
+    - /tmp/skycell-agent.ready
+  depends_on:
+    hub:
+      condition: service_healthy
+  healthcheck:
+    test: ["CMD", "test", "-f", "/tmp/skycell-agent.ready"]
+    interval: 2s
+    timeout: 2s
+    retries: 60
+    start_period: 5s
+  # a crashed agent comes back with the same certificate and gets its id back from the hub
+  restart: "on-failure:3"
+
 services:
   hub:
     <<: *image
@@ -28,7 +68,13 @@ services:
       - --mode
       - router
       - --listen
-      - tcp/0.0.0.0:7447
+      - tls/0.0.0.0:7447
+      - --ca
+      - /run/secrets/ca.pem
+      - --cert
+      - /run/secrets/hub.pem
+      - --key
+      - /run/secrets/hub.key
       - --agents
       - "${SKYCELL_AGENTS:-8}"
       - --method
@@ -44,6 +90,10 @@ services:
       - --verbose
     volumes:
       - runs:/data
+    secrets:
+      - {source: ca, target: ca.pem}
+      - {source: hub-cert, target: hub.pem}
+      - {source: hub-key, target: hub.key}
     healthcheck:
       test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 1)"]
       interval: 2s
@@ -52,37 +102,60 @@ services:
       start_period: 5s
     restart: "no"
 
-  agent:
-    <<: *image
-    command:
-      - agent
-      - --mode
-      - client
-      - --connect
-      - tcp/hub:7447
-      - --listen
-      - none
-      - --method
-      - "${SKYCELL_METHOD:-cmad}"
-      - --join-timeout
-      - "120"
-      - --id-file
-      - /tmp/skycell-agent.id
-      - --health-file
-      - /tmp/skycell-agent.ready
-    depends_on:
-      hub:
-        condition: service_healthy
-    deploy:
-      replicas: 8
-    healthcheck:
-      test: ["CMD", "test", "-f", "/tmp/skycell-agent.ready"]
-      interval: 2s
-      timeout: 2s
-      retries: 60
-      start_period: 5s
-    # a crashed agent comes back and asks for its old id (--id-file); the hub gives it back
-    restart: "on-failure:3"
+  agent-0:
+    <<: *agent
+    secrets: [{source: ca, target: ca.pem}, {source: agent-0-cert, target: agent.pem},
+              {source: agent-0-key, target: agent.key}]
+  agent-1:
+    <<: *agent
+    secrets: [{source: ca, target: ca.pem}, {source: agent-1-cert, target: agent.pem},
+              {source: agent-1-key, target: agent.key}]
+  agent-2:
+    <<: *agent
+    secrets: [{source: ca, target: ca.pem}, {source: agent-2-cert, target: agent.pem},
+              {source: agent-2-key, target: agent.key}]
+  agent-3:
+    <<: *agent
+    secrets: [{source: ca, target: ca.pem}, {source: agent-3-cert, target: agent.pem},
+              {source: agent-3-key, target: agent.key}]
+  agent-4:
+    <<: *agent
+    secrets: [{source: ca, target: ca.pem}, {source: agent-4-cert, target: agent.pem},
+              {source: agent-4-key, target: agent.key}]
+  agent-5:
+    <<: *agent
+    secrets: [{source: ca, target: ca.pem}, {source: agent-5-cert, target: agent.pem},
+              {source: agent-5-key, target: agent.key}]
+  agent-6:
+    <<: *agent
+    secrets: [{source: ca, target: ca.pem}, {source: agent-6-cert, target: agent.pem},
+              {source: agent-6-key, target: agent.key}]
+  agent-7:
+    <<: *agent
+    secrets: [{source: ca, target: ca.pem}, {source: agent-7-cert, target: agent.pem},
+              {source: agent-7-key, target: agent.key}]
 
 volumes:
   runs:
+
+# the files `skycell credentials init` writes (tools/credentials.py)
+secrets:
+  ca: {file: "${SKYCELL_CREDENTIALS:-./credentials}/ca.pem"}
+  hub-cert: {file: "${SKYCELL_CREDENTIALS:-./credentials}/hub.pem"}
+  hub-key: {file: "${SKYCELL_CREDENTIALS:-./credentials}/hub.key"}
+  agent-0-cert: {file: "${SKYCELL_CREDENTIALS:-./credentials}/agent-0.pem"}
+  agent-0-key: {file: "${SKYCELL_CREDENTIALS:-./credentials}/agent-0.key"}
+  agent-1-cert: {file: "${SKYCELL_CREDENTIALS:-./credentials}/agent-1.pem"}
+  agent-1-key: {file: "${SKYCELL_CREDENTIALS:-./credentials}/agent-1.key"}
+  agent-2-cert: {file: "${SKYCELL_CREDENTIALS:-./credentials}/agent-2.pem"}
+  agent-2-key: {file: "${SKYCELL_CREDENTIALS:-./credentials}/agent-2.key"}
+  agent-3-cert: {file: "${SKYCELL_CREDENTIALS:-./credentials}/agent-3.pem"}
+  agent-3-key: {file: "${SKYCELL_CREDENTIALS:-./credentials}/agent-3.key"}
+  agent-4-cert: {file: "${SKYCELL_CREDENTIALS:-./credentials}/agent-4.pem"}
+  agent-4-key: {file: "${SKYCELL_CREDENTIALS:-./credentials}/agent-4.key"}
+  agent-5-cert: {file: "${SKYCELL_CREDENTIALS:-./credentials}/agent-5.pem"}
+  agent-5-key: {file: "${SKYCELL_CREDENTIALS:-./credentials}/agent-5.key"}
+  agent-6-cert: {file: "${SKYCELL_CREDENTIALS:-./credentials}/agent-6.pem"}
+  agent-6-key: {file: "${SKYCELL_CREDENTIALS:-./credentials}/agent-6.key"}
+  agent-7-cert: {file: "${SKYCELL_CREDENTIALS:-./credentials}/agent-7.pem"}
+  agent-7-key: {file: "${SKYCELL_CREDENTIALS:-./credentials}/agent-7.key"}

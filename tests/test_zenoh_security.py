@@ -261,3 +261,22 @@ def test_telemetry_keys_name_receiver_then_sender():
     assert k.sender_of("sc/t/5/03", 5) is None and k.sender_of("sc/t/4/3", 5) is None
     assert k.telemetry_for(5) == "sc/t/5/*"
     assert k.join_as(2) == "sc/j/2" and k.agent_of("sc/j/2", "j") == 2
+
+
+@pytest.mark.slow
+def test_security_bytes_from_the_recording_equal_the_summarys(tmp_path):
+    """`skycell overhead RUN.mcap` counts the security bytes apart too, from the recording
+    alone (the hub writes "security" into its identity), and gets the summary's figure."""
+    from skycell.tools.overhead import format_report, report
+
+    s = scenario(3, 20)
+    log = tmp_path / "run.mcap"
+    with Swarm(s, workdir=tmp_path / "swarm", log=str(log)) as sw:
+        sw.start()
+        out = sw.wait(timeout=120)
+    r = report(log)
+    assert r["security"] == out["security"] == "mtls+acl"
+    assert r["overhead_security_bits"] == out["overhead_security_bits"] > 0
+    assert r["overhead_wire_bits"] == out["overhead_wire_bits"]
+    assert r["security_bytes_per_message"] == 25.0  # TLS record 22, "/j" 2, framing 1
+    assert "security (mtls+acl)" in format_report(r)

@@ -19,6 +19,7 @@ import yaml
 
 from skycell.tools import scenario as sc
 from skycell.tools.cli import build_parser
+from skycell.tools.credentials import init
 from skycell.tools.summary import UP_SUMMARY_KEYS
 from skycell.tools.zenoh_swarm import Swarm
 
@@ -114,6 +115,7 @@ def test_up_survives_a_crashed_agent_and_leaves_nothing(tmp_path):
         ],
         tmp_path,
     )
+
     # the agents are the fork server's children (up, hub, its recording's writer, the fork
     # server and 3 agents: 7 processes, and 6 may be there before the third agent is)
     def ppid(pid: int) -> int:
@@ -159,21 +161,46 @@ def compose_commands() -> dict[str, list[str]]:
     }
 
 
-def test_compose_parses_and_its_commands_exist():
+def test_compose_parses_and_its_commands_exist(tmp_path):
     data = yaml.safe_load((ROOT / "compose.yaml").read_text())
-    assert set(data["services"]) == {"hub", "agent"}
+    agents = [f"agent-{j}" for j in range(8)]
+    assert set(data["services"]) == {"hub", *agents}
     assert "runs" in data["volumes"]
     for svc in data["services"].values():
         assert "healthcheck" in svc and svc.get("stop_signal") == "SIGTERM"
     parser = build_parser()
     cmds = compose_commands()
     hub = parser.parse_args(cmds["hub"])
-    agent = parser.parse_args(cmds["agent"])
-    assert hub.command == "hub" and hub.mode == "router"
-    assert agent.command == "agent" and agent.mode == "client"
+    assert hub.command == "hub" and hub.mode == "router" and not hub.insecure
     port = hub.listen[0].rsplit(":", 1)[1]
-    assert agent.connect == [f"tcp/hub:{port}"] and agent.listen == ["none"]
-    assert data["services"]["agent"]["depends_on"]["hub"]["condition"] == "service_healthy"
+    assert hub.listen[0].startswith("tls/")
+    # every secret is a file `skycell credentials init` writes; each container gets its own
+    creds = init(tmp_path / "credentials", 8)
+    files = {name: _VAR.sub(lambda m: str(creds), s["file"]) for name, s in data["secrets"].items()}
+    assert all(Path(f).is_file() for f in files.values()), files
+
+    def mounted(svc: str) -> dict[str, str]:  # /run/secrets/<target> -> the file on the host
+        return {
+            f"/run/secrets/{m['target']}": Path(files[m["source"]]).name
+            for m in data["services"][svc]["secrets"]
+        }
+
+    assert mounted("hub") == {
+        hub.ca: "ca.pem",
+        hub.cert: "hub.pem",
+        hub.key: "hub.key",
+    }
+    for j, name in enumerate(agents):
+        agent = parser.parse_args(cmds[name])
+        assert agent.command == "agent" and agent.mode == "client" and not agent.insecure
+        assert agent.connect == [f"tls/hub:{port}"] and agent.listen == ["none"]
+        assert mounted(name) == {
+            agent.ca: "ca.pem",
+            agent.cert: f"agent-{j}.pem",
+            agent.key: f"agent-{j}.key",
+        }
+        assert data["services"][name]["depends_on"]["hub"]["condition"] == "service_healthy"
+    assert "credentials" in (ROOT / ".dockerignore").read_text().split()
     docker = (ROOT / "Dockerfile").read_text()
     assert "torch==2.13.0" in docker and "download.pytorch.org/whl/cpu" in docker
     assert 'ENTRYPOINT ["skycell"]' in docker

@@ -27,6 +27,7 @@ import numpy as np
 
 from skycell.protocol.accounting import paper_bound_bits
 from skycell.protocol.recording import EVENTS, TELEMETRY, WORLD
+from skycell.protocol.security import security_bytes
 from skycell.tools.mcap_read import open_recording
 
 GLOBAL_METHODS = {"maddpg"}
@@ -75,6 +76,10 @@ def report(path: str | Path) -> dict[str, Any]:
         peers = n if method in GLOBAL_METHODS else min(k_max, n - 1) + 1
         bound = paper_bound_bits(peers, e_bits)
     steps = world_steps
+    # what the secure swarm's TLS and sender-naming keys added, apart (protocol/security.py);
+    # the hub writes "security" into the recording's identity (absent: an older or local run)
+    secure = rec.identity.get("security") == "mtls+acl"
+    security_bits = int(sum(8 * int(sent[j, 0]) * security_bytes(j, secure) for j in range(n)))
     rows_out = []
     for (ep, st), (snd, rcv) in sorted(per_step.items()):
         rows_out.append(
@@ -102,6 +107,9 @@ def report(path: str | Path) -> dict[str, Any]:
         "overhead_wire_bits": wire_bits,
         "overhead_bits_per_uav_step": payload_bits / (n * steps) if n and steps else 0.0,
         "overhead_wire_bits_per_uav_step": wire_bits / (n * steps) if n and steps else 0.0,
+        "security": "mtls+acl" if secure else "off",
+        "overhead_security_bits": security_bits,
+        "security_bytes_per_message": security_bits / 8 / messages if messages else 0.0,
         "telemetry_message_bits": e_bits,
         "bound_peers_U": peers,
         "paper_bound_bits_per_uav_step": bound,
@@ -134,6 +142,8 @@ def format_report(r: dict[str, Any]) -> str:
         f"  on the wire                {r['overhead_wire_bits']:,} bit",
         f"  payload / UAV / step       {r['overhead_bits_per_uav_step']:,.1f} bit",
         f"  wire / UAV / step          {r['overhead_wire_bits_per_uav_step']:,.1f} bit",
+        f"  security ({r['security']:<8})      {r['overhead_security_bits']:,} bit more on the "
+        f"wire, {r['security_bytes_per_message']:.1f} B / message",
         f"  E (mean message)           {r['telemetry_message_bits']:,.1f} bit",
         f"  paper bound (U-1)E, U={r['bound_peers_U']:<3}  "
         f"{r['paper_bound_bits_per_uav_step']:,.1f} bit / UAV / step",

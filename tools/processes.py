@@ -83,7 +83,8 @@ def cmd_hub(args: argparse.Namespace) -> int:
 
     def recorder() -> Any:
         # the MCAP hook, opened like the in-process hub's ("auto" is runs/<time>/run.mcap)
-        return open_recorder(scenario, args.log, "zenoh", signals=False)
+        security = "off" if args.insecure else "mtls+acl"  # bad credentials stop it first
+        return open_recorder(scenario, args.log, "zenoh", signals=False, security=security)
 
     return run_hub(
         scenario.world,

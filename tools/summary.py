@@ -94,6 +94,7 @@ def format_table(summary: Mapping[str, Any], title: str) -> str:
         ("overhead on wire", "overhead_wire_bits", "{:,.0f} bit"),
         ("overhead / UAV / step", "overhead_bits_per_uav_step", "{:,.1f} bit"),
         ("  on wire / UAV / step", "overhead_wire_bits_per_uav_step", "{:,.1f} bit"),
+        ("  + security on wire", "overhead_security_bits", "{:,.0f} bit"),  # Zenoh, secure
         ("paper bound / UAV / step", "paper_bound_bits_per_uav_step", "{:,.1f} bit"),
         ("missed actions", "missed_actions", "{:.0f}"),
         ("missed telemetry", "missed_telemetry", "{:.0f}"),

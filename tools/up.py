@@ -130,11 +130,18 @@ def default_log_path(root: str | Path = "runs") -> Path:
     return folder / "run.mcap"
 
 
-def open_recorder(scenario: Scenario, log: str | Path | None, transport: str, signals: bool = True):
+def open_recorder(
+    scenario: Scenario,
+    log: str | Path | None,
+    transport: str,
+    signals: bool = True,
+    security: str = "off",
+):
     """The run's MCAP Recorder (hub/recording/), or None when `log` is None (--no-log).
 
     `log` "auto" records to default_log_path(). SIGTERM/SIGINT then close the file properly.
-    Both transports' hubs open theirs here."""
+    Both transports' hubs open theirs here; `security` (the Zenoh hub's "mtls+acl" or "off")
+    lets `skycell overhead` count the security bytes from the recording alone."""
     if log is None:
         return None
     from skycell.hub.recording import Recorder
@@ -143,7 +150,7 @@ def open_recorder(scenario: Scenario, log: str | Path | None, transport: str, si
     rec = Recorder(
         path,
         scenario.to_dict(),
-        {"transport": transport, "scenario_source": scenario.source},
+        {"transport": transport, "scenario_source": scenario.source, "security": security},
         dt=scenario.world.dt,
     )
     if signals:  # a process with its own SIGTERM handling (the Zenoh hub) closes it itself

@@ -2,8 +2,11 @@
 
 No external service: the hub is a Python Zenoh session listening on a free loopback port, each
 agent a peer that connects to it and listens on its own ephemeral port (so agent-to-agent
-telemetry takes direct links). `Swarm` starts and stops the processes; `run_zenoh` is what
-`skycell up --transport zenoh` calls.
+telemetry takes direct links). Secure by default: `Swarm` makes throw-away credentials in its
+folder (tools/credentials.py; `DIR/credentials`), every endpoint is tls/, and each process gets
+its own certificate (the hub's; agent J's for the J-th agent spawned or `--want-id J`).
+`Swarm` starts and stops the processes; `run_zenoh` is what `skycell up --transport zenoh`
+calls.
 
 No process is left behind: the hub leads a new process group and every agent joins it; on the
 way out (normal end, Ctrl-C, SIGTERM, an exception, interpreter exit via atexit) the group gets

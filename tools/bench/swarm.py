@@ -6,9 +6,9 @@ fresh weights) for 2, 4, 8, 12 agents over Zenoh and in-process in the same run 
 step, fan-out, waits, agent compute) and where the CPU goes (each process's main thread and
 its Zenoh threads), so the next bottleneck is visible; the in-process swarm with the random
 policy; the same with learning on (batch 1024, timed over an episode during which every step
-learns); memory per agent process.
+learns); memory per agent process; the secure default against --insecure (security_section).
 
-    python -m skycell.tools.bench.swarm [--quick] [--repeats N]
+    python -m skycell.tools.bench.swarm [--quick] [--repeats N] [--security]
 """
 
 from __future__ import annotations
@@ -55,11 +55,14 @@ def _wait(p: Path, timeout: float = 120.0) -> None:
         time.sleep(0.01)
 
 
-def zenoh_run(s: sc.Scenario, learn: bool = False) -> dict[str, Any]:
+def zenoh_run(s: sc.Scenario, learn: bool = False, secure: bool = True) -> dict[str, Any]:
+    """One Zenoh swarm run timed between the hub's barriers (start-up excluded); secure (the
+    default of `skycell up`) or with --insecure."""
     with tempfile.TemporaryDirectory(prefix="skycell-bench-") as d:
         bar = Path(d) / "barrier"
         bar.mkdir()
-        with Swarm(s, workdir=d, learn=learn, hub_args=["--barrier", str(bar)]) as sw:
+        hub_args = ["--barrier", str(bar)]
+        with Swarm(s, workdir=d, learn=learn, hub_args=hub_args, secure=secure) as sw:
             sw.start()
             _wait(bar / "ready")
             (bar / "go").touch()
@@ -107,6 +110,53 @@ def _median_run(runs: list[dict[str, Any]]) -> dict[str, Any]:
     return runs[(len(runs) - 1) // 2]
 
 
+def security_section(n: int = 8, steps: int = 500, repeats: int = 5) -> list[str]:
+    """The secure default (mutual TLS + access control, protocol/security.py) against the same
+    swarm with --insecure: steps/s, interleaved in pairs, and the bytes security adds to each
+    telemetry message. Target: the secure swarm keeps >= 85 % of the insecure one's steps/s."""
+    s = _scenario(n, steps)
+    sec, ins = [], []
+    for _ in range(repeats):
+        ins.append(zenoh_run(s, secure=False))
+        sec.append(zenoh_run(s, secure=True))
+    ratios = sorted(
+        x["steps_per_second"] / y["steps_per_second"] for x, y in zip(sec, ins, strict=True)
+    )
+    med = statistics.median(ratios)
+
+    def cpu_ms(o: dict[str, Any]) -> float:  # the whole swarm's CPU per step (hub + agents)
+        b = _breakdown(o)
+        return b["hub_cpu_ms"] + n * b["agent_cpu_ms"]
+
+    cpu_sec = statistics.median(cpu_ms(o) for o in sec)
+    cpu_ins = statistics.median(cpu_ms(o) for o in ins)
+    o = _median_run(sec)
+    per_uav_step = o["overhead_security_bits"] / max(1, n * (o["steps"] + o["episodes"]))
+    return [
+        "",
+        "## Security: the secure default against --insecure",
+        "",
+        f"The swarm above ({n} agents, CMAD-DDQN, {steps} steps, loopback, peer mode) with its "
+        "default credentials (mutual TLS on every link, access control on every key: "
+        'docs/ZENOH.md, "Security") and with `--insecure` (plain TCP), '
+        f"{repeats} interleaved pairs, medians; ratio: median of the paired ratios (range). "
+        "Security bytes: what TLS and the sender-naming key add to one telemetry message on "
+        "the wire, counted apart from the payload and the Zenoh framing. Swarm CPU: the hub's "
+        "and every agent's process CPU per step (steadier than steps/s on a shared machine).",
+        "",
+        "| agents | secure steps/s | insecure steps/s | secure / insecure | swarm CPU ms/step "
+        "secure / insecure | security bytes / message | security bits / UAV / step "
+        "| payload bits / UAV / step | missed actions |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        f"| {n} | {statistics.median(o['steps_per_second'] for o in sec):.0f} "
+        f"| {statistics.median(o['steps_per_second'] for o in ins):.0f} "
+        f"| {med:.3f} ({ratios[0]:.3f}-{ratios[-1]:.3f}) | {cpu_sec:.2f} / {cpu_ins:.2f} "
+        f"| {o['security_bytes_per_message']:.1f} | {per_uav_step:.1f} "
+        f"| {o['overhead_bits_per_uav_step']:.1f} "
+        f"| {sum(x['missed_actions'] for x in sec + ins)} |",
+    ]
+
+
 def run(quick: bool = False, repeats: int | None = None) -> str:
     sizes = [2, 8] if quick else [2, 4, 8, 12]
     steps = 150 if quick else 500
@@ -116,7 +166,8 @@ def run(quick: bool = False, repeats: int | None = None) -> str:
         "## Swarm over Zenoh vs in-process",
         "",
         f"CMAD-DDQN with fresh weights, learning off, paper world (400 users), {steps} steps, "
-        f"{cores} CPU core(s); one OS process per agent plus the hub, loopback, peer mode. "
+        f"{cores} CPU core(s); one OS process per agent plus the hub, loopback, peer mode, "
+        "secure (the default; the last section compares --insecure). "
         f"Steps/s: median of {repeats} run(s) each, Zenoh and in-process interleaved; the "
         "other columns are the median Zenoh run's. Per step: the hub's world step; its "
         "fan-out (build, encode and put the N observations; the puts alone in brackets); "
@@ -205,6 +256,7 @@ def run(quick: bool = False, repeats: int | None = None) -> str:
         "RSS counts the pages a forked agent shares with the fork server (torch and the "
         "imports); PSS divides shared pages among the processes sharing them.",
     ]
+    lines += security_section(8, steps, 2 if quick else 5)
     return "\n".join(lines) + "\n"
 
 
@@ -213,4 +265,7 @@ if __name__ == "__main__":
     reps = None
     if "--repeats" in args:
         reps = int(args[args.index("--repeats") + 1])
-    print(run(quick="--quick" in args, repeats=reps))
+    if "--security" in args:  # that section alone
+        print("\n".join(security_section(repeats=reps or 5)))
+    else:
+        print(run(quick="--quick" in args, repeats=reps))
