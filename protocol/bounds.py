@@ -50,6 +50,27 @@ class Bounds:
     episodes: int
     n_users: int
 
+    def __post_init__(self) -> None:
+        # the limits with their slack, once: a valid message passes in one chained comparison
+        # per field and only a suspect one goes through the checks that name the field
+        lim = {}
+        for name, lo, hi in (
+            ("x", 0.0, self.width), ("y", 0.0, self.height), ("h", self.h_min, self.h_max),
+            ("e", 0.0, self.step_energy_max), ("left", 0.0, self.battery_j),
+            ("used", 0.0, self.battery_j + self.step_energy_max),
+        ):  # fmt: skip
+            lim[name] = (lo - _slack(lo), hi + _slack(hi))
+        object.__setattr__(self, "_lim", lim)
+
+    def _fast(self, pos: tuple[float, float, float], energy: float) -> bool:
+        lim = self._lim  # type: ignore[attr-defined]
+        x0, x1 = lim["x"]
+        y0, y1 = lim["y"]
+        h0, h1 = lim["h"]
+        e0, e1 = lim["e"]
+        x, y, h = pos
+        return x0 <= x <= x1 and y0 <= y <= y1 and h0 <= h <= h1 and e0 <= energy <= e1
+
     @classmethod
     def from_welcome(cls, scenario: dict[str, Any]) -> Bounds | None:
         """The bounds a hub welcomed with, or None from an older hub that sent none."""
@@ -58,7 +79,7 @@ class Bounds:
             return None
         return from_mapping(cls, data, WELCOME_KEY, "Welcome")
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> dict[str, Any]:  # the fields, not the cache
         return {f: getattr(self, f) for f in self.__dataclass_fields__}
 
     # ---- checks ---------------------------------------------------------------------------
@@ -93,6 +114,14 @@ class Bounds:
     def check_telemetry(self, t: Telemetry) -> None:
         """Raises ProtocolError("Telemetry", field, ..., reason="implausible") if `t` could not
         come from a UAV of this run."""
+        if (
+            self._fast(t.pos, t.energy)
+            and t.episode < self.episodes
+            and t.step <= self.steps
+            and t.score <= self.n_users
+            and t.score_free <= self.n_users
+        ):
+            return
         self._step("Telemetry", t.episode, t.step)
         self._pos("Telemetry", t.pos)
         self._range("Telemetry", "energy", t.energy, 0.0, self.step_energy_max)
@@ -101,6 +130,16 @@ class Bounds:
 
     def check_observation(self, o: Observation) -> None:
         """As `check_telemetry`, for the hub's observation of one UAV."""
+        lim = self._lim  # type: ignore[attr-defined]
+        if (
+            self._fast(o.pos, o.energy)
+            and lim["left"][0] <= o.energy_left <= lim["left"][1]
+            and lim["used"][0] <= o.energy_used <= lim["used"][1]
+            and o.episode < self.episodes
+            and o.step <= self.steps
+            and o.n_users == self.n_users
+        ):
+            return
         self._step("Observation", o.episode, o.step)
         self._pos("Observation", o.pos)
         self._range("Observation", "energy", o.energy, 0.0, self.step_energy_max)
