@@ -54,10 +54,18 @@ def agent_file(directory: str | Path, agent_id: int) -> Path:
 
 
 def policy_state(
-    policy: Policy, scenario: dict, command: str, world_model: dict | None = None
+    policy: Policy,
+    scenario: dict,
+    command: str,
+    world_model: dict | None = None,
+    flight: bool = False,
 ) -> dict[str, Any]:
     learner = getattr(policy, "learner", None)
     cfg = getattr(policy, "cfg", None)
+    if learner is not None:
+        learned = learner.flight_state() if flight else learner.learner_state()
+    else:
+        learned = {}
     return {
         "format": FORMAT,
         "version": VERSION,
@@ -66,7 +74,7 @@ def policy_state(
         "n_agents": policy.n_agents,
         "seed": policy.seed,
         "state_size": int(getattr(policy, "state_size", 0)),
-        "learner": learner.learner_state() if learner is not None else {},
+        "learner": learned,
         "hyperparameters": to_mapping(cfg) if cfg is not None else {},
         "scenario": scenario,
         "world_model": world_model or {},
@@ -81,9 +89,12 @@ def save_checkpoint(
     scenario: dict,
     command: str,
     world_model: dict | None = None,
+    flight: bool = False,
 ) -> list[Path]:
     """Write one file per policy (written to a temporary name, then renamed, so a crash never
-    leaves a half-written checkpoint that loads)."""
+    leaves a half-written checkpoint that loads). `flight`: only what flies (the learners'
+    `flight_state`: the acting network, no targets, critics or optimiser state), as the
+    shipped agents are kept; such a checkpoint cannot be trained on."""
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     sums = _manifest(d) or {}
@@ -91,7 +102,7 @@ def save_checkpoint(
     for p in policies:
         path = agent_file(d, p.agent_id)
         tmp = path.with_suffix(".pt.tmp")
-        torch.save(policy_state(p, scenario, command, world_model), tmp)
+        torch.save(policy_state(p, scenario, command, world_model, flight), tmp)
         sums[path.name] = _sha256(tmp)
         tmp.replace(path)
         paths.append(path)
@@ -201,6 +212,20 @@ class Checkpoint:
                 + " (retrain on this one, or pass --allow-model-mismatch to run it anyway)"
             )
         return diffs
+
+    @property
+    def flight(self) -> bool:
+        """Only what flies (save_checkpoint(flight=True)): it cannot go on learning."""
+        return any(st["learner"].get("flight") for st in self.agents.values())
+
+    def refuse_learning(self) -> None:
+        """A CheckpointError when this checkpoint cannot learn (a flight checkpoint)."""
+        if self.flight:
+            raise CheckpointError(
+                f"{self.directory}: a flight checkpoint (the acting networks only: no target "
+                "networks, critics or optimiser state), so it flies but cannot learn; train "
+                "from the full checkpoint `skycell train --out` wrote, or drop --learn"
+            )
 
     def config(self) -> AgentConfig:
         hyper = next(iter(self.agents.values()))["hyperparameters"]

@@ -108,6 +108,9 @@ def double_dqn_target(
         return reward + gamma * (1.0 - terminal) * q_next
 
 
+FLIGHT_DROPS = ("q_target", "optimizer")  # what flight_state() leaves out
+
+
 class DDQN:
     """One agent's Double-DQN learner: networks, optimiser, replay and schedules."""
 
@@ -254,11 +257,21 @@ class DDQN:
             "explore_rng": self.explore_rng.bit_generator.state,
         }
 
+    def flight_state(self) -> dict:
+        """What flies and nothing more (a shipped checkpoint, agent/shipped.py): the online
+        Q-network, counters and RNG states; no target network and no optimiser state, a
+        third of the full state. Such a learner flies but cannot go on learning."""
+        st = self.learner_state()
+        return {"flight": True, **{k: v for k, v in st.items() if k not in FLIGHT_DROPS}}
+
     def load_learner_state(self, st: dict) -> None:
         self._fast = None
         self.q.load_state_dict(st["q"])
-        self.q_target.load_state_dict(st["q_target"])
-        self.optimizer.load_state_dict(st["optimizer"])
+        if st.get("flight"):  # the target is the online net; the optimiser stays fresh
+            self.q_target.load_state_dict(st["q"])
+        else:
+            self.q_target.load_state_dict(st["q_target"])
+            self.optimizer.load_state_dict(st["optimizer"])
         self.env_steps = int(st["env_steps"])
         self.grad_steps = int(st["grad_steps"])
         self.episode = int(st["episode"])

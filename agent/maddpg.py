@@ -196,11 +196,24 @@ class MADDPG:
             "noise_rng": self.noise_rng.bit_generator.state,
         }
 
+    def flight_state(self) -> dict:
+        """What flies and nothing more (a shipped checkpoint): the actor, counters and RNG
+        states; no critics, targets or optimiser state. Such a learner cannot go on
+        learning (its critic would start from scratch)."""
+        keep = ("actor", "env_steps", "grad_steps", "episode", "noise_std", "torch_rng",
+                "replay_rng", "noise_rng")  # fmt: skip
+        st = self.learner_state()
+        return {"flight": True, **{k: st[k] for k in keep}}
+
     def load_learner_state(self, st: dict) -> None:
-        for name in ("actor", "actor_target", "critic", "critic_target"):
-            getattr(self, name).load_state_dict(st[name])
-        self.actor_opt.load_state_dict(st["actor_opt"])
-        self.critic_opt.load_state_dict(st["critic_opt"])
+        if st.get("flight"):
+            self.actor.load_state_dict(st["actor"])
+            self.actor_target.load_state_dict(st["actor"])
+        else:
+            for name in ("actor", "actor_target", "critic", "critic_target"):
+                getattr(self, name).load_state_dict(st[name])
+            self.actor_opt.load_state_dict(st["actor_opt"])
+            self.critic_opt.load_state_dict(st["critic_opt"])
         self.env_steps = int(st["env_steps"])
         self.grad_steps = int(st["grad_steps"])
         self.episode = int(st["episode"])

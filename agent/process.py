@@ -149,6 +149,25 @@ class AgentProcess:
             id_file.write_text(str(self.welcome.agent))
         return self.welcome
 
+    def _shipped(self, w: Welcome) -> str | None:
+        """The shipped agents' folder where the hub's scenario fits them (agent/shipped.py),
+        unless --untrained; logged either way, so a swarm never flies untrained networks
+        unannounced."""
+        from skycell.agent import shipped
+
+        if getattr(self.args, "untrained", False) or w.method not in ("cmad", "mad", "maddpg"):
+            return None
+        if self.args.learn:
+            log.warning("agent %d: --learn: the shipped agents fly but cannot learn; "
+                        "learning from an untrained network", w.agent)  # fmt: skip
+            return None
+        found, why = shipped.find(w.method, w.scenario, _welcome_part(w, "world_model"))
+        if found is None:
+            log.warning("agent %d: %s; flying an untrained network", w.agent, why)
+            return None
+        print(f"agent {w.agent}: flying {found.describe()}", file=sys.stderr, flush=True)
+        return str(found.path)
+
     def build(self, w: Welcome) -> None:
         from skycell.agent.config import AgentConfig
         from skycell.agent.methods import make_policy
@@ -159,17 +178,20 @@ class AgentProcess:
         swarm = from_mapping(SwarmConfig, _welcome_part(w, "swarm"), "swarm", "Welcome")
         j, n = w.agent, w.n_agents
         set_title(f"skycell agent {j}")
-        if self.args.checkpoint:
+        checkpoint = self.args.checkpoint or self._shipped(w)
+        if checkpoint:
             from skycell.agent.checkpoint import load_checkpoint
 
             ck = load_checkpoint(
-                self.args.checkpoint,
+                checkpoint,
                 expect_method=w.method,
                 n_agents=n,
                 agents=[j],
                 world_model=_welcome_part(w, "world_model"),
                 allow_model_mismatch=getattr(self.args, "allow_model_mismatch", False),
             )
+            if self.args.learn:
+                ck.refuse_learning()
             policy = ck.policy(j)
         else:
             policy = make_policy(w.method, j, n, agent_seed(w.seed, j), agent_cfg)

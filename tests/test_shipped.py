@@ -118,3 +118,112 @@ def test_compare_puts_every_shipped_method_beside_random_on_the_same_runs(
     assert line.endswith(f"| {rel:+.1f} % |")
     plot(rows, tmp_path / "c.png", "t")
     assert (tmp_path / "c.png").stat().st_size > 10_000
+
+
+SHIPPED_METHODS = ("cmad", "mad", "maddpg")
+
+
+@pytest.mark.parametrize("method", SHIPPED_METHODS)
+def test_the_shipped_agents_fit_paper_gmm_and_beat_random(method):
+    """The checkpoints in checkpoints/paper-gmm/: they load (checksums checked), fit the
+    scenario they claim, and on seeded runs they never trained on (the evaluator's seeds
+    start a million above the training seed) their EE beats the random policy's with the two
+    95 % CIs apart."""
+    from skycell.tools.evaluate import evaluate
+
+    s = sc.load("paper-gmm", [f"method={method}", "steps=300"])
+    found, why = shipped.find(method, s.to_dict(), s.world.model_fingerprint())
+    assert found is not None, why
+    info = found.info
+    assert info["scenario"]["name"] == "paper-gmm" and found.n_agents == 8
+    assert info["train_command"].split()[1:3] == ["train", "--scenario"]
+    assert f"--method {method}" in info["train_command"]
+    train_seed = int(info["scenario"]["seed"])
+    policies = load_checkpoint(found.path, expect_method=method, n_agents=8).policies(s.agent)
+    seed = train_seed + 2_000_000  # neither a training episode nor ship's evaluation
+    ev = evaluate(s, policies, runs=6, seed=seed, progress=False)
+    s_rand = sc.load("paper-gmm", ["method=random", "steps=300"])
+    rnd = evaluate(s_rand, None, runs=6, seed=seed, progress=False)
+    key = "energy_efficiency_bits_per_joule"
+    assert ev[key] - ev[f"{key}_ci95"] > rnd[key] + rnd[f"{key}_ci95"], (ev[key], rnd[key])
+    # and what shipped.json says of them is what they do on its own seeds, to the bit
+    claimed = info["evaluation"]
+    s_full = sc.load("paper-gmm", [f"method={method}", f"steps={claimed['steps']}"])
+    again = evaluate(s_full, policies, runs=claimed["runs"], seed=claimed["seed"], progress=False)
+    for k in ("energy_efficiency_bits_per_joule", "coverage_pct", "total_energy_j"):
+        assert again[k] == pytest.approx(claimed[k]["mean"], rel=1e-9), k
+
+
+def test_the_wheel_carries_the_shipped_agents(tmp_path):
+    """The Docker image installs the package (`pip install .`): the shipped agents must be in
+    the wheel, checksums and shipped.json beside them."""
+    import zipfile
+
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
+         "-w", str(tmp_path), str(root)],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    (wheel,) = tmp_path.glob("skycell-*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for method in SHIPPED_METHODS:
+        base = f"skycell/checkpoints/paper-gmm/{method}/"
+        assert base + "shipped.json" in names and base + "manifest.json" in names
+        assert {base + f"agent-{j:03d}.pt" for j in range(8)} <= names
+
+
+def test_standalone_agents_fly_the_shipped_ones_as_compose_runs_them(tmp_path):
+    """`skycell agent` with neither --checkpoint nor --untrained (compose.yaml's agents)
+    picks the shipped agents that the hub's Welcome fits, says so in its log, and flies them:
+    the Zenoh swarm's summary equals the in-process run of the same seed with the shipped
+    checkpoint named outright."""
+    from skycell.tools.up import run_up
+    from skycell.tools.zenoh_swarm import AGENTS_CHOOSE, Swarm
+
+    s = sc.load("paper-gmm", ["method=cmad", "steps=30", "seed=3", "episodes=1"])
+    found, why = shipped.find("cmad", s.to_dict(), s.world.model_fingerprint())
+    assert found is not None, why
+    with Swarm(s, workdir=tmp_path, checkpoint=AGENTS_CHOOSE) as sw:
+        sw.start()
+        try:
+            out = sw.wait(timeout=240)
+        except BaseException:
+            print(sw.logs())
+            raise
+        logs = sw.logs()
+    assert logs.count("flying the shipped cmad agents (checkpoints/paper-gmm/cmad") == 8
+    ref = run_up(s, transport="local", checkpoint=str(found.path), progress=False, log=None)
+    for key in ("energy_efficiency_bits_per_joule", "coverage_pct", "total_energy_j",
+                "overhead_payload_bits", "steps"):  # fmt: skip
+        assert out[key] == ref[key], key
+
+
+def test_a_shipped_checkpoint_flies_like_the_full_one_but_cannot_learn(shipped_tiny, tmp_path):
+    """Shipped agents keep only the acting network (save_checkpoint(flight=True)): they act
+    exactly as the full checkpoint does, take a fraction of its bytes, and a run that wants
+    to learn from them is refused by name instead of training a critic-less MADDPG or a DDQN
+    without its optimiser state."""
+    from skycell.agent.checkpoint import CheckpointError
+    from skycell.tools.evaluate import evaluate
+
+    s, base, folder = shipped_tiny
+    full = load_checkpoint(folder.parents[2] / "train")
+    flight = load_checkpoint(folder)
+    assert flight.flight and not full.flight
+    a = evaluate(s, full.policies(s.agent), runs=2, seed=77, progress=False)
+    b = evaluate(s, flight.policies(s.agent), runs=2, seed=77, progress=False)
+    assert a["per_run_energy_efficiency"] == b["per_run_energy_efficiency"]
+    size = sum(p.stat().st_size for p in folder.glob("agent-*.pt"))
+    assert size < 0.5 * sum(p.stat().st_size for p in full.directory.glob("agent-*.pt"))
+    with pytest.raises(CheckpointError, match="flight checkpoint.*cannot learn"):
+        flight.refuse_learning()
+    full.refuse_learning()  # the full one may
+    out = subprocess.run(
+        [sys.executable, "-m", "skycell.tools.cli", "up", "--transport", "local", "--agents",
+         "3", "--steps", "5", "--no-log", "--quiet", "--learn", "--checkpoint", str(folder),
+         *[f"--set={x}" for x in TINY]],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert out.returncode == 2 and "cannot learn" in out.stderr and "Traceback" not in out.stderr

@@ -31,6 +31,8 @@ COMMANDS: dict[str, str] = {
     "up": "skycell.tools.cli",
     "train": "skycell.tools.cli",
     "eval": "skycell.tools.cli",
+    "ship": "skycell.tools.ship",
+    "compare": "skycell.tools.compare",
     "hub": "skycell.tools.processes",
     "agent": "skycell.tools.processes",
     "credentials": "skycell.tools.credentials",
@@ -65,9 +67,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def cmd_up(args: argparse.Namespace) -> int:
     from skycell.tools.summary import format_table, write_json
-    from skycell.tools.up import run_up
+    from skycell.tools.up import replay_hint, run_up, shipped_checkpoint
 
-    extra = [f"uavs.count={args.agents}", f"method={args.method}"]
+    extra = [f"uavs.count={args.agents}"]
+    if args.method is not None:
+        extra.append(f"method={args.method}")
     if args.episodes is not None:
         extra.append(f"episodes={args.episodes}")
     scenario = load_scenario(args, extra)
@@ -77,7 +81,11 @@ def cmd_up(args: argparse.Namespace) -> int:
 
         ckpt = load_checkpoint(args.checkpoint, expect_method=scenario.method)
         check_checkpoint_model(ckpt, scenario, args.allow_model_mismatch)
+        if args.learn:
+            ckpt.refuse_learning()
         args.checkpoint = str(ckpt.directory)  # train --out's folder stands for its checkpoint
+    elif not args.untrained:
+        args.checkpoint = shipped_checkpoint(scenario, args.learn)
     out = run_up(
         scenario,
         transport=args.transport,
@@ -88,11 +96,10 @@ def cmd_up(args: argparse.Namespace) -> int:
         allow_model_mismatch=args.allow_model_mismatch,
         secure=not args.insecure,
     )
-    print(
-        format_table(
-            out, f"up ({args.transport}) {scenario.name}: {args.agents} agents, {args.method}"
-        )
-    )
+    title = f"up ({args.transport}) {scenario.name}: {args.agents} agents, {scenario.method}"
+    print(format_table(out, title))
+    if out.get("log"):
+        print(replay_hint(out["log"]))
     write_json(args.summary_json, out)
     return 0
 
@@ -214,11 +221,23 @@ def register(sub: Any) -> None:
     )
     p.add_argument("--agents", type=int, default=8)
     p.add_argument(
-        "--method", choices=["cmad", "mad", "maddpg", "random", "hover"], default="random"
+        "--method",
+        choices=["cmad", "mad", "maddpg", "random", "hover"],
+        default=None,
+        help="default: the scenario's (cmad for the paper's scenarios)",
     )
     p.add_argument("--episodes", type=int, default=1)
     p.add_argument(
-        "--checkpoint", default=None, metavar="DIR", help="load trained agents from this folder"
+        "--checkpoint",
+        default=None,
+        metavar="DIR",
+        help="load trained agents from this folder (default: the shipped agents, where the "
+        "run fits them: checkpoints/<scenario>/<method>/)",
+    )
+    p.add_argument(
+        "--untrained",
+        action="store_true",
+        help="fly freshly initialised networks even where shipped agents fit",
     )
     add_model_mismatch_flag(p)
     p.add_argument(

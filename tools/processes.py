@@ -189,7 +189,13 @@ def _register_agent(sub: Any) -> None:
         "--checkpoint",
         default=None,
         metavar="DIR",
-        help="load this agent's trained policy from a checkpoint folder",
+        help="load this agent's trained policy from a checkpoint folder (default: the shipped "
+        "agents, where the hub's scenario fits them)",
+    )
+    p.add_argument(
+        "--untrained",
+        action="store_true",
+        help="fly a freshly initialised network even where shipped agents fit",
     )
     p.add_argument(
         "--allow-model-mismatch",

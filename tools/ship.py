@@ -2,11 +2,13 @@
 
 It reads the checkpoint that `skycell train --out OUT` wrote, evaluates it greedily on seeded
 runs that training never saw (tools/evaluate.py; the random policy on the very same runs
-beside it, so the comparison is paired), and writes `checkpoints/<scenario>/<method>/`: the
-agents' files as they fly (agent/checkpoint.py `save_checkpoint` of the loaded policies, with
-its manifest of checksums) and `shipped.json` (agent/shipped.py): the exact train command, the
-commit, the scenario, the world-model fingerprint, the episodes and both evaluations with their
-95 % CI. `skycell up`, `skycell agent` and the Docker image then fly them wherever the run fits
+beside it, so the comparison is paired), and writes `checkpoints/<scenario>/<method>/`:
+- the agents' files as they fly, `save_checkpoint(flight=True)` (agent/checkpoint.py): the
+  acting networks only, no targets, critics or optimiser state, so MADDPG's eight agents take
+  a fraction of a megabyte instead of 8 MB; with the manifest of checksums;
+- `shipped.json` (agent/shipped.py): the exact train command and its commit, the scenario,
+  the world-model fingerprint, the episodes and both evaluations with their 95 % CI.
+`skycell up`, `skycell agent` and the Docker image then fly them wherever the run fits
 (agent/shipped.py says what "fits" means).
 """
 
@@ -48,40 +50,45 @@ def ship(
     runs: int = 100,
     seed: int | None = None,
     progress: bool = True,
+    steps: int | None = None,
 ) -> Path:
-    """Evaluate the checkpoint in `train_out` and write it under `dest` (default: the
-    package's checkpoints folder); returns the folder written."""
+    """Evaluate the checkpoint in `train_out` (on episodes of `steps` steps, default the
+    training's) and write it under `dest` (default: the package's checkpoints folder);
+    returns the folder written."""
     from skycell.tools import scenario as sc
 
     if runs < 1:
         raise ValueError(f"--runs {runs}: must be >= 1")
     src = Path(train_out)
     ck = load_checkpoint(src)
-    scenario = sc.load(data=ck.scenario)
+    if steps is not None and steps < 1:
+        raise ValueError(f"--steps {steps}: must be >= 1")
+    length = [f"steps={steps}"] if steps is not None else []
+    scenario = sc.load(data=ck.scenario, overrides=length)
     scenario.method = ck.method
     ck.check_world_model(scenario.world.model_fingerprint())
     policies = ck.policies()
     trained = evaluate(scenario, policies, runs=runs, seed=seed, progress=progress)
-    scenario_random = sc.load(data=ck.scenario)
+    scenario_random = sc.load(data=ck.scenario, overrides=length)
     scenario_random.method = "random"
     rand = evaluate(scenario_random, None, runs=runs, seed=trained["seed"], progress=progress)
     progress_file = src / "progress.json"
-    episodes = (
-        json.loads(progress_file.read_text())["episodes_done"] if progress_file.is_file() else None
-    )
+    done = json.loads(progress_file.read_text()) if progress_file.is_file() else {}
+    episodes = done.get("episodes_done")
     base = Path(dest) if dest is not None else shipped.root()
     folder = base / scenario.name / ck.method
     tmp = folder.with_name(folder.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
-    save_checkpoint(tmp, policies, ck.scenario, ck.command, ck.world_model)
+    save_checkpoint(tmp, policies, ck.scenario, ck.command, ck.world_model, flight=True)
     info = {
         "format": shipped.SHIPPED_FORMAT,
         "method": ck.method,
         "train_command": ck.command,
         "commit": git_commit(),
+        "train_commit": done.get("commit", "unknown"),
         "shipped_utc": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         "episodes": episodes,
-        "steps_per_episode": scenario.world.steps,
+        "steps_per_episode": ck.scenario["world"]["steps"],
         "scenario": ck.scenario,
         "world_model": ck.world_model,
         "evaluation": _figures(trained),
@@ -97,7 +104,9 @@ def ship(
 
 def cmd_ship(args: Any) -> int:
     try:
-        folder = ship(args.train_out, args.dest, args.runs, args.eval_seed, not args.quiet)
+        folder = ship(
+            args.train_out, args.dest, args.runs, args.eval_seed, not args.quiet, args.steps
+        )
     except (CheckpointError, ValueError) as exc:
         print(f"skycell ship: {exc}", file=sys.stderr)
         return 2
@@ -125,5 +134,7 @@ def register(sub: Any) -> None:
         default=None,
         help="run r is seeded EVAL_SEED + r (default: scenario seed + 1000000)",
     )
+    p.add_argument("--steps", type=positive_int, default=None,
+                   help="steps per evaluation episode (default: the training's)")  # fmt: skip
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_ship)

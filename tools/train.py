@@ -29,6 +29,7 @@ from skycell.agent.checkpoint import load_checkpoint, save_checkpoint
 from skycell.agent.grouped import DdqnGroup
 from skycell.agent.policy import Policy
 from skycell.hub.coordinator import Coordinator
+from skycell.hub.recording.identity import git_commit
 from skycell.hub.world import StepInfo
 from skycell.tools.local_swarm import build_policies, run_local
 from skycell.tools.progress import progress_bar as tqdm  # a bar on a tty, lines in a log
@@ -122,6 +123,7 @@ def train(
     n = scenario.world.uavs.count
     command = command or " ".join(shlex.quote(a) for a in sys.argv)
     state_path = out / "progress.json"
+    commit = git_commit()  # the code that trains (a resumed run records the last one)
     first = 0
     if state_path.is_file() and ckpt_dir.is_dir():
         done = json.loads(state_path.read_text())
@@ -189,10 +191,8 @@ def train(
         )
         save_replays(out / "replay", policies)
         _write_rows(out / "curves.csv", rows)
-        state_path.write_text(
-            json.dumps({"episodes_done": episode + 1, "updated": dt.datetime.now().isoformat()})
-            + "\n"
-        )
+        done = {"episodes_done": episode + 1, "updated": dt.datetime.now().isoformat()}
+        state_path.write_text(json.dumps({**done, "commit": commit}) + "\n")
         if (episode + 1) % PLOT_EVERY == 0 or episode + 1 == scenario.episodes:
             plot_curves(rows, n, out / "curves.png", title=f"{scenario.method} on {scenario.name}")
         bar.set_postfix(

@@ -16,6 +16,38 @@ from skycell.tools.progress import progress_bar as tqdm  # a bar on a tty, lines
 from skycell.tools.scenario import Scenario
 from skycell.tools.summary import combine_episodes
 
+LEARNERS = ("cmad", "mad", "maddpg")
+
+
+def shipped_checkpoint(scenario: Scenario, learn: bool = False, quiet: bool = False) -> str | None:
+    """The shipped agents' folder where this run fits them (agent/shipped.py), else None;
+    either way one line on stderr says what flies, so nobody mistakes untrained networks
+    for trained ones."""
+    import sys
+
+    from skycell.agent import shipped
+
+    if scenario.method not in LEARNERS:
+        return None
+    found, why = shipped.find(
+        scenario.method, scenario.to_dict(), scenario.world.model_fingerprint()
+    )
+    if found is not None and learn:  # shipped agents are flight checkpoints
+        found, why = None, "--learn: the shipped agents fly but cannot learn (no optimiser state)"
+    if not quiet:
+        if found is not None:
+            print(f"up: flying {found.describe()}; --untrained for fresh networks",
+                  file=sys.stderr)  # fmt: skip
+        else:
+            print(f"up: {why}; flying untrained {scenario.method} networks "
+                  "(skycell train, then --checkpoint DIR)", file=sys.stderr)  # fmt: skip
+    return str(found.path) if found is not None else None
+
+
+def replay_hint(log: str | Path) -> str:
+    """The one command that shows a recording."""
+    return f"replay it: skycell replay {log}   (or --save run.rrd, --web, --screenshot out.png)"
+
 
 def overhead_figures(
     ledger: Ledger, n_agents: int, steps: int, sends: str, max_neighbours: int
@@ -25,6 +57,7 @@ def overhead_figures(
     observation, the episode's step 0 and its last one included."""
     tot = ledger.totals()
     per_uav_step = tot["payload_bits"] / (n_agents * steps) if steps and n_agents else 0.0
+    wire_per_uav_step = tot["wire_bits"] / (n_agents * steps) if steps and n_agents else 0.0
     messages = tot["messages"]
     e_bits = tot["payload_bits"] / messages if messages else 0.0
     if sends == "all":
@@ -38,6 +71,7 @@ def overhead_figures(
         "overhead_wire_bits": tot["wire_bits"],
         "overhead_messages": messages,
         "overhead_bits_per_uav_step": per_uav_step,
+        "overhead_wire_bits_per_uav_step": wire_per_uav_step,
         "telemetry_message_bits": e_bits,
         "paper_bound_bits_per_uav_step": paper_bound_bits(peers, e_bits) if messages else 0.0,
     }
@@ -55,10 +89,12 @@ def run_up(
 ) -> dict[str, Any]:
     """`secure` (Zenoh only): mutual TLS and access control with credentials made for this run
     (docs/ZENOH.md, "Security"); off, plain TCP as before."""
+    if log is not None and str(log) == "auto":  # resolved here, so the summary can name it
+        log = str(default_log_path())
     if transport != "local":
         from skycell.tools.zenoh_swarm import run_zenoh
 
-        return run_zenoh(
+        out = run_zenoh(
             scenario,
             checkpoint=checkpoint,
             learn=learn,
@@ -67,6 +103,9 @@ def run_up(
             allow_model_mismatch=allow_model_mismatch,
             secure=secure,
         )
+        if log is not None:
+            out.setdefault("log", log)
+        return out
     from skycell.tools.local_swarm import build_policies, run_local
 
     n = scenario.world.uavs.count

@@ -31,6 +31,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+# Swarm(checkpoint=AGENTS_CHOOSE): no --checkpoint and no --untrained for the agents, which then
+# choose for themselves as a standalone `skycell agent` does (agent/shipped.py)
+AGENTS_CHOOSE = "<the agents choose>"
+
 GRACE_S = 3.0
 
 
@@ -184,8 +188,12 @@ class Swarm:
             cmd += ["--listen", "none"]
         if self.learn:
             cmd.append("--learn")
-        if self.checkpoint:
+        if self.checkpoint == AGENTS_CHOOSE:
+            pass  # as compose's agents: each picks the shipped agents the Welcome fits
+        elif self.checkpoint:
             cmd += ["--checkpoint", str(self.checkpoint)]
+        else:  # `up` already chose: the agents must not pick the shipped ones themselves
+            cmd += ["--untrained"]
         if self.verbose:
             cmd.append("--verbose")
         return cmd + self.agent_args + list(extra)
