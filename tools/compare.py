@@ -87,8 +87,9 @@ def plot(rows: list[dict[str, Any]], path: str | Path, title: str) -> None:
                              constrained_layout=True)  # fmt: skip
     names = [LABEL.get(r["method"], r["method"]) for r in rows]
     for ax, (key, label, _) in zip(axes, COLUMNS, strict=True):
-        vals = [r[key] for r in rows]
-        errs = [r.get(f"{key}_ci95", 0.0) or 0.0 for r in rows]
+        scale = 1e-3 if key == "total_energy_j" else 1.0  # kJ, as the table
+        vals = [r[key] * scale for r in rows]
+        errs = [(r.get(f"{key}_ci95", 0.0) or 0.0) * scale for r in rows]
         ax.bar(range(len(rows)), vals, yerr=errs, capsize=3, color="tab:blue")
         ax.set_xticks(range(len(rows)), names, rotation=45, ha="right")
         ax.set_title(label, fontsize=9)
