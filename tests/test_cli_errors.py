@@ -84,13 +84,17 @@ def test_progress_in_a_log_is_lines_not_frames(tmp_path):
 
 
 @pytest.mark.slow
-def test_up_stopped_by_sigterm_writes_its_summary_so_far(tmp_path):
+@pytest.mark.parametrize("transport", ["zenoh", "local"])
+def test_up_stopped_by_sigterm_writes_its_summary_so_far(tmp_path, transport):
+    """Either transport: the summary of the steps run so far, marked, exit 128 + 15; the
+    in-process run's recording is closed with that summary in it."""
     out = tmp_path / "summary.json"
     err = tmp_path / "err.log"
+    log = ["--log", str(tmp_path / "run.mcap")] if transport == "local" else ["--no-log"]
     with open(err, "w") as ferr:
         p = subprocess.Popen(
             [SKYCELL, "up", "--agents", "2", "--method", "random", "--steps", "100000",
-             "--no-log", "--summary-json", str(out)],
+             "--transport", transport, *log, "--summary-json", str(out)],
             stdout=subprocess.DEVNULL, stderr=ferr, stdin=subprocess.DEVNULL, cwd=ROOT,
         )  # fmt: skip
         try:
@@ -110,4 +114,11 @@ def test_up_stopped_by_sigterm_writes_its_summary_so_far(tmp_path):
     summary = json.loads(out.read_text())
     assert summary["interrupted"] == "SIGTERM"
     assert 0 < summary["steps"] < 100000
-    assert summary["transport"] == "zenoh"
+    assert summary["transport"] == transport
+    if transport == "local":
+        from skycell.tools.mcap_read import open_recording
+
+        rec = open_recording(tmp_path / "run.mcap")
+        assert not rec.truncated
+        assert rec.summary()["steps"] == summary["steps"]
+        assert rec.summary()["interrupted"] == "SIGTERM"

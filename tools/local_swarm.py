@@ -67,6 +67,7 @@ def run_local(
     recorder: Recorder | None = None,
     first_episode: int = 0,
     n_episodes: int | None = None,
+    stop: Callable[[], bool] | None = None,
     group: DdqnGroup | None = None,
 ) -> SwarmRun:
     """Run episodes `first_episode` .. `first_episode + n_episodes - 1` (default: all of
@@ -77,6 +78,9 @@ def run_local(
     With a `recorder` (hub/recording/) the hub records what it would see over Zenoh: every
     observation it sends and action it gets (the very bytes), each step's world, and the
     agents' telemetry accounting; the caller closes it.
+
+    `stop`, polled before each step, ends the run early when it returns True (a signal
+    caught by `skycell up`): the counters then hold the steps run so far.
 
     With a `group` (agent/grouped.py, the policies' DDQN learners trained together) the
     agents act in two phases: once every agent has built its state and stored its transition,
@@ -151,6 +155,8 @@ def run_local(
     t0 = time.perf_counter()
     hub.start_episode()
     while not hub.finished:
+        if stop is not None and stop():  # asked to end early: the steps so far stand
+            break
         pump()
         if any(a.busy for a in agents):
             for a in agents:

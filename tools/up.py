@@ -7,6 +7,7 @@ come from the agents' own ledgers of what they sent, merged, and sit beside the 
 
 from __future__ import annotations
 
+import signal
 import time
 from pathlib import Path
 from typing import Any
@@ -130,13 +131,18 @@ def run_up(
         disable=not progress,
         leave=False,
     )
-    recorder = open_recorder(scenario, log, "local")
+    # SIGTERM/SIGINT end the run after the step in progress and keep its summary so far, as
+    # the Zenoh hub does (tools/interrupted.py); the recorder then closes with that summary
+    recorder = open_recorder(scenario, log, "local", signals=False)
+    got: list[int] = []
+    old = _catch_signals(got)
     try:
         run = run_local(
             scenario,
             policies=policies,
             on_step=lambda hub, info: bar.update(1),
             recorder=recorder,
+            stop=lambda: bool(got),
         )
         bar.close()
         out = summarise_run(
@@ -149,13 +155,38 @@ def run_up(
             rejected=run.rejects.total,
             transport="local",
         )
+        if got:
+            out["interrupted"] = signal.Signals(got[0]).name
         if recorder is not None:
             out["log"] = str(recorder.path)
             recorder.close(out)
+        if got:
+            from skycell.tools.interrupted import Interrupted
+
+            raise Interrupted(got[0], out)
         return out
     finally:
+        _restore_signals(old)
         if recorder is not None:
             recorder.close()
+
+
+def _catch_signals(got: list[int]) -> dict[int, Any] | None:
+    """SIGTERM and SIGINT append their number to `got` instead of ending the process (the
+    loop polls it); None where handlers cannot be installed (not the main thread)."""
+    old = {}
+    try:
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            old[signum] = signal.signal(signum, lambda n, _f: got.append(n))
+    except ValueError:
+        _restore_signals(old)
+        return None
+    return old
+
+
+def _restore_signals(old: dict[int, Any] | None) -> None:
+    for signum, handler in (old or {}).items():
+        signal.signal(signum, handler)
 
 
 def default_log_path(root: str | Path = "runs") -> Path:
