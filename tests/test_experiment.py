@@ -263,3 +263,33 @@ def test_an_experiment_file_with_an_unknown_method_or_key_is_refused_by_name(tmp
     path.write_text('reference = "9"\n' + base)
     with pytest.raises(ConfigError, match="reference.*points: 2"):
         spec.load_experiment(str(path))
+
+
+def test_overhead_from_recordings_cmad_within_its_bound_maddpg_grows(tmp_path):
+    """Issue 11's overhead claim read from real MCAP recordings (`skycell overhead`), not from
+    the evaluator's count: CMAD-DDQN's mean bits per UAV per step stay within the paper's
+    bound (U_L - 1) E at every fleet size, while MADDPG's, which sends to every other UAV,
+    grow with the number of UAVs."""
+    from skycell.tools import scenario as sc
+    from skycell.tools.overhead import report
+    from skycell.tools.up import run_up
+
+    got = {}
+    for method in ("cmad", "maddpg"):
+        for n in (2, 4, 8):
+            s = sc.load(
+                "paper-gmm",
+                [f"method={method}", f"uavs.count={n}", "steps=15", "episodes=1",
+                 "users.0.count=60", "users.1.count=60"],
+            )  # fmt: skip
+            path = tmp_path / f"{method}-{n}.mcap"
+            out = run_up(s, transport="local", progress=False, log=str(path))
+            r = report(path)
+            assert r["complete"] and r["overhead_payload_bits"] == out["overhead_payload_bits"]
+            got[method, n] = r
+    for n in (2, 4, 8):
+        c = got["cmad", n]
+        assert 0 < c["overhead_bits_per_uav_step"] <= c["paper_bound_bits_per_uav_step"]
+    m = [got["maddpg", n]["overhead_bits_per_uav_step"] for n in (2, 4, 8)]
+    assert m[0] < m[1] < m[2]
+    assert got["cmad", 8]["overhead_bits_per_uav_step"] < m[2]
