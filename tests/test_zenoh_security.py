@@ -280,3 +280,71 @@ def test_security_bytes_from_the_recording_equal_the_summarys(tmp_path):
     assert r["overhead_wire_bits"] == out["overhead_wire_bits"]
     assert r["security_bytes_per_message"] == 25.0  # TLS record 22, "/j" 2, framing 1
     assert "security (mtls+acl)" in format_report(r)
+
+
+def _events(out: dict, kind: str, agent: int) -> list[dict]:
+    return [e for e in out["events"] if e["event"] == kind and e.get("agent") == agent]
+
+
+@pytest.mark.slow
+def test_a_member_cannot_keep_a_dead_agent_alive_or_take_its_id(tmp_path):
+    """Agent 1 is SIGKILLed while a session with agent 3's certificate squats agent 1's
+    liveliness token and asks for id 1: the hub still sees 1 gone within a lease, gives id 1
+    to no one but the restarted agent 1 (its certificate), and the run completes."""
+    n, steps, lease = 4, 300, 1.0
+    s = scenario(n, steps)
+    with Swarm(s, workdir=tmp_path / "swarm", hub_args=["--pace", "0.02"]) as sw:
+        try:
+            sw.start()
+            member = Hostile(sw.endpoint, tls_section(sw.credentials, "agent-3"), ("sc/o/3",))
+            t_end = time.monotonic() + 60
+            while member.obs is None or member.obs.step < 5:
+                assert time.monotonic() < t_end, "agent 3's certificate never saw a step"
+                member.pump(0.05)
+            member.token("sc/l/1")
+            member.pump(0.3)
+            t_kill = time.time()
+            sw.agents[1].kill()  # the Swarm's agent 1 holds agent-1's certificate
+            me = member.speaker.zid
+            for _ in range(10):  # while 1 is away: take its id, on its key and on its own
+                member.put("sc/j/1", encode(Join(session=me, method="cmad", wanted=1)), me.encode())
+                member.put("sc/j/3", encode(Join(session=me, method="cmad", wanted=1)), me.encode())
+                member.pump(0.1)
+            sw.spawn_agent(["--want-id", "1"], name="agent-1-again")
+            out = sw.wait(timeout=120)
+            member.close()
+        except BaseException:
+            print(sw.logs())
+            raise
+    assert out["steps"] == steps
+    gone = _events(out, "gone", 1)
+    assert gone and gone[0]["t"] - t_kill < lease, "a squatted token kept agent 1 alive"
+    joins = _events(out, "join", 1)
+    assert len(joins) == 2 and joins[1]["rejoin"], joins  # agent 1, then agent 1 again
+    assert me not in {e["session"] for e in out["events"] if e["event"] == "join"}
+    assert out["rejected_by_cause"].get("Join/impostor", 0) >= 1
+    assert out["absent_actions"] >= 1 and out["impostor_actions"] == 0
+
+
+@pytest.mark.slow
+def test_a_squatted_hub_token_keeps_no_agent_once_the_hub_is_killed(tmp_path):
+    s = scenario(3, 100000)
+    with Swarm(s, workdir=tmp_path / "swarm", hub_args=["--pace", "0.01"]) as sw:
+        sw.start()
+        member = Hostile(sw.endpoint, tls_section(sw.credentials, "agent-2"), ("sc/o/2",))
+        try:
+            t_end = time.monotonic() + 60
+            while member.obs is None:
+                assert time.monotonic() < t_end, "no step seen"
+                member.pump(0.05)
+            member.token("sc/h")
+            member.pump(0.5)
+            t0 = time.monotonic()
+            sw.hub.kill()
+            sw.hub.wait()
+            for a in sw.agents:
+                a.wait(timeout=10.0)
+            took = time.monotonic() - t0
+        finally:
+            member.close()
+    assert took < 6.0, f"agents took {took:.1f} s to leave"
