@@ -36,6 +36,7 @@ import numpy as np
 
 from skycell.hub.bounds import bounds_of
 from skycell.hub.config import WorldConfig
+from skycell.hub.run_summary import run_summary
 from skycell.protocol import keys as K
 from skycell.protocol.bounds import WELCOME_KEY as BOUNDS_KEY
 from skycell.protocol.codec import encode
@@ -46,7 +47,6 @@ from skycell.protocol.process import fast_exit, open_failure, set_title
 from skycell.protocol.reports import (
     TelemetryTally,
     decode_report,
-    rejections_by_cause,
     report_max_bytes,
 )
 from skycell.protocol.security import (
@@ -54,7 +54,6 @@ from skycell.protocol.security import (
     check_endpoints,
     default_endpoint,
     from_args,
-    security_bytes,
     session_security,
 )
 from skycell.protocol.swarm import SwarmConfig
@@ -454,75 +453,9 @@ class HubProcess:
             self._event("report_lost", **ev)
 
     def summary(self) -> dict[str, Any]:
-        ledger = self.tally.ledger()  # from the rows the recording holds, not the ledgers
-        missed_tel = sum(
-            int(r["counters"].get("missed_telemetry", 0)) for r in self.reports.values()
-        )
-        agent_rejects = sum(int(r.get("rejected", 0)) for r in self.reports.values())
-        out = self.summarise(
-            self.coord.counters,
-            ledger,
-            self.wall_s,
-            self.sends,
-            missed_telemetry=missed_tel,
-            rejected=self.rejects.total + agent_rejects,
-            transport="zenoh",
-        )
-        c = self.coord.counters
-        agent_timing: dict[str, float] = {}
-        for r in self.reports.values():
-            for k, v in (r.get("timing") or {}).items():
-                agent_timing[k] = agent_timing.get(k, 0.0) + float(v)
-        out.update(
-            absent_actions=c.absent_actions,
-            stale_actions=c.stale_actions,
-            duplicate_actions=c.duplicate_actions,
-            impostor_messages=self.impostors,
-            impostor_actions=c.impostor_actions,
-            hub_rejected=self.rejects.total,
-            agent_rejected=agent_rejects,
-            rejected_by_cause={f"{k}/{r}": n for (k, r), n in self.rejects.counts().items()},
-            agent_rejected_by_cause=rejections_by_cause(self.reports.values()),
-            joins=self.joins,
-            refused_joins=self.refused_joins,
-            agent_reports=len(self.reports),
-            reports_lost=self.reports_lost,
-            late_telemetry=sum(
-                int(r["counters"].get("late_telemetry", 0)) for r in self.reports.values()
-            ),
-            events=self.events,
-            hub_timing_s=dict(self.timing),
-            episode_wall_s=[
-                b - a
-                for a, b in zip(
-                    self.episode_starts,
-                    [*self.episode_starts[1:], self.t_start + self.wall_s],
-                    strict=True,
-                )
-            ],
-            agent_timing_s=agent_timing,
-            hub_pid=os.getpid(),
-            **self._security_figures(ledger),
-            overhead_links=[
-                [s, r, c["messages"], c["payload_bits"], c["wire_bits"]]
-                for (s, r), c in ledger.per_link().items()
-            ],
-        )
-        return out
-
-    def _security_figures(self, ledger: Any) -> dict[str, Any]:
-        """What security added to the telemetry on the wire, apart from the payload and Zenoh's
-        framing (the `overhead_*` figures, which are the same with security on or off): per
-        message the TLS record and the key's sender suffix (protocol/security.py)."""
-        msgs = bits = 0
-        for (s, _r), c in ledger.per_link().items():
-            msgs += c["messages"]
-            bits += 8 * c["messages"] * security_bytes(s, self.secure)
-        return {
-            "security": "mtls+acl" if self.secure else "off",
-            "overhead_security_bits": bits,
-            "security_bytes_per_message": bits / 8 / msgs if msgs else 0.0,
-        }
+        """The run's summary: the in-process swarm's keys and the Zenoh hub's own
+        (hub/run_summary.py)."""
+        return run_summary(self)
 
     def finish(self, reason: str = "done") -> None:
         self._send(self.keys.end(), encode(End(reason=reason)))

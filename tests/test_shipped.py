@@ -157,12 +157,22 @@ def test_the_shipped_agents_fit_paper_gmm_and_beat_random(method):
 def test_the_wheel_carries_the_shipped_agents(tmp_path):
     """The Docker image installs the package (`pip install .`): the shipped agents must be in
     the wheel, checksums and shipped.json beside them."""
+    import shutil
     import zipfile
 
     root = Path(__file__).resolve().parents[1]
+    files = subprocess.run(
+        ["git", "-C", str(root), "ls-files", "-co", "--exclude-standard"],
+        capture_output=True, text=True, check=True,
+    ).stdout.split()  # fmt: skip
+    src = tmp_path / "src"  # a copy, so the build leaves nothing in the checkout
+    for f in files:
+        if (root / f).is_file():
+            (src / f).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(root / f, src / f)
     out = subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-         "-w", str(tmp_path), str(root)],
+         "-w", str(tmp_path), str(src)],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert out.returncode == 0, out.stderr[-2000:]
