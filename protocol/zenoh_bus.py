@@ -43,6 +43,17 @@ LiveCallback = Callable[[str, bool], None]
 _WAKE = object()
 
 
+# How long a put waits for room in a link's transmit queue before Zenoh drops it. Zenoh's
+# default, 1 ms, is shorter than a scheduler time slice: its queue holds two batches per
+# priority, every express put is a batch of its own, so a burst of puts (a step's telemetry,
+# or a router forwarding it) drops messages whenever the thread that drains the queue is off
+# the CPU for a millisecond. Measured with the router-mode hub (4 agents, 82 steps, all on one
+# core): 1 ms lost a telemetry message or an action in 3 runs of 4, 100 ms in none of 8
+# (tests/test_zenoh_congestion.py). A dropped message costs a whole deadline and makes the run
+# differ from the in-process one.
+DROP_WAIT_US = 100_000
+
+
 def zenoh_config(
     mode: str = "peer",
     listen: Iterable[str] | None = None,
@@ -72,6 +83,9 @@ def zenoh_config(
     if connect_timeout_ms is not None:
         cfg.insert_json5("connect/timeout_ms", str(int(connect_timeout_ms)))
     cfg.insert_json5("transport/link/tx/lease", str(max(100, int(round(lease_s * 1000)))))
+    cfg.insert_json5(
+        "transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(DROP_WAIT_US)
+    )
     if security is not None:
         cfg.insert_json5("transport/link/tls", json.dumps(security["tls"]))
         cfg.insert_json5("access_control", json.dumps(security["access_control"]))
