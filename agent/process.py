@@ -295,6 +295,8 @@ class AgentProcess:
         self.timing["steps"] += 1
 
     def on_tel(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        if self.ended:  # after End (and maybe the final report) a late neighbour's telemetry
+            return  # must not complete a step: its action would go out with no ledger left
         m = self.machine
         was_busy = m.busy
         t = time.perf_counter()
@@ -305,6 +307,8 @@ class AgentProcess:
             self.timing["telemetry_wait_s"] += t - self.t_obs
 
     def on_tel_secure(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        if self.ended:  # as on_tel
+            return
         sender = self.tel_senders.get(key)
         if sender is None:  # not a sender of this swarm (a wildcard subscription)
             self.rejects.reject(

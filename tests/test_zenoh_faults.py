@@ -153,3 +153,22 @@ def test_agents_leave_when_the_hub_dies(tmp_path):
             a.wait(timeout=8.0)
         took = time.monotonic() - t0
     assert took < 6.0, f"agents took {took:.1f} s to leave"
+
+
+@pytest.mark.parametrize("secure", [True, False])
+def test_agents_end_cleanly_when_the_hub_is_stopped_mid_step(tmp_path, secure):
+    """`docker compose down`: SIGTERM to the hub mid-run. It sends End; every agent sends its
+    final report and exits 0, even when a neighbour's telemetry for the step in progress
+    arrives after End (it used to complete the step and crash on the spent ledger)."""
+    s = scenario("cmad", 3, 100000)
+    with Swarm(s, workdir=tmp_path, hub_args=["--pace", "0.002"], secure=secure) as sw:
+        sw.start()
+        for i in range(3):
+            sw.agent_id(i)
+        time.sleep(1.0)
+        sw.hub.send_signal(signal.SIGTERM)
+        assert sw.hub.wait(timeout=30) == 128 + signal.SIGTERM
+        codes = [a.wait(timeout=30) for a in sw.agents]
+        logs = sw.logs()
+    assert codes == [0, 0, 0], logs
+    assert "Traceback" not in logs
