@@ -5,8 +5,8 @@
    interleaved (the order rotates each repeat), each recording run is paired with the
    no-recording run next to it, and the figure is the median over repeats of the paired
    slowdown. Beside it, the recorder's own time per step, measured directly (the time spent
-   inside its calls: message, on_step, event, and the accounting hook `tap` puts on the
-   ledger, less the ledger's own time) and as a share of the step time
+   inside its calls: message, messages, on_step, event; its telemetry rows are appended by
+   the ledger itself) and as a share of the step time
    without recording: the less noisy of the two figures. Target: <= 10 %.
 2. File size per step, read-back time and replay conversion (`skycell replay --save`) of a
    1500-step, 8-UAV, 400-user episode.
@@ -103,29 +103,15 @@ def timed(cls: type) -> type:
             super().event(*a, **k)
             self.busy_s += clock() - t0
 
-        def tap(self, ledger: Any) -> Any:
-            # the accounting hook: its whole time less the ledger's own (the recorder's
-            # telemetry() is called from it, or replaced by it)
-            original = ledger.record
-            inner = [0.0]
+        def messages(self, *a: Any, **k: Any) -> None:
+            t0 = clock()
+            super().messages(*a, **k)
+            self.busy_s += clock() - t0
 
-            def ledger_record(*a: Any, **k: Any) -> None:
-                t0 = clock()
-                original(*a, **k)
-                inner[0] += clock() - t0
-
-            ledger.record = ledger_record
-            super().tap(ledger)
-            tapped = ledger.record
-
-            def record(*a: Any, **k: Any) -> None:
-                t0 = clock()
-                before = inner[0]
-                tapped(*a, **k)
-                self.busy_s += clock() - t0 - (inner[0] - before)
-
-            ledger.record = record
-            return ledger
+        # tap() is not wrapped: the Recorder's tap only hands the ledger its row list (an
+        # append per telemetry message, inside Ledger.record either way), and wrapping the
+        # ledger's record() would add two Python calls per message that only the benchmark
+        # pays (about 4 % of a CMAD-DDQN step)
 
     Timed.__name__ = f"Timed{cls.__name__}"
     return Timed
