@@ -157,6 +157,8 @@ def run_up(
         )
         if got:
             out["interrupted"] = signal.Signals(got[0]).name
+            if recorder is not None:
+                recorder.stopped_by(got[0])
         if recorder is not None:
             out["log"] = str(recorder.path)
             recorder.close(out)

@@ -88,6 +88,7 @@ class Recorder:
         self._busy = False
         self._owner = 0
         self._signalled: int | None = None
+        self._stopped_by: int | None = None  # a signal its owner handled (stopped_by)
         self.closed = False
         self.writer_cpu_s = 0.0  # the writer process's CPU, known once closed
         self._chunk_size = int(chunk_size)
@@ -317,7 +318,8 @@ class Recorder:
                 self._tel_mark(None)
                 if summary is not None:
                     self._write(SUMMARY, self._pack64(dict(summary)))
-                reason = "signal" if self._signalled is not None else "closed"
+                stopped = self._signalled is not None or self._stopped_by is not None
+                reason = "signal" if stopped else "closed"
                 self._event_nolock("run_end", reason=reason, counts=self.counts)
                 self.closed = True  # message() drops from here on
                 self._finalize()
@@ -358,6 +360,18 @@ class Recorder:
         for s in signums:
             signal.signal(s, handler)
         return True
+
+    def stopped_by(self, signum: int) -> None:
+        """The run was stopped by `signum` and its owner closes the file itself (the
+        in-process `up`, which ends after the step in progress): the `signal` event now, and
+        `run_end` will say reason "signal", as when this recorder's own handler closes it."""
+        if not self._enter():
+            return
+        try:
+            self._stopped_by = int(signum)
+            self._event_nolock("signal", signal=signal.Signals(signum).name)
+        finally:
+            self._leave()
 
     def _finish_on_signal(self) -> None:
         signum = self._signalled
