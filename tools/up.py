@@ -46,8 +46,12 @@ def shipped_checkpoint(scenario: Scenario, learn: bool = False, quiet: bool = Fa
 
 
 def replay_hint(log: str | Path) -> str:
-    """The one command that shows a recording."""
-    return f"replay it: skycell replay {log}   (or --save run.rrd, --web, --screenshot out.png)"
+    """The one command that shows a recording, spelt as this one was called (`make run`
+    calls .venv/bin/skycell)."""
+    import sys
+
+    exe = sys.argv[0] if sys.argv and Path(sys.argv[0]).name == "skycell" else "skycell"
+    return f"replay it: {exe} replay {log}   (or --save run.rrd, --web, --screenshot out.png)"
 
 
 def overhead_figures(
