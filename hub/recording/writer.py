@@ -105,17 +105,16 @@ class RunFile:
         self._schema_ids: dict[str, int] = {}
         self._cid_of: dict[str, int] = {}
         self._topic_of: list[str] = [""]
-        self._ahead = np.zeros(1, dtype=np.int64)
         self._seq = np.zeros(1, dtype=np.int64)  # next sequence number per channel id
         self._ahead_of: dict[tuple[str, ...], np.ndarray] = {}  # a bundle's keys -> aheads
         self._raw_counts: dict[str, int] = {}  # protocol messages bundled, per key
         for name, schema in SCHEMAS.items():
             self._schema(name, SchemaEncoding.JSONSchema, json.dumps(schema).encode())
         for topic, name in CHANNELS.items():
-            self._channel(topic, name, MessageEncoding.MessagePack, {"kind": "hub"}, 0)
+            self._channel(topic, name, MessageEncoding.MessagePack, {"kind": "hub"})
         for topic, (name, fds) in viz.schemas().items():
             self._schema(name, SchemaEncoding.Protobuf, fds)
-            self._channel(topic, name, MessageEncoding.Protobuf, {"kind": "viz"}, 0)
+            self._channel(topic, name, MessageEncoding.Protobuf, {"kind": "viz"})
         c = self._cid_of
         self._world_cids = np.array([c[WORLD], c[VIZ_USERS], c[VIZ_UAVS], c[VIZ_POSES]])
         self._viz = viz.VizBuilder()
@@ -134,13 +133,12 @@ class RunFile:
         sid = self._schema_ids[name] = self._w.register_schema(name, encoding, data)
         return sid
 
-    def _channel(self, topic: str, schema: str, enc: str, meta: dict[str, str], ahead: int) -> int:
+    def _channel(self, topic: str, schema: str, enc: str, meta: dict[str, str]) -> int:
         cid = self._w.register_channel(topic, enc, self._schema_ids[schema], meta)
         self._cid_of[topic] = cid
         self._topic_of.append(topic)
         assert len(self._topic_of) == cid + 1, "mcap numbers channels from 1 in order"
         self._seq = np.append(self._seq, 0)
-        self._ahead = np.append(self._ahead, ahead)
         return cid
 
     def _aheads(self, ks: tuple[str, ...]) -> np.ndarray:
@@ -248,9 +246,9 @@ class RunFile:
         reps = np.frombuffer(array("q", counts), dtype=np.int64)
         worlds = np.frombuffer(array("q", e_world), dtype=np.int64)
         self._last_world = max(self._last_world, int(worlds.max()))
-        # publish time: sim time of the world record the message belongs to (observations:
-        # the next one)
-        g = np.repeat(worlds, reps) + self._ahead[cid]
+        # publish time: sim time of the world record the message belongs to (a bundle's
+        # observations carry their own, one step on: _bundle)
+        g = np.repeat(worlds, reps)
         pub = np.rint(np.maximum(g, 0) * self.dt * 1e9).astype(np.int64)
         if world is not None:
             self._hub_records(cid, payloads, pub, world)
