@@ -44,6 +44,7 @@ from skycell.protocol.methods import ALIASES, SENDS
 
 HOVER = 6
 N_ACTIONS = 7
+LEARNERS = ("cmad", "mad", "maddpg")  # the methods with networks to train, save and ship
 
 
 def hover(obs: Observation) -> Action:

@@ -154,8 +154,9 @@ class AgentProcess:
         unless --untrained; logged either way, so a swarm never flies untrained networks
         unannounced."""
         from skycell.agent import shipped
+        from skycell.agent.methods import LEARNERS
 
-        if getattr(self.args, "untrained", False) or w.method not in ("cmad", "mad", "maddpg"):
+        if getattr(self.args, "untrained", False) or w.method not in LEARNERS:
             return None
         if self.args.learn:
             log.warning("agent %d: --learn: the shipped agents fly but cannot learn; "

@@ -15,6 +15,7 @@ from typing import Any
 
 from skycell.agent import shipped
 from skycell.agent.checkpoint import load_checkpoint
+from skycell.agent.methods import LEARNERS
 from skycell.tools.evaluate import evaluate
 
 ORDER = ("cmad", "mad", "maddpg", "random", "hover")
@@ -41,7 +42,7 @@ def compare(
     for method in ORDER:
         s = sc.load(data=scenario.to_dict(), overrides=[f"method={method}"])
         policies = None
-        if method in ("cmad", "mad", "maddpg"):
+        if method in LEARNERS:
             found, why = shipped.find(method, s.to_dict(), s.world.model_fingerprint())
             if found is None:
                 if progress:

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import skycell.experiments
+from skycell.agent.methods import LEARNERS
 from skycell.protocol.config import ConfigError, check, from_mapping
 from skycell.tools import scenario as sc
 from skycell.tools.evaluate import EVAL_SEED_OFFSET
@@ -33,8 +34,7 @@ from skycell.tools.evaluate import EVAL_SEED_OFFSET
 EXPERIMENT_DIR = Path(skycell.experiments.__file__).resolve().parent
 SCHEDULES_FILE = EXPERIMENT_DIR / "schedules.toml"
 SCHEDULES = ("smoke", "cpu", "paper")
-METHODS = ("cmad", "mad", "maddpg", "random")
-LEARNERS = ("cmad", "mad", "maddpg")
+METHODS = ("cmad", "mad", "maddpg", "random")  # LEARNERS (agent/methods.py) and random
 FIGURES = (
     "ee_normalised",
     "ee",

@@ -17,8 +17,6 @@ from skycell.tools.progress import progress_bar as tqdm  # a bar on a tty, lines
 from skycell.tools.scenario import Scenario
 from skycell.tools.summary import combine_episodes
 
-LEARNERS = ("cmad", "mad", "maddpg")
-
 
 def shipped_checkpoint(scenario: Scenario, learn: bool = False, quiet: bool = False) -> str | None:
     """The shipped agents' folder where this run fits them (agent/shipped.py), else None;
@@ -27,6 +25,7 @@ def shipped_checkpoint(scenario: Scenario, learn: bool = False, quiet: bool = Fa
     import sys
 
     from skycell.agent import shipped
+    from skycell.agent.methods import LEARNERS
 
     if scenario.method not in LEARNERS:
         return None
