@@ -10,6 +10,11 @@
 # credentials with --agents N, set SKYCELL_AGENTS=N, and give agent-8 ... agent-(N-1) three
 # lines each, like agent-7's. The key files must be readable by uid 1000 (the image's user).
 #
+# The agents fly the trained agents the image carries (checkpoints/paper-gmm/<method>, each
+# agent picks its own once the hub's Welcome shows the run fits them: SKYCELL_METHOD=cmad, mad
+# or maddpg with 8 agents on paper-gmm); any other run flies untrained networks, and the
+# agents' logs say which.
+#
 # Summaries and MCAP logs land in the `runs` volume (/data in the hub). `docker compose down`
 # sends SIGTERM: the hub closes its MCAP file and tells the agents to leave; agents send the
 # hub their ledgers and leave.
