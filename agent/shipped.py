@@ -10,7 +10,8 @@ final evaluation with its 95 % CI beside the random policy's on the same seeded 
 
 A run "fits" a shipped checkpoint when it flies the same method with the same number of UAVs
 in the same world: the world model fingerprint and the world section of the scenario are equal,
-apart from the episode length and the seeds, which a trained policy does not depend on. A run
+apart from the episode length and the seeds, which a trained policy does not depend on, and
+the networks have the same shape (the learners' other settings only shape training). A run
 that does not fit is told why (the first differences, by dotted name), so `skycell up` can say
 that it flies untrained networks and what would make the shipped ones fit.
 
@@ -29,6 +30,8 @@ SHIPPED_INFO = "shipped.json"
 SHIPPED_FORMAT = "skycell-shipped-agents"
 # world fields a trained policy does not depend on: how long an episode runs
 IGNORED_WORLD_FIELDS = ("steps",)
+# the learners' fields that shape the networks that fly (the rest only shape training)
+NETWORK_FIELDS = (("agent", "ddqn", "hidden"), ("agent", "maddpg", "actor_hidden"))
 
 
 @dataclass(frozen=True)
@@ -108,7 +111,17 @@ def mismatch(
         out.append(f"method: shipped {shipped.method!r}, this run {method!r}")
     out += _diff(shipped.info.get("world_model", {}), world_model, "world_model")
     out += _diff(_world(shipped.info["scenario"]), _world(scenario), "world")
+    for path in NETWORK_FIELDS:
+        have, want = _get(shipped.info["scenario"], path), _get(scenario, path)
+        if want is not None and list(have or []) != list(want):
+            out.append(f"{'.'.join(path)}: shipped {have!r}, this run {want!r}")
     return out
+
+
+def _get(d: Any, path: tuple[str, ...]) -> Any:
+    for key in path:
+        d = d.get(key) if isinstance(d, dict) else None
+    return d
 
 
 def find(

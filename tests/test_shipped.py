@@ -71,6 +71,12 @@ def test_a_run_fits_only_the_same_method_fleet_and_world(shipped_tiny):
     assert found is None and "world_model.channel" in why and "'los'" in why
     found, why = shipped.find("mad", s.to_dict(), fp, base=base)
     assert found is None and why == "no shipped mad agents (shipped methods: cmad)"
+    # other networks cannot load the shipped weights; other training settings do not matter
+    wide = sc.load("paper-gmm", [*TINY, *FAST, "method=cmad", "ddqn.hidden=[64]"])
+    found, why = shipped.find("cmad", wide.to_dict(), fp, base=base)
+    assert found is None and "agent.ddqn.hidden: shipped [128, 64], this run [64]" in why
+    slow = sc.load("paper-gmm", [*TINY, "method=cmad", "ddqn.lr=0.5"])
+    assert shipped.find("cmad", slow.to_dict(), fp, base=base)[0] is not None
 
 
 def test_up_flies_what_fits_and_says_so(shipped_tiny, monkeypatch, capsys):
