@@ -25,16 +25,9 @@ from skycell.agent import shipped
 from skycell.agent.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from skycell.hub.recording.identity import git_commit
 from skycell.tools.evaluate import evaluate
+from skycell.tools.summary import METRIC_KEYS
 
-EVAL_KEYS = (
-    "energy_efficiency_bits_per_joule",
-    "coverage_pct",
-    "total_energy_j",
-    "fairness_users",
-    "fairness_load",
-    "deaths",
-    "overhead_bits_per_uav_step",
-)
+EVAL_KEYS = (*METRIC_KEYS, "overhead_bits_per_uav_step")  # what shipped.json records
 
 
 def _figures(ev: dict[str, Any]) -> dict[str, Any]:
