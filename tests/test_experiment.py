@@ -16,6 +16,8 @@ from skycell.protocol.sizes import telemetry_sizes
 from skycell.tools import experiment_spec as spec
 from skycell.tools.cli import main
 from skycell.tools.experiment import run_cell, run_experiment
+from skycell.tools.experiment_claims import order, rankings
+from skycell.tools.experiment_report import EE
 from skycell.tools.scenario import SCENARIO_DIR
 from skycell.tools.train import train
 
@@ -76,6 +78,9 @@ def test_smoke_writes_the_csv_every_figure_and_the_report_and_a_rerun_recomputes
     assert (
         "## The paper's claims" in report and "| EE of CMAD-DDQN vs MADDPG at 8 | +65 % |" in report
     )
+    ranking = report.split("## The ranking at each point")[1].split("## What may")[0]
+    for point in ("2", "8", "10"):
+        assert sum(ln.startswith(f"| {point} | ") for ln in ranking.splitlines()) == 1
     cell = out / "cells" / "8" / "maddpg" / "seed-1"
     greedy = _rows(cell / "greedy.csv")
     assert [int(float(g["episode"])) for g in greedy] == [0, 1, 2, 3]
@@ -108,6 +113,34 @@ def test_the_report_s_gain_is_the_csv_s(smoke):
     line = next(ln for ln in (out / "report.md").read_text().splitlines()
                 if ln.startswith("| EE of CMAD-DDQN vs MAD-DDQN at 8 |"))  # fmt: skip
     assert line.split("|")[3].strip().startswith(f"{gain:+.1f} % (")
+
+
+def _agg(point, method, ee, ci, coverage=50.0):
+    return {"point": point, "method": method, EE: ee, f"{EE}_ci95": ci,
+            "coverage_pct": coverage, "coverage_pct_ci95": 1.0}  # fmt: skip
+
+
+def test_the_ranking_joins_only_settled_pairs_with_a_strict_sign_and_says_when_it_changes():
+    agg = [
+        _agg("a2g", "cmad", 100.0, 5.0, coverage=60.0),
+        _agg("a2g", "mad", 97.0, 5.0, coverage=40.0),  # within the CIs: not settled
+        _agg("a2g", "maddpg", 300.0, 10.0, coverage=45.0),
+        _agg("a2g", "random", 50.0, 2.0, coverage=30.0),
+        _agg("disk", "cmad", 200.0, 5.0),
+        _agg("disk", "mad", 100.0, 5.0),
+        _agg("disk", "maddpg", 150.0, 5.0),
+        _agg("disk", "random", 50.0, 2.0),
+    ]
+    assert order(agg, "a2g") == "MADDPG > CMAD-DDQN ≈ MAD-DDQN > Random"
+    assert order(agg, "a2g", "coverage_pct") == "CMAD-DDQN > MADDPG > MAD-DDQN > Random"
+    rows, verdict = rankings(agg)
+    assert [r.split(" | ")[0] for r in rows] == ["| a2g", "| disk"]
+    assert "| -66.7 % (" in rows[0] and "| +100.0 % (" in rows[1]  # CMAD vs MADDPG, vs MAD
+    assert verdict.startswith("The order by mean EE changes between points: ")
+    assert "MADDPG > CMAD-DDQN > MAD-DDQN > Random at a2g" in verdict
+    assert "CMAD-DDQN > MADDPG > MAD-DDQN > Random at disk" in verdict
+    same = [a for a in agg if a["point"] == "a2g"] + [dict(a, point="los") for a in agg[:4]]
+    assert rankings(same)[1].startswith("The order by mean EE is the same at every point (")
 
 
 def test_cmad_overhead_within_its_bound_while_maddpg_s_grows_with_the_fleet(smoke):

@@ -132,6 +132,53 @@ def claims(exp: spec.Experiment, agg: list[dict[str, Any]]) -> list[tuple[str, s
     return out
 
 
+def order(agg: list[dict[str, Any]], point: str, key: str = EE) -> str:
+    """The methods at `point` from best to worst by mean `key`, each neighbouring pair joined
+    by ">" when the ratio's 95 % CI lies above 1 (settled) and by "≈" when it does not."""
+    here = sorted((a for a in agg if a["point"] == point), key=lambda a: -float(a[key]))
+    if not here:
+        return ""
+    text = LABEL[here[0]["method"]]
+    for better, worse in zip(here, here[1:], strict=False):
+        r, half = ratio(better, worse, key)
+        text += (" > " if r - half > 1 else " ≈ ") + LABEL[worse["method"]]
+    return text
+
+
+def rankings(agg: list[dict[str, Any]]) -> tuple[list[str], str]:
+    """Table rows (point, order by EE, order by coverage, CMAD-DDQN's EE gain over each
+    baseline) and one sentence: is the order by mean EE the same at every point?"""
+    points = list(dict.fromkeys(str(a["point"]) for a in agg))
+    rows, by_mean = [], {}
+    for p in points:
+        gains = []
+        cmad = _find(agg, p, "cmad")
+        for other in PAPER_GAIN:
+            base = _find(agg, p, other)
+            if cmad is None or base is None:
+                gains.append("")
+                continue
+            r, half = ratio(cmad, base, EE)
+            gains.append(_pct(100 * (r - 1), 100 * half))
+        rows.append(f"| {p} | {order(agg, p)} | {order(agg, p, 'coverage_pct')} | "
+                    + " | ".join(gains) + " |")  # fmt: skip
+        by_mean[p] = order(agg, p).replace(" ≈ ", " > ")
+    if len(set(by_mean.values())) <= 1:
+        verdict = (
+            f"The order by mean EE is the same at every point ({next(iter(by_mean.values()))})"
+            if by_mean
+            else "No point has cells"
+        )
+    else:
+        groups: dict[str, list[str]] = {}
+        for p, o in by_mean.items():
+            groups.setdefault(o, []).append(p)
+        verdict = "The order by mean EE changes between points: " + "; ".join(
+            f"{o} at {', '.join(ps)}" for o, ps in groups.items()
+        )
+    return rows, verdict + ' (">": the ratio\'s 95 % CI lies above 1; "≈": it does not).'
+
+
 def flatness(entry: dict[str, Any]) -> float | None:
     """Change of the greedy EE over the last third of training, relative to its last value
     (None with fewer than three greedy evaluations)."""
@@ -232,6 +279,17 @@ def report_markdown(
         "| --- | --- | --- | --- |",
     ]
     lines += [f"| {c} | {p} | {m} | {v} |" for c, p, m, v in claims(exp, agg)]
+    table, verdict = rankings(agg)
+    lines += [
+        "",
+        "## The ranking at each point",
+        "",
+        verdict,
+        "",
+        "| point | by EE | by coverage | CMAD-DDQN vs MAD-DDQN | vs MADDPG | vs Random |",
+        "| --- | --- | --- | --- | --- | --- |",
+        *table,
+    ]
     lines += ["", "## What may explain it", ""]
     lines += [f"- {e}" for e in explanations(exp, sched, agg, learning)]
     lines += [
