@@ -37,6 +37,7 @@ from skycell.agent.replay import ReplayBuffer
 
 ACTION_FEATURES = 3  # cos heading, sin heading, distance / max_distance
 TWO_PI = 2.0 * math.pi
+NETS = ("actor", "actor_target", "critic", "critic_target")
 
 
 def u_to_heading_distance(u: np.ndarray, max_distance: float) -> tuple[float, float]:
@@ -107,6 +108,10 @@ class MADDPG:
         self.grad_steps = 0
         self.episode = 0
         self.last_losses = (float("nan"), float("nan"))
+        # set while the learner trains inside a MaddpgGroup (agent/maddpg_group.py): its
+        # updates run there, stacked with the other agents'
+        self._group = None
+        self._slot = -1
 
     @property
     def noise_std(self) -> float:
@@ -115,6 +120,9 @@ class MADDPG:
 
     def act_u(self, obs: np.ndarray, explore: bool) -> np.ndarray:
         """The actor's output in [-1, 1]^2, with exploration noise when `explore`."""
+        group = self._group
+        if group is not None and group.pending:
+            group.flush()  # act with the weights of this step's update
         with torch.no_grad():
             x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
             u = self.actor(x[None])[0].cpu().numpy().astype(np.float64)
@@ -140,11 +148,19 @@ class MADDPG:
         if len(self.replay) >= self.cfg.learning_starts and (
             self.env_steps % self.cfg.train_every == 0
         ):
-            self.update(self.replay.sample(self.cfg.batch_size))
+            if self._group is not None:
+                self._group.due(self._slot)
+            else:
+                self.update(self.replay.sample(self.cfg.batch_size))
             return True
         return False
 
     def update(self, batch: dict[str, np.ndarray]) -> tuple[float, float]:
+        if self._group is not None:
+            raise RuntimeError(
+                "this learner trains in a MaddpgGroup (agent/maddpg_group.py): its steps run "
+                "in the group's flush(); call group.release() to train it on its own"
+            )
         dev, i, c = self.device, self.agent_id, self.cfg
         obs = torch.as_tensor(batch["obs"], device=dev)
         act = torch.as_tensor(batch["act"], device=dev)
@@ -180,11 +196,15 @@ class MADDPG:
         self.episode += 1
 
     def learner_state(self) -> dict:
+        if self._group is not None:
+            self._group.export(self._slot)  # runs a queued step first
+        nets = {n: getattr(self, n).state_dict() for n in NETS}
+        if self._group is not None:
+            for sd in nets.values():  # views of the group's storage: save this agent's own
+                for k, v in sd.items():
+                    sd[k] = v.clone()
         return {
-            "actor": self.actor.state_dict(),
-            "actor_target": self.actor_target.state_dict(),
-            "critic": self.critic.state_dict(),
-            "critic_target": self.critic_target.state_dict(),
+            **nets,
             "actor_opt": self.actor_opt.state_dict(),
             "critic_opt": self.critic_opt.state_dict(),
             "env_steps": self.env_steps,
@@ -210,7 +230,7 @@ class MADDPG:
             self.actor.load_state_dict(st["actor"])
             self.actor_target.load_state_dict(st["actor"])
         else:
-            for name in ("actor", "actor_target", "critic", "critic_target"):
+            for name in NETS:
                 getattr(self, name).load_state_dict(st[name])
             self.actor_opt.load_state_dict(st["actor_opt"])
             self.critic_opt.load_state_dict(st["critic_opt"])
@@ -220,3 +240,5 @@ class MADDPG:
         self.torch_gen.set_state(st["torch_rng"])
         self.replay.rng.bit_generator.state = st["replay_rng"]
         self.noise_rng.bit_generator.state = st["noise_rng"]
+        if self._group is not None:
+            self._group.reload(self._slot)

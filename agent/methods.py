@@ -178,6 +178,7 @@ class MaddpgPolicy(Policy):
         self.state_size = maddpg_obs_size(n_agents)
         self.learner = MADDPG(self.state_size, n_agents, agent_id, cfg.maddpg, seed)
         self.last_reward = None
+        self._joint: tuple[Observation, np.ndarray] | None = None  # prepare -> act_prepared
         self._reset()
 
     def _reset(self) -> None:
@@ -249,7 +250,19 @@ class MaddpgPolicy(Policy):
         return joint
 
     def act(self, obs: Observation, inbox: Mapping[int, Telemetry]) -> Action:
-        joint = self._close(obs, inbox, final=False)
+        self.prepare(obs, inbox)
+        return self.act_prepared(obs)
+
+    def prepare(self, obs: Observation, inbox: Mapping[int, Telemetry]) -> None:
+        """Close and store the transition this step completes (in a MaddpgGroup: queue its
+        update), so that every agent's update can run stacked before any acts."""
+        self._joint = (obs, self._close(obs, inbox, final=False))
+
+    def act_prepared(self, obs: Observation) -> Action:
+        prepared, self._joint = self._joint, None
+        if prepared is None or prepared[0] is not obs:
+            raise RuntimeError(f"agent {self.agent_id}: act_prepared without prepare")
+        joint = prepared[1]
         if self._dead:
             self._last_action = None
             return hover(obs)

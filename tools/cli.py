@@ -288,7 +288,7 @@ def register(sub: Any) -> None:
     p.add_argument(
         "--per-agent-updates",
         action="store_true",
-        help="run each DDQN agent's gradient step on its own instead of all agents' stacked "
+        help="run each learning agent's gradient step on its own instead of all agents' stacked "
         "in one (the default; same math, results agree to float rounding)",
     )
     p.set_defaults(func=cmd_train)

@@ -13,6 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from skycell.agent.grouped import DdqnGroup
+from skycell.agent.maddpg_group import MaddpgGroup
 from skycell.agent.methods import make_policy
 from skycell.agent.policy import Policy
 from skycell.agent.runtime import AgentMachine
@@ -68,7 +69,7 @@ def run_local(
     first_episode: int = 0,
     n_episodes: int | None = None,
     stop: Callable[[], bool] | None = None,
-    group: DdqnGroup | None = None,
+    group: DdqnGroup | MaddpgGroup | None = None,
 ) -> SwarmRun:
     """Run episodes `first_episode` .. `first_episode + n_episodes - 1` (default: all of
     `scenario.episodes`) of `scenario.world.steps` steps in this process. Episode numbers
@@ -82,8 +83,9 @@ def run_local(
     `stop`, polled before each step, ends the run early when it returns True (a signal
     caught by `skycell up`): the counters then hold the steps run so far.
 
-    With a `group` (agent/grouped.py, the policies' DDQN learners trained together) the
-    agents act in two phases: once every agent has built its state and stored its transition,
+    With a `group` (agent/grouped.py or agent/maddpg_group.py: the policies' learners trained
+    together) the agents act in two phases: once every agent has built its state and stored
+    its transition,
     the group runs the step's gradient steps as one stacked update, then every agent acts,
     with the updated weights as on the per-agent path. The hub sees the same actions; only
     their order on the bus follows the agent ids."""

@@ -27,6 +27,7 @@ import numpy as np
 
 from skycell.agent.checkpoint import load_checkpoint, save_checkpoint
 from skycell.agent.grouped import DdqnGroup
+from skycell.agent.maddpg_group import MaddpgGroup
 from skycell.agent.policy import Policy
 from skycell.hub.coordinator import Coordinator
 from skycell.hub.recording.identity import git_commit
@@ -112,11 +113,11 @@ def train(
     of them are done, to go on later: the schedules still span all of them); returns the
     last episode's row.
 
-    `grouped` (the default) trains the DDQN methods' learners together, one stacked update
-    per step (agent/grouped.py); False runs each agent's own update, for comparison. Both
-    give each agent its own networks, replay and optimiser; their results agree to float
-    rounding, and each is bit-for-bit reproducible (a resumed run included). MADDPG always
-    trains per agent."""
+    `grouped` (the default) trains the learners together, one stacked update per step
+    (agent/grouped.py for the DDQN methods, agent/maddpg_group.py for MADDPG); False runs
+    each agent's own update, for comparison. Both give each agent its own networks, replay
+    and optimiser; their results agree to float rounding, and each is bit-for-bit
+    reproducible (a resumed run included)."""
     out = Path(out)
     ckpt_dir = out / "checkpoint"
     out.mkdir(parents=True, exist_ok=True)
@@ -142,7 +143,7 @@ def train(
         policies = build_policies(scenario, n, learn=True)
     for p in policies:
         p.learning = True
-    group = DdqnGroup.of(policies) if grouped else None
+    group = (DdqnGroup.of(policies) or MaddpgGroup.of(policies)) if grouped else None
     rows = _read_rows(out / "curves.csv") if first else []
     end = scenario.episodes if stop_after is None else min(stop_after, scenario.episodes)
     total = max(0, end - first) * scenario.world.steps
@@ -241,8 +242,11 @@ def _write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
 def _read_rows(path: Path) -> list[dict[str, Any]]:
     if not path.is_file():
         return []
-    with path.open() as f:
-        return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+    with path.open() as f:  # the episode stays an int, so a resumed curves.csv reads as one run's
+        return [
+            {k: int(v) if k == "episode" else float(v) for k, v in r.items()}
+            for r in csv.DictReader(f)
+        ]
 
 
 def plot_curves(rows: list[dict[str, Any]], n: int, path: Path, title: str = "") -> None:

@@ -13,7 +13,10 @@ setting), 8 agents, 23-128-64-7, RMSprop, Double-DQN target, at minibatch 128 an
    decoded, state building, rewards, replay, epsilon-greedy acting, the episode tracker),
    grouped (the default) and per agent (`--per-agent-updates`), on paper-gmm with 8 UAVs and
    `learning_starts` = the minibatch, timed from the step after learning started;
-4. one agent's `DDQN.update` against the bare update at 1024 (skycell's own overhead).
+4. one agent's `DDQN.update` against the bare update at 1024 (skycell's own overhead);
+5. MADDPG at 8 UAVs and minibatch 128 (the cpu schedule's setting): 8 `MADDPG.update` calls
+   against one `MaddpgGroup.flush` (agent/maddpg_group.py), and the whole training loop
+   grouped and per agent.
 The paper's schedule (250 x 1500 steps) is projected from the whole-loop rows.
 """
 
@@ -31,6 +34,7 @@ from torch import nn
 from skycell.agent.config import DDQNConfig
 from skycell.agent.ddqn import DDQN
 from skycell.agent.grouped import DdqnGroup
+from skycell.agent.maddpg_group import MaddpgGroup
 
 STATE, ACTIONS, AGENTS = 23, 7, 8
 SCHEDULE_STEPS = 250 * 1500
@@ -121,20 +125,21 @@ class _TrainLoop:
     reach `learning_starts` = the minibatch after `batch` steps; the per-step time of the
     `steps` steps after that, as train() runs them (its EpisodeTracker hook included)."""
 
-    def __init__(self, batch: int, steps: int, grouped: bool, device: str):
+    def __init__(self, batch: int, steps: int, grouped: bool, device: str, method: str = "cmad"):
         from skycell.tools import scenario as sc
 
         self.batch, self.steps, self.grouped = batch, steps, grouped
+        lrn = "maddpg" if method == "maddpg" else "ddqn"
         self.scenario = sc.load(
             "paper-gmm",
             [
                 "uavs.count=8",
-                "method=cmad",
+                f"method={method}",
                 "episodes=2",  # epsilon 1 -> 0.01: episode 1 acts greedily (forward passes)
                 f"steps={batch + 2 + steps}",
-                f"ddqn.batch_size={batch}",
-                f"ddqn.learning_starts={batch}",
-                f"ddqn.device={device}",
+                f"{lrn}.batch_size={batch}",
+                f"{lrn}.learning_starts={batch}",
+                f"{lrn}.device={device}",
             ],
         )
 
@@ -146,7 +151,7 @@ class _TrainLoop:
         pols = build_policies(s, AGENTS, learn=True)
         for p in pols:
             p.learner.episode = 1  # the last episode's epsilon: greedy actions, as late training
-        group = DdqnGroup.of(pols) if self.grouped else None
+        group = (DdqnGroup.of(pols) or MaddpgGroup.of(pols)) if self.grouped else None
         tracker = EpisodeTracker(AGENTS)
         first, last = self.batch + 2, self.batch + 2 + self.steps
         marks: dict[int, tuple[float, float]] = {}
@@ -225,7 +230,48 @@ def measure(quick: bool = False, device: str = "cpu") -> dict[str, tuple[float, 
     mb = _batch(rng, cfg.batch_size)
     fns["one_ddqn@1024"] = (lambda: one.update(mb), 10 if quick else 40)
     fns["one_bare@1024"] = (lambda: bare1(mb), 10 if quick else 40)
+    fns |= _maddpg_cases(quick, device, rng)
     return _interleaved(fns, rounds) | {"rounds": (rounds, rounds)}
+
+
+def _maddpg_cases(quick: bool, device: str, rng: np.random.Generator):
+    """MADDPG at 8 UAVs, minibatch 128: the updates alone (per agent and stacked, on replays
+    of random transitions) and the whole training loop, grouped and per agent."""
+    from skycell.agent.config import MADDPGConfig
+    from skycell.agent.maddpg import MADDPG
+    from skycell.agent.state import maddpg_obs_size
+
+    b, d = 128, maddpg_obs_size(AGENTS)
+    cfg = MADDPGConfig(device=device, batch_size=b, learning_starts=b, buffer_size=2 * b)
+
+    def filled() -> list[MADDPG]:
+        out = []
+        for j in range(AGENTS):
+            lr = MADDPG(d, AGENTS, j, cfg, seed=0)
+            for v in lr.replay.data.values():
+                v[:] = rng.random(v.shape, dtype=np.float32)
+            lr.replay.size, lr.replay.pos = cfg.buffer_size, 0
+            out.append(lr)
+        return out
+
+    per, group = filled(), MaddpgGroup(filled())
+
+    def per_agent():
+        for lr in per:
+            lr.update(lr.replay.sample(b))
+
+    def grouped():
+        for u in range(AGENTS):
+            group.due(u)
+        group.flush()
+
+    n, steps = (3, 20) if quick else (10, 60)
+    return {
+        "maddpg_update_per_agent@128": (per_agent, n),
+        "maddpg_update_grouped@128": (grouped, n),
+        "maddpg_train_grouped@128": (_TrainLoop(b, steps, True, device, "maddpg"), 1),
+        "maddpg_train_per_agent@128": (_TrainLoop(b, steps, False, device, "maddpg"), 1),
+    }
 
 
 def run(quick: bool = False, device: str = "cpu") -> str:
@@ -292,8 +338,32 @@ def run(quick: bool = False, device: str = "cpu") -> str:
         f"process on one thread (per agent: "
         f"{_hours(t['train_per_agent@1024'][pick] * SCHEDULE_STEPS)}).",
         "",
+        f"MADDPG, 8 UAVs (actor {maddpg_sizes()[0]}, critic {maddpg_sizes()[1]}, Adam), "
+        f"minibatch 128, per environment step ({clock}; wall ms in brackets):",
+        "",
+        "| | 8 x `MADDPG.update` / `--per-agent-updates` | one `MaddpgGroup.flush` / grouped "
+        "(default) | speed-up |",
+        "| --- | ---: | ---: | ---: |",
     ]
+    for label, key in (("updates only", "update"), ("whole `skycell train` loop", "train")):
+        a, g = f"maddpg_{key}_per_agent@128", f"maddpg_{key}_grouped@128"
+        lines.append(
+            f"| {label} | {ms[a]:.2f} ({wall[a]:.2f}) | {ms[g]:.2f} ({wall[g]:.2f}) | "
+            f"{ms[a] / ms[g]:.2f}x |"
+        )
+    lines.append("")
     return "\n".join(lines)
+
+
+def maddpg_sizes() -> tuple[str, str]:
+    from skycell.agent.config import MADDPGConfig
+    from skycell.agent.maddpg import ACTION_FEATURES
+    from skycell.agent.state import maddpg_obs_size
+
+    c, d = MADDPGConfig(), maddpg_obs_size(AGENTS)
+    actor = "-".join(map(str, (d, *c.actor_hidden, 2)))
+    critic = "-".join(map(str, (AGENTS * (d + ACTION_FEATURES), *c.critic_hidden, 1)))
+    return actor, critic
 
 
 if __name__ == "__main__":
