@@ -211,13 +211,14 @@ class Cell:
     def cost(self) -> float:
         """Estimated CPU milliseconds, to order the cells (longest first) and weigh the ETA:
         training per step as measured for the cpu schedule (experiments/schedules.toml:
-        DDQN 0.43 ms per UAV, MADDPG 37 ms at 8 UAVs growing as U^1.7), about 0.5 s per
+        DDQN 0.43 ms per UAV; MADDPG 37 ms at 8 UAVs per agent, about half that grouped,
+        agent/maddpg_group.py, growing as U^1.7), about 0.5 s per
         episode for checkpoints, replay saves, curve plots and greedy evaluations, and the
         evaluation at about 60 us per run-step at 8 UAVs."""
         u = float(_count(self))
         train = 0.0
         if self.learner:
-            per = 0.43 * u if self.method != "maddpg" else 37.0 * (u / 8.0) ** 1.7
+            per = 0.43 * u if self.method != "maddpg" else 19.0 * (u / 8.0) ** 1.7
             train = self.episodes * (self.steps * per + 500.0)
         return train + 0.0075 * u * self.steps * self.runs + 300.0
 

@@ -283,8 +283,8 @@ def run(quick: bool = False, device: str = "cpu") -> str:
     wall = {k: v[1] * 1e3 for k, v in t.items()}
     clock = "CPU ms of the measuring thread" if pick == 0 else "wall ms"
     lines = [
-        f"## Learner throughput and the training loop (DDQN, 8 agents, 23-128-64-7, RMSprop, "
-        f"1 torch thread, {device})",
+        f"## Learner throughput and the training loop (DDQN: 8 agents, 23-128-64-7, RMSprop; "
+        f"MADDPG; 1 torch thread, {device})",
         "",
         f"Machine: {platform.processor() or platform.machine()}, torch {torch.__version__}; "
         f"{'quick' if quick else 'full'} run, {rounds} interleaved rounds, medians. "
