@@ -44,7 +44,7 @@ from torch import nn
 from skycell.agent.ddqn import DDQN
 
 
-def _scalar_dtype() -> torch.dtype:
+def step_dtype() -> torch.dtype:
     """The dtype torch's optimisers keep their `step` counter in."""
     return torch.float64 if torch.get_default_dtype() == torch.float64 else torch.float32
 
@@ -291,7 +291,7 @@ class DdqnGroup:
         sqs = [t for w, b in self.SQ for t in (w[u], b[u])]
         for p, sq in zip(params, sqs, strict=True):
             lr.optimizer.state[p] = {
-                "step": torch.tensor(float(self.opt_steps[u]), dtype=_scalar_dtype()),
+                "step": torch.tensor(float(self.opt_steps[u]), dtype=step_dtype()),
                 "square_avg": sq.clone(),
             }
 

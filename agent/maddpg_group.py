@@ -40,7 +40,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from skycell.agent.grouped import _scalar_dtype
+from skycell.agent.grouped import step_dtype
 from skycell.agent.maddpg import ACTION_FEATURES, MADDPG
 
 BETAS = (0.9, 0.999)  # torch.optim.Adam's defaults, which MADDPG's optimisers use
@@ -321,7 +321,7 @@ class MaddpgGroup:
             moments = zip(st.slices(st.M, u), st.slices(st.V, u), strict=True)
             for p, (m, v) in zip(params, moments, strict=True):
                 opt.state[p] = {
-                    "step": torch.tensor(float(self.opt_steps[u]), dtype=_scalar_dtype()),
+                    "step": torch.tensor(float(self.opt_steps[u]), dtype=step_dtype()),
                     "exp_avg": m.clone(),
                     "exp_avg_sq": v.clone(),
                 }

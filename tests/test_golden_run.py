@@ -4,6 +4,11 @@ it bit for bit, on both transports: moving code is not allowed to move a single 
 tests/data/golden_up_cmad.json was written by the command below (in-process) at commit
 03b3535, world model v2; the Zenoh run of the same seed gave the very same summary. Only the
 wall-clock keys are left out. Regenerate it only when the model itself changes, and say so.
+
+Floats are compared to 1e-6 relative, everything else exactly: numpy's vectorised log and exp
+kernels round differently by CPU (AVX-512 or AVX2), and an AMD EPYC reproduces the file's
+total bits to 2e-8 relative, with the same coverage, energy and overhead to the bit. A change
+of the model or of a draw moves numbers by far more.
 """
 
 from __future__ import annotations
@@ -59,4 +64,20 @@ def test_seeded_run_summary_is_what_it_was(transport, tmp_path):
     want = json.loads(GOLDEN.read_text())
     assert not set(want) & WALL_CLOCK
     # every key of the in-process summary (Zenoh's adds its own timing and session keys)
-    assert {k: got.get(k) for k in want} == want
+    assert_same({k: got.get(k) for k in want}, want)
+
+
+def assert_same(got, want, where: str = "summary") -> None:
+    """Equal, floats to 1e-6 relative (the module docstring says why)."""
+    if isinstance(want, float) and isinstance(got, float):
+        assert got == pytest.approx(want, rel=1e-6), where
+    elif isinstance(want, dict) and isinstance(got, dict):
+        assert got.keys() == want.keys(), where
+        for k in want:
+            assert_same(got[k], want[k], f"{where}.{k}")
+    elif isinstance(want, list) and isinstance(got, list):
+        assert len(got) == len(want), where
+        for i, (g, w) in enumerate(zip(got, want, strict=True)):
+            assert_same(g, w, f"{where}[{i}]")
+    else:
+        assert got == want, where

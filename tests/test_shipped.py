@@ -152,12 +152,16 @@ def test_the_shipped_agents_fit_paper_gmm_and_beat_random(method):
     rnd = evaluate(s_rand, None, runs=6, seed=seed, progress=False)
     key = "energy_efficiency_bits_per_joule"
     assert ev[key] - ev[f"{key}_ci95"] > rnd[key] + rnd[f"{key}_ci95"], (ev[key], rnd[key])
-    # and what shipped.json says of them is what they do on its own seeds, to the bit
+    # and what shipped.json says of them is what they do on its own seeds: bit-identical on
+    # the CPU that wrote it; on another, numpy's vectorised log and exp round differently
+    # (tests/test_golden_run.py) and over 100 x 1500 steps a rare tie (an argmax, a user at
+    # the SINR threshold) may flip: an AMD EPYC moved MAD-DDQN's mean EE by 0.06 %, its CI
+    # being 4 %. So: the same mean to a tenth of the claimed CI.
     claimed = info["evaluation"]
     s_full = sc.load("paper-gmm", [f"method={method}", f"steps={claimed['steps']}"])
     again = evaluate(s_full, policies, runs=claimed["runs"], seed=claimed["seed"], progress=False)
     for k in ("energy_efficiency_bits_per_joule", "coverage_pct", "total_energy_j"):
-        assert again[k] == pytest.approx(claimed[k]["mean"], rel=1e-9), k
+        assert abs(again[k] - claimed[k]["mean"]) <= 0.1 * claimed[k]["ci95"], k
 
 
 def test_the_wheel_carries_the_shipped_agents(tmp_path):
