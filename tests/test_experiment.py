@@ -137,10 +137,12 @@ def test_the_ranking_joins_only_settled_pairs_with_a_strict_sign_and_says_when_i
     assert [r.split(" | ")[0] for r in rows] == ["| a2g", "| disk"]
     assert "| -66.7 % (" in rows[0] and "| +100.0 % (" in rows[1]  # CMAD vs MADDPG, vs MAD
     assert verdict.startswith("The order by mean EE changes between points: ")
-    assert "MADDPG > CMAD-DDQN > MAD-DDQN > Random at a2g" in verdict
-    assert "CMAD-DDQN > MADDPG > MAD-DDQN > Random at disk" in verdict
+    assert "MADDPG, CMAD-DDQN, MAD-DDQN, Random at a2g;" in verdict
+    assert "CMAD-DDQN, MADDPG, MAD-DDQN, Random at disk." in verdict
     same = [a for a in agg if a["point"] == "a2g"] + [dict(a, point="los") for a in agg[:4]]
-    assert rankings(same)[1].startswith("The order by mean EE is the same at every point (")
+    assert rankings(same)[1].startswith(
+        "The order by mean EE is the same at every point: MADDPG, CMAD-DDQN, MAD-DDQN, Random."
+    )
 
 
 def test_cmad_overhead_within_its_bound_while_maddpg_s_grows_with_the_fleet(smoke):

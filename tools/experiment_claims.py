@@ -162,21 +162,25 @@ def rankings(agg: list[dict[str, Any]]) -> tuple[list[str], str]:
             gains.append(_pct(100 * (r - 1), 100 * half))
         rows.append(f"| {p} | {order(agg, p)} | {order(agg, p, 'coverage_pct')} | "
                     + " | ".join(gains) + " |")  # fmt: skip
-        by_mean[p] = order(agg, p).replace(" ≈ ", " > ")
+        here = sorted((a for a in agg if a["point"] == p), key=lambda a: -float(a[EE]))
+        by_mean[p] = ", ".join(LABEL[a["method"]] for a in here)
     if len(set(by_mean.values())) <= 1:
         verdict = (
-            f"The order by mean EE is the same at every point ({next(iter(by_mean.values()))})"
+            f"The order by mean EE is the same at every point: {next(iter(by_mean.values()))}."
             if by_mean
-            else "No point has cells"
+            else "No point has cells."
         )
     else:
         groups: dict[str, list[str]] = {}
         for p, o in by_mean.items():
             groups.setdefault(o, []).append(p)
-        verdict = "The order by mean EE changes between points: " + "; ".join(
-            f"{o} at {', '.join(ps)}" for o, ps in groups.items()
-        )
-    return rows, verdict + ' (">": the ratio\'s 95 % CI lies above 1; "≈": it does not).'
+        changes = "; ".join(f"{o} at {', '.join(ps)}" for o, ps in groups.items())
+        verdict = f"The order by mean EE changes between points: {changes}."
+    legend = (
+        ' In the table, ">" joins two methods whose ratio of means has a 95 % CI above 1, "≈" '
+        "two whose CI holds 1."
+    )
+    return rows, verdict + legend
 
 
 def flatness(entry: dict[str, Any]) -> float | None:
