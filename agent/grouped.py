@@ -49,48 +49,92 @@ def step_dtype() -> torch.dtype:
     return torch.float64 if torch.get_default_dtype() == torch.float64 else torch.float32
 
 
+# What the grouped learners share (this module's DdqnGroup, agent/maddpg_group.py's
+# MaddpgGroup): one flat buffer per kind of tensor, parameter-major: layer l's weights
+# (U, out, in), then its biases (U, out); each stacked tensor is contiguous and agent u's
+# slice is that agent's nn.Linear.
+
+
+def alike(learners: Sequence, names: tuple[str, ...], kind: str) -> list:
+    """The learners as a list, refused unless they agree on every attribute in `names` and
+    none belongs to a group already."""
+    learners = list(learners)
+    if not learners:
+        raise ValueError(f"a {kind} group needs at least one learner")
+    first = learners[0]
+    for j, lr in enumerate(learners):
+        for name in names:
+            if getattr(lr, name) != getattr(first, name):
+                raise ValueError(
+                    f"a {kind} group needs one {name} for all learners: learner {j} has "
+                    f"{getattr(lr, name)!r}, learner 0 {getattr(first, name)!r}"
+                )
+        if lr._group is not None:
+            raise ValueError(f"learner {j} already belongs to a {kind} group")
+    return learners
+
+
+def layer_shapes(sizes: Sequence[int]) -> list[tuple[int, int]]:
+    """(out, in) of each layer of an MLP with these sizes."""
+    return [(o, i) for i, o in zip(sizes[:-1], sizes[1:], strict=True)]
+
+
+def stacked_views(
+    flat: torch.Tensor, shapes: list[tuple[int, int]], U: int
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Per layer, the (U, out, in) weights and (U, out) biases of a flat buffer."""
+    out, off = [], 0
+    for o, i in shapes:
+        w = flat[off : off + U * o * i].view(U, o, i)
+        off += U * o * i
+        b = flat[off : off + U * o].view(U, o)
+        off += U * o
+        out.append((w, b))
+    return out
+
+
+def agent_index(shapes: list[tuple[int, int]], U: int, device: torch.device) -> torch.Tensor:
+    """The agent each element of a flat buffer belongs to (for per-agent masks)."""
+    return torch.cat(
+        [torch.arange(U, device=device).repeat_interleave(n) for o, i in shapes for n in (o * i, o)]
+    )
+
+
+def bind_linears(net: nn.Module, stack: list[tuple[torch.Tensor, torch.Tensor]], u: int) -> None:
+    """Copy `net`'s Linear weights into slot u of `stack` and make them views of it, so the
+    module acts on, and `state_dict()` reads, the stacked values."""
+    with torch.no_grad():
+        lins = [m for m in net.modules() if isinstance(m, nn.Linear)]
+        for lin, (w, b) in zip(lins, stack, strict=True):
+            w[u].copy_(lin.weight)
+            b[u].copy_(lin.bias)
+            lin.weight = nn.Parameter(w[u], requires_grad=lin.weight.requires_grad)
+            lin.bias = nn.Parameter(b[u], requires_grad=lin.bias.requires_grad)
+
+
 class DdqnGroup:
     """U DDQN learners (one config, one state size) whose gradient steps run stacked."""
 
     def __init__(self, learners: Sequence[DDQN]):
-        learners = list(learners)
-        if not learners:
-            raise ValueError("a DDQN group needs at least one learner")
+        learners = alike(learners, ("cfg", "state_size", "n_actions"), "DDQN")
         first = learners[0]
-        for j, lr in enumerate(learners):
-            for name in ("cfg", "state_size", "n_actions"):
-                if getattr(lr, name) != getattr(first, name):
-                    raise ValueError(
-                        f"a DDQN group needs one {name} for all learners: learner {j} has "
-                        f"{getattr(lr, name)!r}, learner 0 {getattr(first, name)!r}"
-                    )
-            if lr._group is not None:
-                raise ValueError(f"learner {j} already belongs to a DDQN group")
         self.learners = learners
         self.cfg = c = first.cfg
         self.device = first.device
         self.U = U = len(learners)
         self.B = B = c.batch_size
-        sizes = [first.state_size, *c.hidden, first.n_actions]
-        self._shapes = [(o, i) for i, o in zip(sizes[:-1], sizes[1:], strict=True)]
+        self._shapes = layer_shapes([first.state_size, *c.hidden, first.n_actions])
         numel = sum(o * i + o for o, i in self._shapes)
         dev, f32 = self.device, torch.float32
-        # one flat buffer per kind, parameter-major: layer l's weights (U, out, in), then its
-        # biases (U, out); each stacked tensor is contiguous, agent u's slice is nn.Linear's
+        # one flat buffer per kind (above: stacked_views)
         self._param = torch.zeros(U * numel, dtype=f32, device=dev)
         self._target = torch.zeros_like(self._param)
         self._grad = torch.zeros_like(self._param)
         self._sq = torch.zeros_like(self._param)
         self._den = torch.empty_like(self._param)
-        self.P, self.T = self._views(self._param), self._views(self._target)
-        self.G, self.SQ = self._views(self._grad), self._views(self._sq)
-        self._agent_of = torch.cat(
-            [
-                torch.arange(U, device=dev).repeat_interleave(n)
-                for o, i in self._shapes
-                for n in (o * i, o)
-            ]
-        )
+        self.P, self.T = self._view(self._param), self._view(self._target)
+        self.G, self.SQ = self._view(self._grad), self._view(self._sq)
+        self._agent_of = agent_index(self._shapes, U, dev)
         self._masks: dict[bytes, tuple[torch.Tensor, torch.Tensor]] = {}
         # sqrt(sq) + eps with sq raised to at least f = (eps 2^-26)^2 first: sqrt(f) is below a
         # quarter of eps's float32 spacing, so eps + sqrt(anything <= f) rounds to eps and the
@@ -118,37 +162,22 @@ class DdqnGroup:
     @classmethod
     def of(cls, policies: Sequence) -> DdqnGroup | None:
         """The group of `policies`' learners when every one is a DDQN learner; else None
-        (MADDPG and the non-learning methods train per agent)."""
+        (MADDPG has its own, agent/maddpg_group.py; the other methods do not learn)."""
         learners = [getattr(p, "learner", None) for p in policies]
         if not learners or not all(isinstance(lr, DDQN) for lr in learners):
             return None
         return cls(learners)
 
     # ------------------------------------------------------------ layout
-    def _views(self, flat: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        out, off, U = [], 0, self.U
-        for o, i in self._shapes:
-            w = flat[off : off + U * o * i].view(U, o, i)
-            off += U * o * i
-            b = flat[off : off + U * o].view(U, o)
-            off += U * o
-            out.append((w, b))
-        return out
-
-    @staticmethod
-    def _linears(net: nn.Module) -> list[nn.Linear]:
-        return [m for m in net.modules() if isinstance(m, nn.Linear)]
+    def _view(self, flat: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        return stacked_views(flat, self._shapes, self.U)
 
     @torch.no_grad()
     def _bind(self, u: int, lr: DDQN) -> None:
         """Move learner u's weights, target weights and optimiser state into slot u, and make
         its parameters views of the slot."""
         for net, stack in ((lr.q, self.P), (lr.q_target, self.T)):
-            for lin, (w, b) in zip(self._linears(net), stack, strict=True):
-                w[u].copy_(lin.weight)
-                b[u].copy_(lin.bias)
-                lin.weight = nn.Parameter(w[u], requires_grad=lin.weight.requires_grad)
-                lin.bias = nn.Parameter(b[u], requires_grad=lin.bias.requires_grad)
+            bind_linears(net, stack, u)
         old = lr.optimizer
         lr.optimizer = torch.optim.RMSprop(
             lr.q.parameters(), lr=self.cfg.lr, alpha=self.cfg.rms_alpha, eps=self.cfg.rms_eps

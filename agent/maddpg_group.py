@@ -38,9 +38,15 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-from torch import nn
 
-from skycell.agent.grouped import step_dtype
+from skycell.agent.grouped import (
+    agent_index,
+    alike,
+    bind_linears,
+    layer_shapes,
+    stacked_views,
+    step_dtype,
+)
 from skycell.agent.maddpg import ACTION_FEATURES, MADDPG
 
 BETAS = (0.9, 0.999)  # torch.optim.Adam's defaults, which MADDPG's optimisers use
@@ -53,7 +59,7 @@ class _Stack:
     (U, out, in) and (U, out) views; agent u's slice is that agent's `nn.Linear`."""
 
     def __init__(self, sizes: list[int], U: int, device: torch.device):
-        self.shapes = [(o, i) for i, o in zip(sizes[:-1], sizes[1:], strict=True)]
+        self.shapes = layer_shapes(sizes)
         numel = sum(o * i + o for o, i in self.shapes)
         self.U = U
         z = torch.zeros(U * numel, dtype=torch.float32, device=device)
@@ -61,23 +67,10 @@ class _Stack:
         self.m, self.v = z.clone(), z.clone()
         self.P, self.T = self.views(self.param), self.views(self.target)
         self.G, self.M, self.V = self.views(self.grad), self.views(self.m), self.views(self.v)
-        self.agent_of = torch.cat(
-            [
-                torch.arange(U, device=device).repeat_interleave(n)
-                for o, i in self.shapes
-                for n in (o * i, o)
-            ]
-        )
+        self.agent_of = agent_index(self.shapes, U, device)
 
     def views(self, flat: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        out, off, U = [], 0, self.U
-        for o, i in self.shapes:
-            w = flat[off : off + U * o * i].view(U, o, i)
-            off += U * o * i
-            b = flat[off : off + U * o].view(U, o)
-            off += U * o
-            out.append((w, b))
-        return out
+        return stacked_views(flat, self.shapes, self.U)
 
     def buffers(self) -> tuple[torch.Tensor, ...]:
         return self.param, self.target, self.m, self.v
@@ -115,19 +108,8 @@ class MaddpgGroup:
     """U MADDPG learners (one config, one observation size, one fleet) updated stacked."""
 
     def __init__(self, learners: Sequence[MADDPG]):
-        learners = list(learners)
-        if not learners:
-            raise ValueError("a MADDPG group needs at least one learner")
+        learners = alike(learners, ("cfg", "obs_size", "n_agents"), "MADDPG")
         first = learners[0]
-        for j, lr in enumerate(learners):
-            for name in ("cfg", "obs_size", "n_agents"):
-                if getattr(lr, name) != getattr(first, name):
-                    raise ValueError(
-                        f"a MADDPG group needs one {name} for all learners: learner {j} has "
-                        f"{getattr(lr, name)!r}, learner 0 {getattr(first, name)!r}"
-                    )
-            if lr._group is not None:
-                raise ValueError(f"learner {j} already belongs to a MADDPG group")
         self.learners = learners
         self.cfg = c = first.cfg
         self.device = dev = first.device
@@ -164,10 +146,6 @@ class MaddpgGroup:
         return cls(learners)
 
     # ------------------------------------------------------------ layout
-    @staticmethod
-    def _linears(net: nn.Module) -> list[nn.Linear]:
-        return [m for m in net.modules() if isinstance(m, nn.Linear)]
-
     def _nets(self, lr: MADDPG):
         """(online net, target net, stack, optimiser attribute, learning rate) per kind."""
         c = self.cfg
@@ -183,11 +161,7 @@ class MaddpgGroup:
         states = []
         for online, target, st, opt_name, rate in self._nets(lr):
             for net, stack in ((online, st.P), (target, st.T)):
-                for lin, (w, b) in zip(self._linears(net), stack, strict=True):
-                    w[u].copy_(lin.weight)
-                    b[u].copy_(lin.bias)
-                    lin.weight = nn.Parameter(w[u], requires_grad=lin.weight.requires_grad)
-                    lin.bias = nn.Parameter(b[u], requires_grad=lin.bias.requires_grad)
+                bind_linears(net, stack, u)
             old = getattr(lr, opt_name)
             states.append([old.state.get(p) for g in old.param_groups for p in g["params"]])
             setattr(lr, opt_name, torch.optim.Adam(online.parameters(), lr=rate))
