@@ -132,10 +132,14 @@ def claims(exp: spec.Experiment, agg: list[dict[str, Any]]) -> list[tuple[str, s
     return out
 
 
+def _ranked(agg: list[dict[str, Any]], point: str, key: str) -> list[dict[str, Any]]:
+    return sorted((a for a in agg if a["point"] == point), key=lambda a: -float(a[key]))
+
+
 def order(agg: list[dict[str, Any]], point: str, key: str = EE) -> str:
     """The methods at `point` from best to worst by mean `key`, each neighbouring pair joined
     by ">" when the ratio's 95 % CI lies above 1 (settled) and by "≈" when it does not."""
-    here = sorted((a for a in agg if a["point"] == point), key=lambda a: -float(a[key]))
+    here = _ranked(agg, point, key)
     if not here:
         return ""
     text = LABEL[here[0]["method"]]
@@ -162,8 +166,7 @@ def rankings(agg: list[dict[str, Any]]) -> tuple[list[str], str]:
             gains.append(_pct(100 * (r - 1), 100 * half))
         rows.append(f"| {p} | {order(agg, p)} | {order(agg, p, 'coverage_pct')} | "
                     + " | ".join(gains) + " |")  # fmt: skip
-        here = sorted((a for a in agg if a["point"] == p), key=lambda a: -float(a[EE]))
-        by_mean[p] = ", ".join(LABEL[a["method"]] for a in here)
+        by_mean[p] = ", ".join(LABEL[a["method"]] for a in _ranked(agg, p, EE))
     if len(set(by_mean.values())) <= 1:
         verdict = (
             f"The order by mean EE is the same at every point: {next(iter(by_mean.values()))}."

@@ -85,10 +85,9 @@ def run_local(
 
     With a `group` (agent/grouped.py or agent/maddpg_group.py: the policies' learners trained
     together) the agents act in two phases: once every agent has built its state and stored
-    its transition,
-    the group runs the step's gradient steps as one stacked update, then every agent acts,
-    with the updated weights as on the per-agent path. The hub sees the same actions; only
-    their order on the bus follows the agent ids."""
+    its transition, the group runs the step's gradient steps as one stacked update, then
+    every agent acts, with the updated weights as on the per-agent path. The hub sees the
+    same actions; only their order on the bus follows the agent ids."""
     n = scenario.world.uavs.count
     prefix = scenario.swarm.key_prefix
     if policies is None:
