@@ -10,10 +10,12 @@
 # credentials with --agents N, set SKYCELL_AGENTS=N, and give agent-8 ... agent-(N-1) three
 # lines each, like agent-7's. The key files must be readable by uid 1000 (the image's user).
 #
-# The agents fly the trained agents the image carries (checkpoints/paper-gmm/<method>, each
-# agent picks its own once the hub's Welcome shows the run fits them: SKYCELL_METHOD=cmad, mad
-# or maddpg with 8 agents on paper-gmm); any other run flies untrained networks, and the
-# agents' logs say which.
+# The agents fly the trained agents the image carries (checkpoints/paper-gmm/<reward>/<method>,
+# each agent picks its own once the hub's Welcome shows the run fits them: SKYCELL_METHOD=cmad,
+# mad or maddpg with 8 agents on paper-gmm; SKYCELL_REWARD=ee, the default, or paper picks the
+# set: the rewards aligned with energy efficiency or the paper's own); any other run flies
+# untrained networks, and the agents' logs say which. SKYCELL_METHOD=hover, spread or random
+# fly the reference policies.
 #
 # Summaries and MCAP logs land in the `runs` volume (/data in the hub). `docker compose down`
 # sends SIGTERM: the hub closes its MCAP file and tells the agents to leave; agents send the
@@ -40,6 +42,8 @@ x-agent: &agent
     - none
     - --method
     - "${SKYCELL_METHOD:-cmad}"
+    - --reward
+    - "${SKYCELL_REWARD:-ee}"
     - --join-timeout
     - "120"
     - --ca
@@ -84,6 +88,8 @@ services:
       - "${SKYCELL_AGENTS:-8}"
       - --method
       - "${SKYCELL_METHOD:-cmad}"
+      - --reward
+      - "${SKYCELL_REWARD:-ee}"
       - --scenario
       - "${SKYCELL_SCENARIO:-paper-gmm}"
       - --episodes

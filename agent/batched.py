@@ -16,6 +16,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from skycell.agent.policy import MOVE_SLACK
+
 
 def _linears(net: nn.Module) -> list[nn.Linear]:
     return [m for m in net.modules() if isinstance(m, nn.Linear)]
@@ -106,5 +108,6 @@ class BatchedActor:
         x = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)
         u = self.net(x.transpose(0, 1)).transpose(0, 1).cpu().numpy().astype(np.float64)
         heading = np.fmod(np.pi * (u[..., 0] + 1.0), 2.0 * np.pi)
-        distance = np.clip(self.max_distance * (u[..., 1] + 1.0) / 2.0, 0.0, self.max_distance)
+        reach = self.max_distance * (1.0 - MOVE_SLACK)
+        distance = np.clip(self.max_distance * (u[..., 1] + 1.0) / 2.0, 0.0, reach)
         return heading, distance

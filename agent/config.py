@@ -15,6 +15,15 @@ from dataclasses import dataclass, field
 
 from skycell.protocol.config import ConfigError, check
 
+DDQN_REWARDS = ("ee", "paper")  # agent.reward (agent/reward.py)
+# where each learner's reward is named in the agent config, and what a mapping or checkpoint
+# saved before rewards were a choice learnt (the paper's)
+REWARD_FIELD: dict[str, tuple[tuple[str, ...], str]] = {
+    "cmad": (("reward",), "paper"),
+    "mad": (("reward",), "paper"),
+    "maddpg": (("maddpg", "reward"), "interference-free"),
+}
+
 
 @dataclass
 class StateConfig:
@@ -31,6 +40,8 @@ class StateConfig:
     range_m: float = 500.0
     max_neighbours: int = 6
     e_ref: float = 1738.08
+    e_hover: float = 168.48  # dt P(0): the EE reward's unit of energy (agent/reward.py)
+    z_step: float = 10.0  # world.uavs.z_step: the spread policy's largest climb
 
     def validate(self) -> None:
         check(self.width > 0, "width", self.width, "must be > 0 (metres)")
@@ -39,6 +50,8 @@ class StateConfig:
         check(self.range_m > 0, "range_m", self.range_m, "must be > 0 (metres)")
         check(0 <= self.max_neighbours <= 64, "max_neighbours", self.max_neighbours, "0..64")
         check(self.e_ref > 0, "e_ref", self.e_ref, "must be > 0 (joules)")
+        check(self.e_hover > 0, "e_hover", self.e_hover, "must be > 0 (joules)")
+        check(self.z_step > 0, "z_step", self.z_step, "must be > 0 (metres)")
 
 
 def _check_replay(cfg: DDQNConfig | MADDPGConfig) -> None:
@@ -108,11 +121,28 @@ class DDQNConfig:
         check(self.torch_threads >= 1, "torch_threads", self.torch_threads, "must be >= 1")
 
 
+# agent.maddpg.reward: which interference-free connectivity c_free Liu's reward counts
+# (docs/MODEL.md, MADDPG); the first is the default
+MADDPG_REWARDS = ("coverage-range", "interference-free")
+COVERAGE_RANGE_M = 250.0  # agent.maddpg.coverage_range_m's default (MADDPGConfig says why)
+
+
 @dataclass
 class MADDPGConfig:
     """docs/MODEL.md, MADDPG (Liu et al. 2020 as the paper uses it). Exploration noise is Gaussian
     in the actor's tanh space ([-1, 1] per action dimension), its std falling linearly from
-    `noise_start` at the first training episode to `noise_end` at the last."""
+    `noise_start` at the first training episode to `noise_end` at the last.
+
+    `reward` picks what Liu's reward f_t sum c_free / sum e counts as a covered user. Under the
+    a2g channel the strongest UAV's interference-free SNR clears the threshold everywhere in the
+    paper's area, so "interference-free" (the reward before coverage ranges, kept by name so
+    that runs trained with it can say so) counts every user from anywhere and cannot tell a
+    spread swarm from a bunched one: it pays for hovering. "coverage-range" (the default)
+    counts a user only when its strongest UAV is also within `coverage_range_m` (3D), as Liu
+    et al. score coverage within each UAV's range. The scenario loader turns it into the hub's
+    world.channel.free_range_m (tools/scenario.py). 250 m: from 100 m altitude to the edge of
+    one eighth of the 1 km^2 area (a 200 m radius), sqrt(200^2 + 100^2) = 224 m, rounded up,
+    so eight UAVs can cover the area only by spreading out."""
 
     altitude: float = 100.0
     max_distance: float = 20.0
@@ -130,13 +160,24 @@ class MADDPGConfig:
     learning_starts: int = 1024
     train_every: int = 1
     leave_penalty: float = 10.0
+    # actor loss + actor_reg * mean(pre-tanh output^2), as Lowe et al.'s MADDPG code does
+    # (1e-3): without it the distance output saturated at tanh = -1 (0 m) and the greedy
+    # actor hovered whatever the reward preferred (docs/MODEL.md, MADDPG)
+    actor_reg: float = 1e-3
     alone_penalty: float = 1.0
     device: str = "cpu"
     torch_threads: int = 1
+    reward: str = MADDPG_REWARDS[0]
+    coverage_range_m: float = COVERAGE_RANGE_M
 
     def __post_init__(self) -> None:
         self.actor_hidden = tuple(int(h) for h in self.actor_hidden)
         self.critic_hidden = tuple(int(h) for h in self.critic_hidden)
+
+    @property
+    def free_range_m(self) -> float:
+        """The hub's world.channel.free_range_m this reward needs (0: none)."""
+        return self.coverage_range_m if self.reward == "coverage-range" else 0.0
 
     def validate(self) -> None:
         check(self.altitude > 0, "altitude", self.altitude, "must be > 0 (metres)")
@@ -152,22 +193,81 @@ class MADDPGConfig:
         check(self.episodes >= 1, "episodes", self.episodes, "must be >= 1")
         _check_replay(self)
         check(math.isfinite(self.leave_penalty), "leave_penalty", self.leave_penalty, "finite")
+        check(
+            math.isfinite(self.actor_reg) and self.actor_reg >= 0,
+            "actor_reg",
+            self.actor_reg,
+            "must be finite and >= 0",
+        )
         check(math.isfinite(self.alone_penalty), "alone_penalty", self.alone_penalty, "finite")
         check(self.device in ("cpu", "cuda") or self.device.startswith("cuda:"), "device",
               self.device, "must be 'cpu', 'cuda' or 'cuda:N'")  # fmt: skip
         check(self.torch_threads >= 1, "torch_threads", self.torch_threads, "must be >= 1")
+        allowed = ", ".join(repr(r) for r in MADDPG_REWARDS)
+        check(self.reward in MADDPG_REWARDS, "reward", self.reward, f"one of {allowed}")
+        check(
+            math.isfinite(self.coverage_range_m) and self.coverage_range_m > 0,
+            "coverage_range_m",
+            self.coverage_range_m,
+            "must be finite and > 0 (metres)",
+        )
+        check(
+            self.reward == "coverage-range" or self.coverage_range_m == COVERAGE_RANGE_M,
+            "coverage_range_m",
+            self.coverage_range_m,
+            f"is a reward option on a method that does not use it: reward {self.reward!r} "
+            "counts users at any distance; set reward = 'coverage-range' or drop it",
+        )
+
+
+@dataclass
+class SpreadConfig:
+    """The `spread` reference policy (docs/MODEL.md, Reference policies; agent/reference.py).
+
+    `altitude` (metres) is where the UAVs hover; unset, the world's start altitude
+    (world.uavs.initial_altitude), which the loader copies into `flight_altitude`, the value
+    the policy flies (derived: a scenario sets `altitude`, never `flight_altitude`). `grid`:
+    [rows, cols], or empty for the automatic choice (agent/reference.py spread_grid). Whether
+    the altitude lies in the world's band and the grid has a place for every UAV needs the
+    world: the loader checks it (tools/scenario.py derive)."""
+
+    altitude: float | None = None
+    grid: tuple[int, ...] = ()
+    flight_altitude: float = 100.0
+
+    def __post_init__(self) -> None:
+        self.grid = tuple(int(v) for v in self.grid)
+
+    def validate(self) -> None:
+        check(self.altitude is None or self.altitude > 0, "altitude", self.altitude,
+              "must be > 0 (metres), or unset for world.uavs.initial_altitude")  # fmt: skip
+        check(
+            len(self.grid) in (0, 2) and all(v >= 1 for v in self.grid),
+            "grid",
+            list(self.grid),
+            "must be [rows, cols], both >= 1, or [] (automatic)",
+        )
+        check(self.flight_altitude > 0, "flight_altitude", self.flight_altitude, "must be > 0")
 
 
 @dataclass
 class AgentConfig:
-    """Everything an agent process needs besides its id, the fleet size and its seed."""
+    """Everything an agent process needs besides its id, the fleet size and its seed.
 
+    `reward` is the DDQN learners' reward (CMAD-DDQN and MAD-DDQN alike; agent/reward.py):
+    "ee", the neighbourhood's served users per joule, or "paper", Eq. 9-10 as printed. MADDPG
+    keeps its own (`maddpg.reward`)."""
+
+    reward: str = "ee"
     state: StateConfig = field(default_factory=StateConfig)
     ddqn: DDQNConfig = field(default_factory=DDQNConfig)
     maddpg: MADDPGConfig = field(default_factory=MADDPGConfig)
+    spread: SpreadConfig = field(default_factory=SpreadConfig)
 
     def validate(self) -> None:
-        for name in ("state", "ddqn", "maddpg"):
+        allowed = ", ".join(repr(r) for r in DDQN_REWARDS)
+        check(self.reward in DDQN_REWARDS, "reward", self.reward, f"one of {allowed}")
+        for name in ("state", "ddqn", "maddpg", "spread"):
             try:
                 getattr(self, name).validate()
             except ConfigError as exc:

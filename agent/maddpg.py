@@ -33,6 +33,7 @@ from torch import nn
 
 from skycell.agent.config import MADDPGConfig
 from skycell.agent.ddqn import linear_schedule, mlp, seed_streams, torch_device
+from skycell.agent.policy import MOVE_SLACK
 from skycell.agent.replay import ReplayBuffer
 
 ACTION_FEATURES = 3  # cos heading, sin heading, distance / max_distance
@@ -41,9 +42,12 @@ NETS = ("actor", "actor_target", "critic", "critic_target")
 
 
 def u_to_heading_distance(u: np.ndarray, max_distance: float) -> tuple[float, float]:
+    """The actor's u in [-1, 1]^2 -> heading in [0, 2 pi), distance in [0, max_distance],
+    the distance kept MOVE_SLACK below the step limit (agent/policy.py) so that its float32
+    move is never refused."""
     heading = math.fmod(math.pi * (float(u[0]) + 1.0), TWO_PI)
     distance = max_distance * (float(u[1]) + 1.0) / 2.0
-    return heading, min(max(distance, 0.0), max_distance)
+    return heading, min(max(distance, 0.0), max_distance * (1.0 - MOVE_SLACK))
 
 
 def encode_action(heading, distance, max_distance: float) -> np.ndarray:
@@ -180,8 +184,11 @@ class MADDPG:
         self.critic_opt.step()
 
         act_pi = act.clone()
-        act_pi[:, i] = encode_u(self.actor(obs[:, i]))
+        pre = self.actor[:-1](obs[:, i])  # before the final tanh
+        act_pi[:, i] = encode_u(torch.tanh(pre))
         actor_loss = -self.critic(self.critic_input(obs, act_pi)).mean()
+        if c.actor_reg:  # keeps the tanh out of saturation (docs/MODEL.md, MADDPG)
+            actor_loss = actor_loss + c.actor_reg * (pre * pre).mean()
         self.actor_opt.zero_grad()
         actor_loss.backward()
         self.actor_opt.step()

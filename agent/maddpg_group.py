@@ -254,9 +254,12 @@ class MaddpgGroup:
         # the actor's step, on the critic just updated
         leaves = _leaves(self.actor.P)
         act_pi = act.clone()
-        act_pi[rows, :, own] = _encode(_forward(_pairs(leaves), obs[rows, :, own], True))
+        pre = _forward(_pairs(leaves), obs[rows, :, own], False)  # before the final tanh
+        act_pi[rows, :, own] = _encode(torch.tanh(pre))
         q_pi = _forward(self.critic.P, critic_in(obs, act_pi), False).squeeze(2)
         actor_losses = -q_pi.mean(dim=1)
+        if c.actor_reg:  # as the per-agent step: the tanh kept out of saturation
+            actor_losses = actor_losses + c.actor_reg * (pre * pre).mean(dim=(1, 2))
         grads = torch.autograd.grad(actor_losses.sum(), leaves)
         with torch.no_grad():
             for dst, g in zip(self.actor.slices(self.actor.G, slice(None)), grads, strict=True):

@@ -22,11 +22,16 @@ from skycell.agent.config import AgentConfig
 from skycell.agent.ddqn import DDQN, seed_streams
 from skycell.agent.maddpg import MADDPG, encode_action, u_to_heading_distance
 from skycell.agent.policy import Policy
+from skycell.agent.reference import SpreadPolicy
 from skycell.agent.reward import (
+    EeTerms,
     RewardTerms,
     Snapshot,
     ddqn_reward,
+    ee_reward,
+    ee_scale,
     maddpg_reward,
+    neighbourhood_energy_cmad,
     neighbourhood_score_cmad,
     snapshot,
 )
@@ -61,7 +66,8 @@ class DdqnPolicy(Policy):
         self.cfg = cfg
         self.state_size = self._state_size()
         self.learner = DDQN(self.state_size, N_ACTIONS, cfg.ddqn, seed, agent_id)
-        self.last_reward: RewardTerms | None = None
+        self.reward = cfg.reward
+        self.last_reward: RewardTerms | EeTerms | None = None
         self._state: tuple[Observation, np.ndarray] | None = None  # prepare -> act_prepared
         self._reset()
 
@@ -78,6 +84,15 @@ class DdqnPolicy(Policy):
     def c_o(self, obs: Observation, inbox: Mapping[int, Telemetry]) -> int:
         raise NotImplementedError
 
+    def e_o(self, obs: Observation, inbox: Mapping[int, Telemetry]) -> float:
+        """The energies of the members C_o counts (the EE reward)."""
+        raise NotImplementedError
+
+    def _score(self, prev: Snapshot, cur: Snapshot, obs: Observation) -> RewardTerms | EeTerms:
+        if self.reward == "paper":
+            return ddqn_reward(prev, cur)
+        return ee_reward(cur, ee_scale(self.cfg.state.e_hover, self.n_agents, obs.n_users))
+
     def _reset(self) -> None:
         self._episode: int | None = None
         self._prev: tuple[np.ndarray, int, Snapshot] | None = None
@@ -89,10 +104,11 @@ class DdqnPolicy(Policy):
             self._reset()
             self._episode = obs.episode
         state = self.build_state(obs, inbox)
-        snap = snapshot(obs, self.c_o(obs, inbox))
+        e_o = self.e_o(obs, inbox) if self.reward == "ee" else 0.0
+        snap = snapshot(obs, self.c_o(obs, inbox), e_o)
         if self._prev is not None and not self._dead:
             prev_state, prev_action, prev_snap = self._prev
-            self.last_reward = ddqn_reward(prev_snap, snap)
+            self.last_reward = self._score(prev_snap, snap, obs)
             if self.learning:
                 self.learner.observe(
                     prev_state, prev_action, self.last_reward.total, state, not obs.alive
@@ -148,6 +164,9 @@ class CmadPolicy(DdqnPolicy):
     def c_o(self, obs, inbox):
         return neighbourhood_score_cmad(obs, inbox)
 
+    def e_o(self, obs, inbox):
+        return neighbourhood_energy_cmad(obs, inbox)
+
 
 class MadPolicy(DdqnPolicy):
     """MAD-DDQN: own 5 numbers, no messages; C_o from the hub's neighbourhood_score."""
@@ -163,6 +182,11 @@ class MadPolicy(DdqnPolicy):
 
     def c_o(self, obs, inbox):
         return int(obs.neighbourhood_score)
+
+    def e_o(self, obs, inbox):
+        """No messages, so no neighbour's energy: its own, once for every member the hub's
+        C_o counts (itself and its listed neighbours)."""
+        return float(obs.energy) * (1 + len(obs.neighbours))
 
 
 class MaddpgPolicy(Policy):
@@ -232,9 +256,14 @@ class MaddpgPolicy(Policy):
             self._pending = None
         if self._open is not None:
             m = self.cfg.maddpg
+            scale = (
+                ee_scale(self.cfg.state.e_hover, self.n_agents, obs.n_users)
+                if m.reward == "coverage-range"
+                else 1.0
+            )
             self.last_reward = maddpg_reward(
                 obs, inbox, self._last_pos, self._last_move, self.cfg.state,
-                m.leave_penalty, m.alone_penalty,
+                m.leave_penalty, m.alone_penalty, scale,
             )  # fmt: skip
             r = self.last_reward.total
             if not obs.alive:  # terminal: no bootstrap, next actions unused
@@ -341,6 +370,7 @@ METHODS: dict[str, type[Policy]] = {
     "maddpg": MaddpgPolicy,
     "random": RandomPolicy,
     "hover": HoverPolicy,
+    "spread": SpreadPolicy,  # agent/reference.py
 }
 
 

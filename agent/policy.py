@@ -1,4 +1,4 @@
-"""The interface every method (CMAD-DDQN, MAD-DDQN, MADDPG, random, hover) implements.
+"""The interface every method (CMAD-DDQN, MAD-DDQN, MADDPG, random, hover, spread) implements.
 
 The agent runtime (agent/runtime.py) is a state machine driven by messages; at each step it
 hands the policy the agent's own observation and the telemetry its neighbours sent, and
@@ -15,6 +15,10 @@ from typing import ClassVar, Literal
 from skycell.protocol.messages import Action, Observation, Telemetry
 
 Sends = Literal["none", "neighbours", "all"]
+# Continuous moves keep this relative slack below the world's largest step, max(xy_step,
+# z_step) (+1e-9 m): the float32 rounding of Action.move could otherwise lift a full step over
+# it and have it refused (a hover). Measured before it was kept: 49.9 % of MADDPG's moves.
+MOVE_SLACK = 1e-6
 
 
 class Policy(ABC):
@@ -23,7 +27,7 @@ class Policy(ABC):
     `sends` declares who gets this agent's telemetry, so the overhead accounting follows
     from what actually goes over the bus: "neighbours" (CMAD-DDQN: the observation's
     audience), "all" (MADDPG: every other alive UAV, which the hub also puts in the
-    audience), "none" (MAD-DDQN, random, hover: no messages at all).
+    audience), "none" (MAD-DDQN, random, hover, spread: no messages at all).
     """
 
     method: ClassVar[str]

@@ -162,7 +162,11 @@ class AgentProcess:
             log.warning("agent %d: --learn: the shipped agents fly but cannot learn; "
                         "learning from an untrained network", w.agent)  # fmt: skip
             return None
-        found, why = shipped.find(w.method, w.scenario, _welcome_part(w, "world_model"))
+        scenario = w.scenario
+        if getattr(self.args, "reward", None):  # --reward picks the set, whatever the hub's
+            picked = shipped.REWARD_SETS[self.args.reward].get(w.method)
+            scenario = shipped.with_reward(w.method, w.scenario, picked)
+        found, why = shipped.find(w.method, scenario, _welcome_part(w, "world_model"))
         if found is None:
             log.warning("agent %d: %s; flying an untrained network", w.agent, why)
             return None
@@ -193,6 +197,7 @@ class AgentProcess:
             )
             if self.args.learn:
                 ck.refuse_learning()
+                ck.refuse_other_reward(agent_cfg)
             policy = ck.policy(j)
         else:
             policy = make_policy(w.method, j, n, agent_seed(w.seed, j), agent_cfg)

@@ -12,6 +12,19 @@ the listed neighbours, exactly the set the state uses) or the hub's `neighbourho
 t: C_o at each step is over that step's neighbours, as the paper's "overall connectivity score
 of its neighbourhood in the present time-step".
 
+EE-aligned (`agent.reward = "ee"`, docs/MODEL.md, State and reward): a level term, the
+neighbourhood's served users per joule,
+  r = (C_o / E_o) * e_hover * U / |users|,
+where C_o and E_o are the scores and this step's energies summed over the same members (the
+agent and the neighbours whose fresh telemetry it holds: CMAD-DDQN; MAD-DDQN, with no
+messages, takes the hub's C_o over its listed neighbours and its own energy times their
+count). Both sums grow with the members, so their ratio does not reward a crowd; e_hover U /
+|users| makes 1 "every member serves its fair share of users at hover power". Its return is
+the discounted sum of the neighbourhood's users per joule: the quantity whose sum over the
+swarm and the episode is the system's EE up to the users' rates, so a climb (ten hovers of
+energy) costs the step's reward ten-fold, hovering in a good place earns every step, and
+moving to a better place pays for as long as the UAV stays there.
+
 First-step rule: with nothing to compare with (no earlier observation in this episode) s = 0,
 U = -1 and w = 0. A policy keeps its step-0 observation as the baseline (the world reports
 energy = dt P(0) there), so the first *transition* of an episode, step 0 -> 1, already compares
@@ -49,6 +62,7 @@ class Snapshot:
     score: int
     energy: float
     c_o: int
+    e_o: float = 0.0  # energies summed over the members C_o counts (the EE reward)
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,8 +81,38 @@ def neighbourhood_score_cmad(obs: Observation, inbox: Mapping[int, Telemetry]) -
     return int(obs.score) + sum(int(t.score) for t in fresh_neighbours(obs, inbox))
 
 
-def snapshot(obs: Observation, c_o: int) -> Snapshot:
-    return Snapshot(score=int(obs.score), energy=float(obs.energy), c_o=int(c_o))
+def neighbourhood_energy_cmad(obs: Observation, inbox: Mapping[int, Telemetry]) -> float:
+    """E_o for CMAD-DDQN: own energy plus the energies the neighbours reported this step."""
+    return float(obs.energy) + sum(float(t.energy) for t in fresh_neighbours(obs, inbox))
+
+
+def snapshot(obs: Observation, c_o: int, e_o: float = 0.0) -> Snapshot:
+    return Snapshot(score=int(obs.score), energy=float(obs.energy), c_o=int(c_o), e_o=e_o)
+
+
+@dataclass(frozen=True, slots=True)
+class EeTerms:
+    """The EE reward of one transition: the neighbourhood's served users per joule, scaled."""
+
+    users_per_joule: float
+    scale: float
+
+    @property
+    def total(self) -> float:
+        return self.users_per_joule * self.scale
+
+
+def ee_scale(e_hover: float, n_agents: int, n_users: int) -> float:
+    """e_hover U / |users|: a neighbourhood whose members each serve |users| / U users at
+    hover power scores 1."""
+    return e_hover * n_agents / max(n_users, 1)
+
+
+def ee_reward(cur: Snapshot, scale: float) -> EeTerms:
+    """C_o / E_o of the step the transition ended in (0 when nothing was spent: a dead UAV
+    alone)."""
+    upj = cur.c_o / cur.e_o if cur.e_o > ENERGY_EPS else 0.0
+    return EeTerms(users_per_joule=upj, scale=scale)
 
 
 def ddqn_reward(prev: Snapshot | None, cur: Snapshot) -> RewardTerms:
@@ -115,12 +159,17 @@ def maddpg_reward(
     cfg: StateConfig,
     leave_penalty: float = 10.0,
     alone_penalty: float = 1.0,
+    scale: float = 1.0,
 ) -> MaddpgRewardTerms:
-    """MADDPG's own training signal for the transition that ended at `obs` (see module doc)."""
+    """MADDPG's own training signal for the transition that ended at `obs` (see module doc).
+    `scale` multiplies the efficiency term: 1 for the interference-free reward as it was; the
+    coverage-range reward takes the EE reward's unit (ee_scale), so that the penalties weigh
+    against steps of a swarm serving its fair share at hover power, not against users per
+    joule (about 0.2 a step: one refused move cost 40 such steps)."""
     others = [t for k, t in inbox.items() if k != obs.agent and is_fresh(obs, t)]
     covered = int(obs.score_free) + sum(int(t.score_free) for t in others)
     spent = float(obs.energy) + sum(float(t.energy) for t in others)
-    eff = float(obs.fairness_free) * covered / spent if spent > ENERGY_EPS else 0.0
+    eff = float(obs.fairness_free) * covered / spent * scale if spent > ENERGY_EPS else 0.0
     left = bool(
         not obs.executed
         and prev_pos is not None

@@ -42,6 +42,12 @@ h * sqrt(disk_factor^2 - 1); among covering UAVs the strongest (nearest) serves 
 B log2(1 + SINR) of that link, interference included; its interference-free connectivity is
 the coverage itself. For the other models the interference-free figures use the strongest
 UAV and SINR = g_max / noise (MADDPG's blind spot is interference, not path loss).
+
+With a free range (channel.free_range_m > 0) a user is interference-free connected only if,
+besides the above, that UAV (the strongest; under disk the serving one) is within the range
+(3D, d^2 <= range^2 on the float64 d^2 of the product): under a2g the first condition alone
+holds everywhere in the paper's area. Only then is d^2 read again, one gather per user, so a
+run without a range does exactly the work it did before.
 """
 
 from __future__ import annotations
@@ -100,6 +106,7 @@ class ChannelConstants:
     a2g_a: float = 0.0
     a2g_b: float = 0.0
     a2g_d: float = 0.0  # D = (eta_NLoS - eta_LoS) ln(10) / 10
+    free_range2: float = 0.0  # free_range_m^2 (m^2); 0: no range
 
     def __post_init__(self) -> None:
         # the float32 forms the channel compares in (built once, not per step)
@@ -143,6 +150,7 @@ class ChannelConstants:
             a2g_a=a,
             a2g_b=b,
             a2g_d=d,
+            free_range2=cfg.free_range_m * cfg.free_range_m,
         )
 
 
@@ -389,6 +397,8 @@ def compute_channel(
         eq = np.equal(g, gm[:, None, :]).view(np.uint8)
         return lut.take(np.multiply(eq, weight, dtype=itype).max(axis=1))
 
+    r2 = k.free_range2
+
     def tile(r0: int, r1: int, n0: int, n1: int) -> None:
         uc = None if user_cols is None else user_cols[r0:r1, :, n0:n1]
         d2 = squared_distances(user_xy[r0:r1, n0:n1], pos[r0:r1], alive[r0:r1], all_alive, uc)
@@ -399,6 +409,8 @@ def compute_channel(
         near = first_max(g, gmax)
         nearest[r0:r1, n0:n1] = near
         if disk:
+            # d2 becomes the horizontal distance below: the range reads the 3D one first
+            in_range = np.less_equal(d2, r2) if r2 > 0 else None
             hd = np.subtract(d2, h2[r0:r1], out=d2)
             cov = np.less_equal(hd, rad2[r0:r1])
             cand = np.where(cov, g, dt(-1.0))
@@ -412,8 +424,12 @@ def compute_channel(
             sinr *= conn
             # the disk ignores interference: its interference-free coverage is itself
             free, free_who = conn, who
+            if in_range is not None:
+                free = conn & _of_uav(in_range, who)
         else:
             free, free_who = gmax > free_thr, near
+            if r2 > 0:
+                free &= _of_uav(d2, near) <= r2
             who = near
             if free_model:
                 sinr = gmax / noise
@@ -494,6 +510,8 @@ def _channel_one_tile(
     # bins below and the metrics' per-user counts take both in one call
     flags = np.empty((2, R, N), dtype=bool)
     free = np.greater(gmax, k.free_threshold32, out=flags[1])
+    if k.free_range2 > 0:  # in place: flags[1] is what the bins and metrics read
+        free &= _of_uav(d2, near1 - 1) <= k.free_range2
     gsum -= gmax
     gsum += k.noise32
     sinr = np.divide(gmax, gsum, out=gsum)
@@ -530,6 +548,16 @@ def _channel_one_tile(
         flags,
         N - fcounts[:, 0],
     )
+
+
+def _of_uav(a: np.ndarray, who: np.ndarray) -> np.ndarray:
+    """(r, n): a[r, who[r, n], n] of a C-contiguous (r, U, n) array, as one flat take (a
+    third faster here than take_along_axis, which builds an index per axis)."""
+    r, U, n = a.shape
+    flat = who + (np.arange(r) * U)[:, None]
+    flat *= n
+    flat += np.arange(n)
+    return a.reshape(-1).take(flat)
 
 
 _TABLES: dict[int, tuple[type, np.ndarray, np.ndarray]] = {}

@@ -83,7 +83,14 @@ class ChannelConfig:
     Eq. 1 as printed, free space with exponent `path_loss_exponent`), "disk" (the authors'
     coverage disk, rate from the los SINR). `interference = false` is the interference-free
     variant of any of them. `sample_los` (a2g only) draws LoS per link per step from p_los
-    instead of averaging the excess loss."""
+    instead of averaging the excess loss.
+
+    `free_range_m` (metres, 3D; 0: none) also requires a user's strongest UAV to be within
+    that distance for the user to count as interference-free connected (the `free` flags,
+    score_free, fairness_free): under a2g the strongest UAV's interference-free SNR clears
+    the threshold everywhere in the paper's area, so without a range those figures cannot
+    tell one placement from another. Only MADDPG's training signal reads them, so the
+    scenario loader derives it from `agent.maddpg.reward` (tools/scenario.py)."""
 
     model: Literal["a2g", "los", "disk"] = "a2g"
     environment: Environment = "urban"
@@ -96,6 +103,7 @@ class ChannelConfig:
     sinr_threshold_db: float = 5.0
     carrier_hz: float = 2.0e9
     disk_factor: float = 1.21
+    free_range_m: float = 0.0
 
     @property
     def beta(self) -> float:
@@ -112,6 +120,8 @@ class ChannelConfig:
         fp = {"model": self.model, "interference": self.interference}
         if self.model == "a2g":
             fp.update(environment=self.environment, sample_los=self.sample_los)
+        if self.free_range_m > 0:  # absent at 0, so the fingerprints of earlier runs still fit
+            fp["free_range_m"] = self.free_range_m
         return fp
 
     def validate(self) -> None:
@@ -145,6 +155,12 @@ class ChannelConfig:
         check(self.carrier_hz > 0, "carrier_hz", self.carrier_hz, "must be > 0 (Hz)")
         check(math.isfinite(self.carrier_hz), "carrier_hz", self.carrier_hz, "must be finite")
         check(self.disk_factor > 1, "disk_factor", self.disk_factor, "must be > 1")
+        check(
+            math.isfinite(self.free_range_m) and self.free_range_m >= 0,
+            "free_range_m",
+            self.free_range_m,
+            "must be finite and >= 0 (metres; 0: no range)",
+        )
         check(
             not self.sample_los or self.model == "a2g",
             "sample_los",

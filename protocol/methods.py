@@ -7,7 +7,7 @@ import agent/ (the learners) to find out; the agents' policies take their `sends
 
     "neighbours"  telemetry to the at most K neighbours in range (CMAD-DDQN)
     "all"         telemetry to every other agent (MADDPG's global state)
-    "none"        no telemetry (MAD-DDQN, random, hover)
+    "none"        no telemetry (MAD-DDQN, random, hover, spread)
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ SENDS: dict[str, str] = {
     "maddpg": "all",
     "random": "none",
     "hover": "none",
+    "spread": "none",
 }
 # The paper's names, accepted wherever a method is named.
 ALIASES: dict[str, str] = {"cmad-ddqn": "cmad", "mad-ddqn": "mad"}

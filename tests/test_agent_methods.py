@@ -29,10 +29,10 @@ def obs(agent, step, pos, n_agents, episode=0, **kw) -> Observation:
 
 
 def test_registry_and_errors():
-    assert set(METHODS) == {"cmad", "mad", "maddpg", "random", "hover"}
+    assert set(METHODS) == {"cmad", "mad", "maddpg", "random", "hover", "spread"}
     sends = {m: make_policy(m, 0, 2, 0).sends for m in METHODS}
     assert sends == {"cmad": "neighbours", "mad": "none", "maddpg": "all", "random": "none",
-                     "hover": "none"}  # fmt: skip
+                     "hover": "none", "spread": "none"}  # fmt: skip
     assert make_policy("cmad-ddqn", 0, 2, 0).method == "cmad"
     with pytest.raises(ValueError, match="unknown method 'dqn'; allowed: cmad, mad, maddpg"):
         make_policy("dqn", 0, 2, 0)

@@ -63,8 +63,9 @@ def test_cmad_c_o_from_telemetry_mad_from_hub():
 
 
 def _cfg() -> AgentConfig:
-    return AgentConfig(ddqn=DDQNConfig(hidden=(8,), batch_size=4, learning_starts=4,
-                                       buffer_size=64))  # fmt: skip
+    """Eq. 9-10 (agent.reward = "paper"): these tests spell out its transitions."""
+    ddqn = DDQNConfig(hidden=(8,), batch_size=4, learning_starts=4, buffer_size=64)
+    return AgentConfig(reward="paper", ddqn=ddqn)
 
 
 def _stored(policy):

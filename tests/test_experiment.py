@@ -47,8 +47,8 @@ def test_smoke_writes_the_csv_every_figure_and_the_report_and_a_rerun_recomputes
     out, result = smoke
     exp = spec.load_experiment("uav-count")
     rows = _rows(out / "cells.csv")
-    # 3 points x (3 learners x 2 training seeds + random once)
-    assert result["cells"] == result["computed"] == len(rows) == 21
+    # 3 points x (3 learners x 2 training seeds + random, hover and spread once each)
+    assert result["cells"] == result["computed"] == len(rows) == 27
     assert {r["point"] for r in rows} == {"2", "8", "10"}
     for r in rows:
         assert r["schedule"] == "smoke" and r["commit"] and int(r["runs"]) == 4
@@ -58,7 +58,14 @@ def test_smoke_writes_the_csv_every_figure_and_the_report_and_a_rerun_recomputes
     assert seeds == [("10", "cmad", "0"), ("10", "cmad", "1"), ("2", "cmad", "0"),
                      ("2", "cmad", "1"), ("8", "cmad", "0"), ("8", "cmad", "1")]  # fmt: skip
     summary = _rows(out / "summary.csv")
-    assert len(summary) == 12 and {s["seeds"] for s in summary} == {"1", "2"}
+    assert len(summary) == 18 and {s["seeds"] for s in summary} == {"1", "2"}
+    # the reference policies: untrained, one cell per point, in the summary beside the learners
+    refs = [r for r in rows if r["method"] in ("random", "hover", "spread")]
+    assert len(refs) == 9
+    assert {(r["seed"], r["episodes"], r["train_seed"]) for r in refs} == {("0", "0", "")}
+    assert {(s["point"], s["method"]) for s in summary if s["method"] in ("hover", "spread")} == {
+        (p, m) for p in ("2", "8", "10") for m in ("hover", "spread")
+    }
     assert all(float(s["ee_normalised"]) == 1.0 for s in summary if s["method"] == "cmad")
     stems = {
         "ee_normalised": "fig-ee-normalised",
@@ -81,6 +88,9 @@ def test_smoke_writes_the_csv_every_figure_and_the_report_and_a_rerun_recomputes
     ranking = report.split("## The ranking at each point")[1].split("## What may")[0]
     for point in ("2", "8", "10"):
         assert sum(ln.startswith(f"| {point} | ") for ln in ranking.splitlines()) == 1
+        line = next(ln for ln in ranking.splitlines() if ln.startswith(f"| {point} | "))
+        assert "Hover" in line.split(" | ")[1] and "Spread" in line.split(" | ")[1]  # by EE
+    assert "Random, Hover, Spread: reference policies" in ranking
     cell = out / "cells" / "8" / "maddpg" / "seed-1"
     greedy = _rows(cell / "greedy.csv")
     assert [int(float(g["episode"])) for g in greedy] == [0, 1, 2, 3]
@@ -92,7 +102,7 @@ def test_smoke_writes_the_csv_every_figure_and_the_report_and_a_rerun_recomputes
     again = run_experiment("uav-count", "smoke", out=out, workers=2, progress=True)
     assert again["computed"] == 0
     assert _snapshot(out / "cells") == before
-    assert "21 cells, 21 done, nothing to compute" in capsys.readouterr().err
+    assert "27 cells, 27 done, nothing to compute" in capsys.readouterr().err
     assert _rows(out / "cells.csv") == rows
 
 
@@ -183,7 +193,7 @@ def test_every_shipped_experiment_reads_and_its_cells_match_the_paper_s_design()
     assert spec.available() == ["channel", "cmad-mobility", "dublin", "mobility", "uav-count"]
     uav = spec.load_experiment("uav-count")
     assert [p.label for p in uav.points()] == ["2", "4", "6", "8", "10", "12"]
-    assert uav.methods == ["cmad", "mad", "maddpg", "random"]
+    assert uav.methods == ["cmad", "mad", "maddpg", "random", "hover", "spread"]
     mob = spec.load_experiment("mobility")
     assert [p.scenario for p in mob.points()] == [
         "paper-static", "paper-gmm", "paper-rw", "paper-rwp"]  # fmt: skip
@@ -191,7 +201,7 @@ def test_every_shipped_experiment_reads_and_its_cells_match_the_paper_s_design()
     assert [p.overrides for p in ch.points()] == [
         ["channel.model=a2g"], ["channel.model=los"], ["channel.model=disk"]]  # fmt: skip
     cm = spec.load_experiment("cmad-mobility")
-    assert cm.methods == ["cmad"] and len(cm.points()) == 24
+    assert cm.methods == ["cmad", "hover", "spread"] and len(cm.points()) == 24
     paper = uav.schedule("paper")
     assert (paper.episodes, paper.steps, paper.runs, paper.set) == (250, 1500, 2000, [])
     for name in spec.available():

@@ -4,6 +4,8 @@ it bit for bit, on both transports: moving code is not allowed to move a single 
 tests/data/golden_up_cmad.json was written by the command below (in-process) at commit
 03b3535, world model v2; the Zenoh run of the same seed gave the very same summary. Only the
 wall-clock keys are left out. Regenerate it only when the model itself changes, and say so.
+The learners' reward became a choice later (agent.reward); the run names the paper's, the one
+the file was made with, and must still give it bit for bit.
 
 Floats are compared to 1e-6 relative, everything else exactly: numpy's vectorised log and exp
 kernels round differently by CPU (AVX-512 or AVX2), and an AMD EPYC reproduces the file's
@@ -41,6 +43,8 @@ ARGS = [
     "ddqn.batch_size=32",
     "--set",
     "ddqn.learning_starts=32",
+    "--set",
+    "reward=paper",  # the reward the file was made with (issue 18 made "ee" the default)
     "--learn",
     "--no-log",
     "--quiet",

@@ -80,3 +80,41 @@ def test_observations_equal_the_states_swarm_agents_build_from_messages(monkeypa
             np.testing.assert_array_equal(obs[f"uav_{j}"], built[(t, j)])
         obs, *_ = env.step({f"uav_{j}": chosen[(t, j)] for j in range(4)})
     assert len({a for a in chosen.values()}) > 1  # not a trivially constant policy
+
+
+def test_rewards_are_the_ones_swarm_agents_score_for_either_reward(monkeypatch):
+    """Same seed, same actions: the env's reward of every agent at every step is the reward a
+    CMAD-DDQN agent of the in-process swarm scored from its messages, for agent.reward = ee
+    (the default) and paper."""
+    scored: dict[tuple[int, int], float] = {}
+    chosen: dict[tuple[int, int], int] = {}
+    real_close, real_act = CmadPolicy._close, CmadPolicy.act
+
+    def spy_close(self, obs, inbox):
+        before = self.last_reward
+        state = real_close(self, obs, inbox)
+        if self.last_reward is not before:
+            scored[(obs.step, self.agent_id)] = float(self.last_reward.total)
+        return state
+
+    def spy_act(self, obs, inbox):
+        a = real_act(self, obs, inbox)
+        chosen[(obs.step, self.agent_id)] = a.index
+        return a
+
+    monkeypatch.setattr(CmadPolicy, "_close", spy_close)
+    monkeypatch.setattr(CmadPolicy, "act", spy_act)
+    for reward in ("ee", "paper"):
+        scored.clear()
+        chosen.clear()
+        scenario = sc.load(
+            "paper-gmm", [*SMALL, "episodes=1", "method=cmad", "seed=5", f"reward={reward}"]
+        )
+        run_local(scenario)
+        env = SkycellParallelEnv(scenario)
+        env.reset(seed=5)
+        for t in range(29):  # the swarm scores step t + 1's transition at step t + 1
+            _, rewards, *_ = env.step({f"uav_{j}": chosen[(t, j)] for j in range(4)})
+            for j in range(4):
+                assert rewards[f"uav_{j}"] == scored[(t + 1, j)], (reward, t, j)
+        assert len({round(r, 9) for r in scored.values()}) > 4  # the reward varies

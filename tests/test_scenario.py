@@ -185,11 +185,17 @@ def test_every_derived_field_is_listed_with_what_sets_it():
     moved = sc.load(
         "paper-gmm",
         ["area.width=900", "area.height=800", "area.h_min=60", "area.h_max=250",
-         "comms.range_m=400", "comms.max_neighbours=4", "energy.mass_kg=8",
-         "uavs.initial_altitude=120", "uavs.xy_step=15", "episodes=9"],
+         "comms.range_m=400", "comms.max_neighbours=4", "energy.mass_kg=8", "energy.k0=70",
+         "uavs.initial_altitude=120", "uavs.xy_step=15", "uavs.z_step=8", "episodes=9",
+         "method=maddpg"],
     )  # fmt: skip
     a, b = to_mapping(base.agent), to_mapping(moved.agent)
-    changed = {f"agent.{sec}.{k}" for sec in a for k in a[sec] if a[sec][k] != b[sec][k]}
+    changed = {f"agent.{sec}.{k}" for sec in a if isinstance(a[sec], dict)
+               for k in a[sec] if a[sec][k] != b[sec][k]}  # fmt: skip
+    # the world fields derived from the learners (the other world fields were moved by hand)
+    wa, wb = {"world": to_mapping(base.world)}, {"world": to_mapping(moved.world)}
+    changed |= {d for d in sc.DERIVED if d.startswith("world.")
+                if sc._lookup(wa, d.split(".")) != sc._lookup(wb, d.split("."))}  # fmt: skip
     assert changed == set(sc.DERIVED)
 
 

@@ -33,9 +33,14 @@ def shipped_tiny(tmp_path_factory):
 
 def test_ship_writes_the_manifest_a_user_needs(shipped_tiny):
     s, base, folder = shipped_tiny
-    assert folder == base / "paper-gmm" / "cmad"
+    assert folder == base / "paper-gmm" / "ee" / "cmad"  # paper-gmm learns with reward "ee"
     info = json.loads((folder / shipped.SHIPPED_INFO).read_text())
     assert info["train_command"] == "skycell train --tiny"
+    assert info["reward"] == "ee" and info["reward_set"] == "ee"
+    refs = info["references_on_the_same_runs"]
+    assert set(refs) == {"random", "hover", "spread"}
+    assert refs["random"] == info["random_on_the_same_runs"]
+    assert {r["seed"] for r in refs.values()} == {info["evaluation"]["seed"]}
     assert info["episodes"] == 2 and info["steps_per_episode"] == 25
     assert info["world_model"] == s.world.model_fingerprint()
     assert info["scenario"]["world"]["uavs"]["count"] == 3
@@ -47,7 +52,7 @@ def test_ship_writes_the_manifest_a_user_needs(shipped_tiny):
     assert ev[key]["mean"] != rnd[key]["mean"]
     # what was shipped flies: the files load, checksums checked, as the trained ones
     ck = load_checkpoint(folder, expect_method="cmad", n_agents=3)
-    trained = load_checkpoint(folder.parents[2] / "train")
+    trained = load_checkpoint(folder.parents[3] / "train")
     for j in range(3):
         a = ck.agents[j]["learner"]["q"]
         b = trained.agents[j]["learner"]["q"]
@@ -71,6 +76,10 @@ def test_a_run_fits_only_the_same_method_fleet_and_world(shipped_tiny):
     assert found is None and "world_model.channel" in why and "'los'" in why
     found, why = shipped.find("mad", s.to_dict(), fp, base=base)
     assert found is None and why == "no shipped mad agents (shipped methods: cmad)"
+    # the same world learnt with the paper's reward: another set, refused by name
+    paper = sc.load("paper-gmm", [*TINY, *FAST, "method=cmad", "reward=paper"])
+    found, why = shipped.find("cmad", paper.to_dict(), fp, base=base)
+    assert found is None and "agent.reward: shipped 'ee', this run 'paper'" in why
     # other networks cannot load the shipped weights; other training settings do not matter
     wide = sc.load("paper-gmm", [*TINY, *FAST, "method=cmad", "ddqn.hidden=[64]"])
     found, why = shipped.find("cmad", wide.to_dict(), fp, base=base)
@@ -85,7 +94,9 @@ def test_up_flies_what_fits_and_says_so(shipped_tiny, monkeypatch, capsys):
     s, base, folder = shipped_tiny
     monkeypatch.setattr(shipped, "root", lambda: base)
     assert shipped_checkpoint(s) == str(folder)
-    assert "flying the shipped cmad agents (checkpoints/paper-gmm/cmad" in capsys.readouterr().err
+    assert (
+        "flying the shipped cmad agents (checkpoints/paper-gmm/ee/cmad" in capsys.readouterr().err
+    )
     other = sc.load("paper-gmm", [*TINY, *FAST, "method=cmad", "uavs.count=5"])
     assert shipped_checkpoint(other) is None
     err = capsys.readouterr().err
@@ -115,7 +126,8 @@ def test_compare_puts_every_shipped_method_beside_random_on_the_same_runs(
     s, base, _ = shipped_tiny
     monkeypatch.setattr(shipped, "root", lambda: base)
     rows = compare(s, runs=3, seed=500, progress=False)
-    assert [r["method"] for r in rows] == ["cmad", "random", "hover"]  # mad/maddpg not shipped
+    # mad/maddpg not shipped
+    assert [r["method"] for r in rows] == ["cmad", "random", "hover", "spread"]
     assert {r["seed"] for r in rows} == {500} and {r["runs"] for r in rows} == {3}
     text = table(rows)
     ee = {r["method"]: r["energy_efficiency_bits_per_joule"] for r in rows}
@@ -127,28 +139,36 @@ def test_compare_puts_every_shipped_method_beside_random_on_the_same_runs(
 
 
 SHIPPED_METHODS = ("cmad", "mad", "maddpg")
+SHIPPED = [(r, m) for r in shipped.REWARD_SETS for m in SHIPPED_METHODS]
 
 
-@pytest.mark.parametrize("method", SHIPPED_METHODS)
-def test_the_shipped_agents_fit_paper_gmm_and_beat_random(method):
+@pytest.mark.parametrize(("reward_set", "method"), SHIPPED)
+def test_the_shipped_agents_fit_paper_gmm_and_beat_random(reward_set, method):
     """The checkpoints in checkpoints/paper-gmm/: they load (checksums checked), fit the
     scenario they claim, and on seeded runs they never trained on (the evaluator's seeds
     start a million above the training seed) their EE beats the random policy's with the two
     95 % CIs apart."""
     from skycell.tools.evaluate import evaluate
 
-    s = sc.load("paper-gmm", [f"method={method}", "steps=300"])
+    rewards = shipped.reward_overrides(reward_set)
+    s = sc.load("paper-gmm", [f"method={method}", "steps=300", *rewards])
     found, why = shipped.find(method, s.to_dict(), s.world.model_fingerprint())
     assert found is not None, why
     info = found.info
+    assert found.reward_set == reward_set == info["reward_set"]
+    assert info["reward"] == shipped.REWARD_SETS[reward_set][method] == found.reward
     assert info["scenario"]["name"] == "paper-gmm" and found.n_agents == 8
-    assert info["train_command"].split()[1:3] == ["train", "--scenario"]
+    # the commands as a user types them, made at a commit that holds them
+    assert info["train_command"].split()[:3] == ["skycell", "train", "--scenario"]
+    assert info["ship_command"].split()[:2] == ["skycell", "ship"]
     assert f"--method {method}" in info["train_command"]
+    assert "/work" not in info["train_command"] + info["ship_command"]
+    assert not info["commit"].endswith("-dirty") and not info["train_commit"].endswith("-dirty")
     train_seed = int(info["scenario"]["seed"])
     policies = load_checkpoint(found.path, expect_method=method, n_agents=8).policies(s.agent)
     seed = train_seed + 2_000_000  # neither a training episode nor ship's evaluation
     ev = evaluate(s, policies, runs=6, seed=seed, progress=False)
-    s_rand = sc.load("paper-gmm", ["method=random", "steps=300"])
+    s_rand = sc.load("paper-gmm", ["method=random", "steps=300", *rewards])
     rnd = evaluate(s_rand, None, runs=6, seed=seed, progress=False)
     key = "energy_efficiency_bits_per_joule"
     assert ev[key] - ev[f"{key}_ci95"] > rnd[key] + rnd[f"{key}_ci95"], (ev[key], rnd[key])
@@ -158,7 +178,7 @@ def test_the_shipped_agents_fit_paper_gmm_and_beat_random(method):
     # the SINR threshold) may flip: an AMD EPYC moved MAD-DDQN's mean EE by 0.06 %, its CI
     # being 4 %. So: the same mean to a tenth of the claimed CI.
     claimed = info["evaluation"]
-    s_full = sc.load("paper-gmm", [f"method={method}", f"steps={claimed['steps']}"])
+    s_full = sc.load("paper-gmm", [f"method={method}", f"steps={claimed['steps']}", *rewards])
     again = evaluate(s_full, policies, runs=claimed["runs"], seed=claimed["seed"], progress=False)
     for k in ("energy_efficiency_bits_per_joule", "coverage_pct", "total_energy_j"):
         assert abs(again[k] - claimed[k]["mean"]) <= 0.1 * claimed[k]["ci95"], k
@@ -188,8 +208,8 @@ def test_the_wheel_carries_the_shipped_agents(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     (wheel,) = tmp_path.glob("skycell-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
-    for method in SHIPPED_METHODS:
-        base = f"skycell/checkpoints/paper-gmm/{method}/"
+    for reward_set, method in SHIPPED:
+        base = f"skycell/checkpoints/paper-gmm/{reward_set}/{method}/"
         assert base + "shipped.json" in names and base + "manifest.json" in names
         assert {base + f"agent-{j:03d}.pt" for j in range(8)} <= names
 
@@ -213,7 +233,7 @@ def test_standalone_agents_fly_the_shipped_ones_as_compose_runs_them(tmp_path):
             print(sw.logs())
             raise
         logs = sw.logs()
-    assert logs.count("flying the shipped cmad agents (checkpoints/paper-gmm/cmad") == 8
+    assert logs.count("flying the shipped cmad agents (checkpoints/paper-gmm/ee/cmad") == 8
     ref = run_up(s, transport="local", checkpoint=str(found.path), progress=False, log=None)
     for key in ("energy_efficiency_bits_per_joule", "coverage_pct", "total_energy_j",
                 "overhead_payload_bits", "steps"):  # fmt: skip
@@ -229,7 +249,7 @@ def test_a_shipped_checkpoint_flies_like_the_full_one_but_cannot_learn(shipped_t
     from skycell.tools.evaluate import evaluate
 
     s, base, folder = shipped_tiny
-    full = load_checkpoint(folder.parents[2] / "train")
+    full = load_checkpoint(folder.parents[3] / "train")
     flight = load_checkpoint(folder)
     assert flight.flight and not full.flight
     a = evaluate(s, full.policies(s.agent), runs=2, seed=77, progress=False)

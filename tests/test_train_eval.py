@@ -22,7 +22,7 @@ FAST_DDQN = ["ddqn.batch_size=32", "ddqn.buffer_size=2000", "ddqn.learning_start
 FAST_MADDPG = ["maddpg.batch_size=32", "maddpg.buffer_size=2000", "maddpg.learning_starts=32"]
 
 
-@pytest.mark.parametrize("method", ["cmad", "mad", "maddpg", "random", "hover"])
+@pytest.mark.parametrize("method", ["cmad", "mad", "maddpg", "random", "hover", "spread"])
 def test_one_batched_eval_run_is_the_swarm_run_with_that_seed(method):
     """Same seed, same (untrained) agents: the evaluator's run equals the in-process swarm's,
     metrics and control overhead to the bit. MADDPG's continuous actions come from a batched

@@ -34,6 +34,28 @@ def scenario_args(p: argparse.ArgumentParser, default: str | None = "paper-gmm")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def add_reward_flag(p: argparse.ArgumentParser, picks: str) -> None:
+    """--reward SET: the reward set (agent/shipped.py REWARD_SETS), `picks` saying what it
+    chooses for this command."""
+    from skycell.agent.shipped import REWARD_SETS
+
+    p.add_argument(
+        "--reward",
+        choices=list(REWARD_SETS),
+        default=None,
+        help=f"{picks}: 'ee' (aligned with energy efficiency) or 'paper' (Eq. 9-10, MADDPG "
+        "interference-free); default: the scenario's",
+    )
+
+
+def reward_flag_overrides(args: argparse.Namespace) -> None:
+    """Put --reward's `--set` overrides before the user's own, so an explicit --set wins."""
+    from skycell.agent.shipped import reward_overrides
+
+    if getattr(args, "reward", None):
+        args.overrides = [*reward_overrides(args.reward), *args.overrides]
+
+
 def add_model_mismatch_flag(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--allow-model-mismatch",
@@ -113,3 +135,12 @@ def positive_int(text: str) -> int:
     if n < 1:
         raise argparse.ArgumentTypeError(f"must be an int >= 1, got {n}")
     return n
+
+
+def typed_command() -> str:
+    """This process's command line as a user types it: `skycell` and its arguments, whatever
+    path or `python -m` started it (a recorded command must not hold the maker's paths)."""
+    import shlex
+    import sys
+
+    return " ".join(["skycell", *(shlex.quote(a) for a in sys.argv[1:])])

@@ -16,8 +16,10 @@ from typing import Any
 from skycell.protocol.config import ConfigError
 from skycell.tools.args import (
     add_model_mismatch_flag,
+    add_reward_flag,
     load_scenario,
     positive_int,
+    reward_flag_overrides,
     scenario_args,
 )
 
@@ -69,6 +71,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     from skycell.tools.summary import format_table, write_json
     from skycell.tools.up import replay_hint, run_up, shipped_checkpoint
 
+    reward_flag_overrides(args)
     extra = [f"uavs.count={args.agents}"]
     if args.method is not None:
         extra.append(f"method={args.method}")
@@ -83,6 +86,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         check_checkpoint_model(ckpt, scenario, args.allow_model_mismatch)
         if args.learn:
             ckpt.refuse_learning()
+            ckpt.refuse_other_reward(scenario.agent)
         args.checkpoint = str(ckpt.directory)  # train --out's folder stands for its checkpoint
     elif not args.untrained:
         args.checkpoint = shipped_checkpoint(scenario, args.learn)
@@ -110,6 +114,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from skycell.tools.summary import write_json
     from skycell.tools.train import train
 
+    reward_flag_overrides(args)
     extra = [f"method={args.method}"]
     if args.episodes is not None:
         extra.append(f"episodes={args.episodes}")
@@ -164,7 +169,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     elif args.method is not None:
         scenario = load_scenario(args, [f"method={args.method}"])
     else:
-        raise ConfigError("--method", None, "give --checkpoint DIR or --method random|hover")
+        raise ConfigError("--method", None, "give --checkpoint DIR or --method random|hover|spread")
     out = evaluate(
         scenario,
         policies,
@@ -208,7 +213,7 @@ def register(sub: Any) -> None:
     p = sub.add_parser("simulate", help="the world alone, R runs in one batch")
     scenario_args(p)
     p.add_argument("--runs", type=positive_int, default=1)
-    p.add_argument("--policy", choices=["random", "hover"], default="random")
+    p.add_argument("--policy", choices=["random", "hover", "spread"], default="random")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("up", help="run a swarm: one hub and N agents")
@@ -222,17 +227,18 @@ def register(sub: Any) -> None:
     p.add_argument("--agents", type=int, default=8)
     p.add_argument(
         "--method",
-        choices=["cmad", "mad", "maddpg", "random", "hover"],
+        choices=["cmad", "mad", "maddpg", "random", "hover", "spread"],
         default=None,
         help="default: the scenario's (cmad for the paper's scenarios)",
     )
     p.add_argument("--episodes", type=int, default=1)
+    add_reward_flag(p, "the reward the learners learn with, and so the shipped set that flies")
     p.add_argument(
         "--checkpoint",
         default=None,
         metavar="DIR",
         help="load trained agents from this folder (default: the shipped agents, where the "
-        "run fits them: checkpoints/<scenario>/<method>/)",
+        "run fits them: checkpoints/<scenario>/<reward>/<method>/)",
     )
     p.add_argument(
         "--untrained",
@@ -267,6 +273,7 @@ def register(sub: Any) -> None:
     scenario_args(p)
     p.add_argument("--method", choices=["cmad", "mad", "maddpg"], default="cmad")
     p.add_argument("--episodes", type=int, default=None, help="default: the scenario's")
+    add_reward_flag(p, "the reward the learners learn with")
     p.add_argument(
         "--out",
         default=None,
@@ -299,9 +306,9 @@ def register(sub: Any) -> None:
     add_model_mismatch_flag(p)
     p.add_argument(
         "--method",
-        choices=["random", "hover"],
+        choices=["random", "hover", "spread"],
         default=None,
-        help="evaluate a fixed policy instead of a checkpoint",
+        help="evaluate a reference policy instead of a checkpoint",
     )
     p.add_argument("--runs", type=positive_int, default=20)
     p.add_argument(

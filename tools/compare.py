@@ -1,7 +1,9 @@
-"""`skycell compare`: every shipped method beside random and hover, on the same seeded runs.
+"""`skycell compare`: every shipped method beside the reference policies random, hover and
+spread, on the same seeded runs.
 
 One command answers "what do the shipped agents buy?": each shipped checkpoint that fits the
-scenario (agent/shipped.py) and the two fixed policies are evaluated greedily on the very same
+scenario (agent/shipped.py) and the three reference policies (docs/MODEL.md, Reference
+policies: the floors a learner has to clear) are evaluated greedily on the very same
 R seeded runs (tools/evaluate.py: run r is seeded EVAL_SEED + r for every method, so the
 comparison is paired), and the table gives each metric with its 95 % CI and the energy
 efficiency relative to CMAD-DDQN as the paper's Fig. 5 plots it. `--png` draws the table.
@@ -18,9 +20,9 @@ from skycell.agent.checkpoint import load_checkpoint
 from skycell.agent.methods import LEARNERS
 from skycell.tools.evaluate import evaluate
 
-ORDER = ("cmad", "mad", "maddpg", "random", "hover")
+ORDER = ("cmad", "mad", "maddpg", "random", "hover", "spread")
 LABEL = {"cmad": "CMAD-DDQN", "mad": "MAD-DDQN", "maddpg": "MADDPG", "random": "random",
-         "hover": "hover"}  # fmt: skip
+         "hover": "hover", "spread": "spread"}  # fmt: skip
 COLUMNS = (
     ("energy_efficiency_bits_per_joule", "EE (bit/J)", "{:,.0f}"),
     ("coverage_pct", "coverage (%)", "{:.1f}"),
@@ -34,8 +36,8 @@ COLUMNS = (
 def compare(
     scenario: Any, runs: int = 50, seed: int | None = None, progress: bool = True
 ) -> list[dict[str, Any]]:
-    """One evaluation per method: the shipped ones that fit `scenario`, then random and
-    hover, all on the runs seeded `seed + r`."""
+    """One evaluation per method: the shipped ones that fit `scenario`, then random, hover
+    and spread, all on the runs seeded `seed + r`."""
     from skycell.tools import scenario as sc
 
     rows = []
@@ -87,11 +89,13 @@ def plot(rows: list[dict[str, Any]], path: str | Path, title: str) -> None:
     fig, axes = plt.subplots(1, len(COLUMNS), figsize=(3.2 * len(COLUMNS), 3.6),
                              constrained_layout=True)  # fmt: skip
     names = [LABEL.get(r["method"], r["method"]) for r in rows]
+    # the learners in blue, the reference policies (the floors) in grey
+    colors = ["tab:blue" if r["method"] in LEARNERS else "tab:gray" for r in rows]
     for ax, (key, label, _) in zip(axes, COLUMNS, strict=True):
         scale = 1e-3 if key == "total_energy_j" else 1.0  # kJ, as the table
         vals = [r[key] * scale for r in rows]
         errs = [(r.get(f"{key}_ci95", 0.0) or 0.0) * scale for r in rows]
-        ax.bar(range(len(rows)), vals, yerr=errs, capsize=3, color="tab:blue")
+        ax.bar(range(len(rows)), vals, yerr=errs, capsize=3, color=colors)
         ax.set_xticks(range(len(rows)), names, rotation=45, ha="right")
         ax.set_title(label, fontsize=9)
         ax.grid(axis="y", alpha=0.3)
@@ -108,7 +112,7 @@ def cmd_compare(args: Any) -> int:
     print(f"compare on {scenario.name}, {scenario.world.uavs.count} UAVs:\n")
     print(table(rows))
     if args.png:
-        plot(rows, args.png, f"{scenario.name}: shipped agents vs fixed policies")
+        plot(rows, args.png, f"{scenario.name}: shipped agents vs reference policies")
         print(f"\nplot: {args.png}")
     return 0
 
@@ -117,7 +121,8 @@ def register(sub: Any) -> None:
     from skycell.tools.args import positive_int, scenario_args
 
     p = sub.add_parser(
-        "compare", help="the shipped agents beside random and hover on the same seeded runs"
+        "compare",
+        help="the shipped agents beside random, hover and spread on the same seeded runs",
     )
     scenario_args(p)
     p.add_argument("--runs", type=positive_int, default=50, help="evaluation runs (default 50)")

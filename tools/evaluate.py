@@ -1,5 +1,5 @@
-"""`skycell eval`: trained agents (or the random policy), greedy, learning off, over R seeded
-runs in one vectorised batch (docs/MODEL.md, Evaluation).
+"""`skycell eval`: trained agents (or a reference policy: random, hover, spread), greedy,
+learning off, over R seeded runs in one vectorised batch (docs/MODEL.md, Evaluation).
 
 The batch is the hub's World with a leading axis of R runs, and inference is one set of
 tensor ops for all R x U agents (agent/batched.py). States are built by the same functions
@@ -25,9 +25,11 @@ import numpy as np
 import torch
 
 from skycell.agent.batched import BatchedActor, StackedMLP
+from skycell.agent.config import AgentConfig
 from skycell.agent.ddqn import seed_streams
 from skycell.agent.methods import random_moves
 from skycell.agent.policy import Policy
+from skycell.agent.reference import spread_moves, spread_targets
 from skycell.agent.state import cmad_state_batch, maddpg_obs_batch, own_state_batch
 from skycell.hub.world import StepInfo, World
 from skycell.protocol import keys
@@ -72,6 +74,22 @@ class BatchedRandom:
         return moves
 
 
+class BatchedSpread:
+    """The spread policy for R runs x U agents: every (run, agent) flies to the target its
+    SpreadPolicy would, counting its refused moves from the world's `executed` as the agent
+    counts them from its observations, so the moves are the agents' to the bit."""
+
+    def __init__(self, runs: int, n_agents: int, cfg: AgentConfig):
+        self.target = spread_targets(n_agents, cfg)  # (U, 3), the same in every run
+        self.refused = np.zeros((runs, n_agents), dtype=np.int64)
+        self.xy_step, self.z_step = cfg.maddpg.max_distance, cfg.state.z_step
+
+    def __call__(self, info: StepInfo) -> np.ndarray:
+        self.refused = np.where(info.executed, 0, self.refused + 1)
+        pos32 = info.pos.astype(np.float32).astype(np.float64)  # as the agents are told
+        return spread_moves(pos32, self.target, self.refused, info.alive, self.xy_step, self.z_step)
+
+
 class Evaluator:
     """Greedy actions for the whole batch from trained policies of one method."""
 
@@ -83,6 +101,8 @@ class Evaluator:
         n = scenario.world.uavs.count
         if self.method == "random":
             self.random = BatchedRandom(seeds, n, scenario.agent.maddpg.max_distance)
+        elif self.method == "spread":
+            self.spread = BatchedSpread(len(seeds), n, scenario.agent)
         elif self.method in ("cmad", "mad"):
             self.net = StackedMLP.from_modules([p.learner.q for p in policies]).to(self.device)
         elif self.method == "maddpg":
@@ -101,6 +121,8 @@ class Evaluator:
         st = self.cfg.state
         if self.method == "random":  # moves cross the wire as float32 (Action.move)
             return self.random(info.alive).astype(np.float32).astype(np.float64)
+        if self.method == "spread":  # float32-rounded already (Action.move)
+            return self.spread(info)
         if self.method == "hover":
             index = np.full(info.alive.shape, 6)
         elif self.method == "cmad":

@@ -297,6 +297,14 @@ def report_markdown(
         "| --- | --- | --- | --- | --- | --- |",
         *table,
     ]
+    refs = [LABEL[m] for m in spec.REFERENCES if any(a["method"] == m for a in agg)]
+    if refs:
+        lines += [
+            "",
+            f"{', '.join(refs)}: reference policies (docs/MODEL.md, Reference policies), "
+            "untrained, one cell per point; a learner ranked below one has not cleared that "
+            "floor.",
+        ]
     lines += ["", "## What may explain it", ""]
     lines += [f"- {e}" for e in explanations(exp, sched, agg, learning)]
     lines += [

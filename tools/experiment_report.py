@@ -5,8 +5,8 @@ from disk, so the report says nothing the table does not.
 Uncertainty: within a cell, a metric's mean and 95 % CI are over its evaluation runs
 (tools/evaluate.py, normal approximation). Over training seeds (summary.csv), the mean is over
 the cells' means and the CI is Student's t over them (with 3 seeds t = 4.30, not 1.96): a
-ranking of RL methods is about training runs, not evaluation runs. A method with one cell (the
-random policy, or one seed) keeps its evaluation CI. The claims' gains take the delta
+ranking of RL methods is about training runs, not evaluation runs. A method with one cell (a
+reference policy, or one seed) keeps its evaluation CI. The claims' gains take the delta
 method's CI, treating the two means as independent; EE normalised to CMAD-DDQN divides each
 mean and CI by CMAD-DDQN's mean at its point, as the paper's figure does.
 """
@@ -24,7 +24,8 @@ from skycell.protocol.sizes import telemetry_sizes
 from skycell.tools import experiment_spec as spec
 from skycell.tools.summary import METRIC_KEYS
 
-LABEL = {"cmad": "CMAD-DDQN", "mad": "MAD-DDQN", "maddpg": "MADDPG", "random": "Random"}
+LABEL = {"cmad": "CMAD-DDQN", "mad": "MAD-DDQN", "maddpg": "MADDPG", "random": "Random",
+         "hover": "Hover", "spread": "Spread"}  # fmt: skip
 METRICS = (*METRIC_KEYS, "overhead_bits_per_uav_step", "overhead_wire_bits_per_uav_step")
 EE = "energy_efficiency_bits_per_joule"
 BITS = "overhead_bits_per_uav_step"

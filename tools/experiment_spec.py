@@ -8,7 +8,8 @@ one scenario field per value (`key = "uavs.count"`) or picks a scenario per valu
 `[schedules.NAME]` table) says how long to train and how many runs to evaluate.
 
 A cell is (point, method, training seed): one training run in its own folder, evaluated on
-seeded runs no training episode used. Training seed k runs the point's scenario with seed
+seeded runs no training episode used; a reference policy (random, hover, spread: nothing to
+train) has one cell per point, seed 0. Training seed k runs the point's scenario with seed
 `seed + k`; every cell of a point is evaluated on the same runs, seeded `seed + EVAL_SEED_OFFSET
 + r` (paired across methods and training seeds), and the periodic greedy evaluations during
 training on a third set, `seed + GREEDY_SEED_OFFSET + r`, so the final runs never informed
@@ -34,7 +35,10 @@ from skycell.tools.evaluate import EVAL_SEED_OFFSET
 EXPERIMENT_DIR = Path(skycell.experiments.__file__).resolve().parent
 SCHEDULES_FILE = EXPERIMENT_DIR / "schedules.toml"
 SCHEDULES = ("smoke", "cpu", "paper")
-METHODS = ("cmad", "mad", "maddpg", "random")  # LEARNERS (agent/methods.py) and random
+# LEARNERS (agent/methods.py), then the reference policies (docs/MODEL.md, Reference
+# policies): random, hover, spread run once per point, untrained, beside the learners
+METHODS = ("cmad", "mad", "maddpg", "random", "hover", "spread")
+REFERENCES = tuple(m for m in METHODS if m not in LEARNERS)
 FIGURES = (
     "ee_normalised",
     "ee",
@@ -46,7 +50,7 @@ FIGURES = (
     "curves",
 )
 GREEDY_SEED_OFFSET = 2_000_000
-MethodName = Literal["cmad", "mad", "maddpg", "random"]
+MethodName = Literal["cmad", "mad", "maddpg", "random", "hover", "spread"]
 FigureName = Literal[
     "ee_normalised", "ee", "coverage", "energy", "fairness_users", "fairness_load", "bits", "curves"
 ]

@@ -4,7 +4,7 @@ From the recording's `/telemetry` channel (one row per telemetry message an agen
 sender, receiver, payload bytes, wire bytes): bits sent and received per UAV per step, totals,
 payload vs wire, and the paper's analytic bound per UAV per step, (U - 1) E with E the mean
 measured message size and U = U_L = 1 + the most neighbours a UAV listens to (CMAD-DDQN) or
-U = U_G = the fleet (MADDPG); 0 for methods that send nothing (MAD-DDQN, random, hover).
+U = U_G = the fleet (MADDPG); 0 for methods that send nothing (MAD-DDQN, random, hover, spread).
 The figures are the same as the run summary's `overhead_*` keys (tools/up.py), over either
 transport: over Zenoh the hub records the rows its agents report (protocol/reports.py).
 

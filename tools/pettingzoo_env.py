@@ -1,10 +1,11 @@
 """The world as a PettingZoo `ParallelEnv`, so other MARL libraries can train on it.
 
 Agents are the UAVs (`uav_0` ... `uav_{U-1}`), observations the 23-number CMAD-DDQN state
-(docs/MODEL.md, State and reward) and actions the 7 discrete moves (Kinematics); the reward is the
-cooperative reward of Eq. 9-10 with the neighbourhood score taken from the environment (as if all
-telemetry arrived). A UAV whose battery runs out is *terminated* and leaves `env.agents`; the end of
-the episode by step count is a *truncation* for all.
+(docs/MODEL.md, State and reward) and actions the 7 discrete moves (Kinematics); the reward is
+the scenario's `agent.reward` (the EE-aligned `ee` by default, or Eq. 9-10 as `paper`) with the
+neighbourhood's scores and energies taken from the environment (as if all telemetry arrived).
+A UAV whose battery runs out is *terminated* and leaves `env.agents`; the end of the episode
+by step count is a *truncation* for all.
 
 It is the same world and the same state/reward code the swarm's agents use (observations are
 rounded to float32 exactly as the message codec rounds them), minus the messages: an
@@ -19,7 +20,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from skycell.agent.reward import Snapshot, ddqn_reward
+from skycell.agent.reward import Snapshot, ddqn_reward, ee_reward, ee_scale
 from skycell.agent.state import cmad_state_batch, cmad_state_size
 from skycell.hub.world import StepInfo, World
 from skycell.tools import scenario as sc
@@ -52,6 +53,7 @@ class SkycellParallelEnv(ParallelEnv):
         self.world: World | None = None
         self.info: StepInfo | None = None
         self._prev: list[Snapshot] = []
+        self._ee_scale = ee_scale(self.state_cfg.e_hover, self.cfg.uavs.count, self.cfg.n_users)
 
     def observation_space(self, agent: str) -> spaces.Box:
         return self._obs_space
@@ -84,7 +86,10 @@ class SkycellParallelEnv(ParallelEnv):
         rewards, terms, truncs, infos, obs = {}, {}, {}, {}, {}
         for name in live:
             j = self.possible_agents.index(name)
-            rewards[name] = float(ddqn_reward(self._prev[j], cur[j]).total)
+            if self.scenario.agent.reward == "paper":
+                rewards[name] = float(ddqn_reward(self._prev[j], cur[j]).total)
+            else:
+                rewards[name] = float(ee_reward(cur[j], self._ee_scale).total)
             terms[name] = not bool(info.alive[0, j])
             truncs[name] = bool(truncated) and not terms[name]
             infos[name] = self._agent_info(info, j)
@@ -95,9 +100,16 @@ class SkycellParallelEnv(ParallelEnv):
 
     # -- helpers ----------------------------------------------------------------------------
     def _snapshots(self, info: StepInfo) -> list[Snapshot]:
-        energy = info.energy[0].astype(np.float32)
+        """Float32 energies, as the wire carries them; E_o over the ANR members as C_o."""
+        energy = info.energy[0].astype(np.float32).astype(np.float64).tolist()
+        nb = info.neighbours[0]
         return [
-            Snapshot(int(info.score[0, j]), float(energy[j]), int(info.neighbourhood_score[0, j]))
+            Snapshot(
+                int(info.score[0, j]),
+                energy[j],
+                int(info.neighbourhood_score[0, j]),
+                energy[j] + sum(energy[k] for k in nb[j] if k >= 0),
+            )
             for j in range(info.score.shape[1])
         ]
 

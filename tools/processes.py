@@ -13,7 +13,12 @@ from pathlib import Path
 from typing import Any
 
 from skycell.protocol.config import ConfigError, to_mapping
-from skycell.tools.args import add_zenoh_args, scenario_args
+from skycell.tools.args import (
+    add_reward_flag,
+    add_zenoh_args,
+    reward_flag_overrides,
+    scenario_args,
+)
 
 # `skycell hub`'s scenario flags when no --scenario-json is given (`skycell up` hands its hub
 # the whole resolved scenario instead, and a flag beside it would have nothing to set).
@@ -42,6 +47,7 @@ def hub_scenario(args: argparse.Namespace):
     from skycell.tools import scenario as sc
     from skycell.tools.args import load_scenario
 
+    reward_flag_overrides(args)
     if args.scenario_json:
         given = [flag for dest, flag in _JSON_CONFLICTS.items() if getattr(args, dest) is not None]
         if given:
@@ -114,11 +120,12 @@ def _register_hub(sub: Any) -> None:
     )
     p.add_argument(
         "--method",
-        choices=["cmad", "mad", "maddpg", "random", "hover"],
+        choices=["cmad", "mad", "maddpg", "random", "hover", "spread"],
         default=None,
         help=f"default {HUB_DEFAULTS['method']}",
     )
     p.add_argument("--episodes", type=int, default=None, help=f"default {HUB_DEFAULTS['episodes']}")
+    add_reward_flag(p, "the reward the swarm's learners learn with (sent in the Welcome)")
     p.add_argument("--log", default=None, metavar="PATH.mcap", help="record the run to MCAP")
     p.add_argument(
         "--scenario-json",
@@ -197,6 +204,7 @@ def _register_agent(sub: Any) -> None:
         action="store_true",
         help="fly a freshly initialised network even where shipped agents fit",
     )
+    add_reward_flag(p, "the shipped set this agent flies (not what it learns with: the hub's)")
     p.add_argument(
         "--allow-model-mismatch",
         action="store_true",

@@ -8,7 +8,9 @@ value and what is allowed (protocol/config.py).
 
 The agent's state normalisers (area, altitude band, range, e_ref) and the learners' schedule
 and MADDPG's flight limits are derived here from the world and the episode count
-(`DERIVED`): agent/ knows no physics, so the numbers reach it as configuration. Those fields
+(`DERIVED`): agent/ knows no physics, so the numbers reach it as configuration. One goes the
+other way: the hub knows no learning, so MADDPG's coverage range reaches it as the world's
+`channel.free_range_m` (0 unless the method is maddpg with reward "coverage-range"). Those fields
 have one source, so a file or `--set` that sets one is refused, naming what sets it, rather
 than silently overwritten. `Scenario.to_dict()` leaves them out and every load derives them
 again: an agent process, a checkpoint or `hub --scenario-json` rebuilds them from the world it
@@ -26,7 +28,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import skycell.scenarios
-from skycell.agent.config import AgentConfig
+from skycell.agent.config import AgentConfig, MADDPGConfig
 from skycell.hub.config import WorldConfig
 from skycell.protocol.config import (
     ConfigError,
@@ -41,7 +43,7 @@ from skycell.protocol.swarm import SwarmConfig
 # scenarios/ is installed as the package skycell.scenarios (package data), so a name
 # resolves the same in a clone and in an installed copy such as the Docker image
 SCENARIO_DIR = Path(skycell.scenarios.__file__).resolve().parent
-Method = Literal["cmad", "mad", "maddpg", "random", "hover"]
+Method = Literal["cmad", "mad", "maddpg", "random", "hover", "spread"]
 _WORLD_KEYS = {f.name for f in dataclasses.fields(WorldConfig)}
 _AGENT_KEYS = {f.name for f in dataclasses.fields(AgentConfig)}
 
@@ -55,10 +57,19 @@ DERIVED: dict[str, str] = {
     "agent.state.range_m": "world.comms.range_m",
     "agent.state.max_neighbours": "world.comms.max_neighbours",
     "agent.state.e_ref": _E_REF,
+    "agent.state.e_hover": "world.dt and world.energy",
     "agent.ddqn.episodes": "episodes",
     "agent.maddpg.episodes": "episodes",
     "agent.maddpg.altitude": "world.uavs.initial_altitude",
     "agent.maddpg.max_distance": "world.uavs.xy_step",
+    "agent.state.z_step": "world.uavs.z_step",
+    "agent.spread.flight_altitude": "agent.spread.altitude (unset: world.uavs.initial_altitude)",
+    # the other way round: a world field that follows from the learner (MADDPG's coverage
+    # range is the hub's free range; the hub knows no learning, so it is told)
+    "world.channel.free_range_m": (
+        "agent.maddpg.reward and agent.maddpg.coverage_range_m (with method 'maddpg'; "
+        "0 for every other method)"
+    ),
 }
 
 
@@ -172,6 +183,7 @@ def derive(scenario: Scenario) -> None:
     (`DERIVED`; the state's normalisers: docs/MODEL.md, State and reward)."""
     import numpy as np
 
+    from skycell.agent.reference import check_spread
     from skycell.hub.energy import StepEnergy
 
     w = scenario.world
@@ -184,17 +196,31 @@ def derive(scenario: Scenario) -> None:
     # and reward; with zeng2019 a 10 m climb, dt P(0) + m g zs = 1738.1 J)
     xs, zs = w.uavs.xy_step, w.uavs.z_step
     moves = [(xs, 0, 0), (0, xs, 0), (0, 0, zs), (0, 0, -zs), (0, 0, 0)]
-    st.e_ref = StepEnergy(w.dt, w.energy).largest(np.array(moves, dtype=np.float64))
+    energy = StepEnergy(w.dt, w.energy)
+    st.e_ref = energy.largest(np.array(moves, dtype=np.float64))
+    st.e_hover = float(energy.of(np.zeros(3))[()])  # dt P(0): the EE reward's unit
     scenario.agent.ddqn.episodes = scenario.episodes
     scenario.agent.maddpg.episodes = scenario.episodes
     scenario.agent.maddpg.altitude = w.uavs.initial_altitude
     scenario.agent.maddpg.max_distance = w.uavs.xy_step
+    st.z_step = w.uavs.z_step
+    sp = scenario.agent.spread  # settable, with the start altitude as its default
+    sp.flight_altitude = w.uavs.initial_altitude if sp.altitude is None else sp.altitude
+    # the cells' spacing matters only where the placement is flown
+    check_spread(sp, w.uavs.count, st, w.uavs.d_col if scenario.method == "spread" else 0.0)
+    # only MADDPG's reward reads the hub's interference-free figures (docs/MODEL.md, MADDPG)
+    maddpg = scenario.method == "maddpg"
+    w.channel.free_range_m = scenario.agent.maddpg.free_range_m if maddpg else 0.0
 
 
 # Keys older versions wrote into every scenario mapping (and so into checkpoints) that no
 # longer exist; they never did anything, so a mapping that carries one still loads. A file
 # that sets one is refused as an unknown key like any other.
 _RETIRED = ("swarm.transport",)
+# the agent.maddpg fields every mapping held before the reward choice (to_dict's, whole)
+_OLD_MADDPG = {f.name for f in dataclasses.fields(MADDPGConfig)} - {
+    "reward", "coverage_range_m", "episodes", "altitude", "max_distance",
+}  # fmt: skip
 
 
 def _lookup(data: Any, path: list[str]) -> tuple[bool, Any]:
@@ -241,6 +267,11 @@ def _check_carried_derived(data: dict[str, Any], source: str) -> None:
     since the mapping's world and its agent config then disagree."""
     for dotted in _RETIRED:
         _pop(data, dotted.split("."))
+    # a mapping written whole (every other maddpg field there) before agent.maddpg.reward
+    # existed was trained with the reward of that time, which is called this today
+    found, maddpg = _lookup(data, ["agent", "maddpg"])
+    if found and isinstance(maddpg, dict) and "reward" not in maddpg and _OLD_MADDPG <= set(maddpg):
+        maddpg["reward"] = "interference-free"
     carried = {}
     for dotted in DERIVED:
         found, value = _lookup(data, dotted.split("."))
@@ -252,7 +283,8 @@ def _check_carried_derived(data: dict[str, Any], source: str) -> None:
     scenario = from_mapping(Scenario, data, source=source)
     derive(scenario)
     for dotted, value in carried.items():
-        _, expected = _lookup({"agent": to_mapping(scenario.agent)}, dotted.split("."))
+        whole = {"agent": to_mapping(scenario.agent), "world": to_mapping(scenario.world)}
+        _, expected = _lookup(whole, dotted.split("."))
         if value != expected:
             raise _derived_error(dotted, value, source, f" (which gives {expected!r} here)")
 

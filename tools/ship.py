@@ -1,13 +1,16 @@
 """`skycell ship OUT`: make a trained run one of the agents the project ships.
 
 It reads the checkpoint that `skycell train --out OUT` wrote, evaluates it greedily on seeded
-runs that training never saw (tools/evaluate.py; the random policy on the very same runs
-beside it, so the comparison is paired), and writes `checkpoints/<scenario>/<method>/`:
+runs that training never saw (tools/evaluate.py; the random, hover and spread policies on the
+very same runs beside it, so the comparison is paired), and writes
+`checkpoints/<scenario>/<reward set>/<method>/` (the set the reward it learnt with belongs to,
+agent/shipped.py REWARD_SETS):
 - the agents' files as they fly, `save_checkpoint(flight=True)` (agent/checkpoint.py): the
   acting networks only, no targets, critics or optimiser state, so MADDPG's eight agents take
   a fraction of a megabyte instead of 8 MB; with the manifest of checksums;
-- `shipped.json` (agent/shipped.py): the exact train command and its commit, the scenario,
-  the world-model fingerprint, the episodes and both evaluations with their 95 % CI.
+- `shipped.json` (agent/shipped.py): the reward, the exact train and ship commands as a user
+  types them and their commits, the scenario, the world-model fingerprint, the episodes and
+  every evaluation with its 95 % CI.
 `skycell up`, `skycell agent` and the Docker image then fly them wherever the run fits
 (agent/shipped.py says what "fits" means).
 """
@@ -24,10 +27,12 @@ from typing import Any
 from skycell.agent import shipped
 from skycell.agent.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from skycell.hub.recording.identity import git_commit
+from skycell.tools.args import typed_command
 from skycell.tools.evaluate import evaluate
 from skycell.tools.summary import METRIC_KEYS
 
 EVAL_KEYS = (*METRIC_KEYS, "overhead_bits_per_uav_step")  # what shipped.json records
+REFERENCES = ("random", "hover", "spread")  # evaluated beside it on the same runs
 
 
 def _figures(ev: dict[str, Any]) -> dict[str, Any]:
@@ -62,20 +67,25 @@ def ship(
     ck.check_world_model(scenario.world.model_fingerprint())
     policies = ck.policies()
     trained = evaluate(scenario, policies, runs=runs, seed=seed, progress=progress)
-    scenario_random = sc.load(data=ck.scenario, overrides=length)
-    scenario_random.method = "random"
-    rand = evaluate(scenario_random, None, runs=runs, seed=trained["seed"], progress=progress)
+    references = {}
+    for method in REFERENCES:  # the same seeded runs, so every comparison is paired
+        ref = sc.load(data=ck.scenario, overrides=length)
+        ref.method = method
+        references[method] = evaluate(ref, None, runs=runs, seed=trained["seed"], progress=progress)
+    reward = shipped.reward_of(ck.method, ck.scenario)
     progress_file = src / "progress.json"
     done = json.loads(progress_file.read_text()) if progress_file.is_file() else {}
     episodes = done.get("episodes_done")
     base = Path(dest) if dest is not None else shipped.root()
-    folder = base / scenario.name / ck.method
+    folder = base / scenario.name / shipped.set_of(ck.method, reward) / ck.method
     tmp = folder.with_name(folder.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     save_checkpoint(tmp, policies, ck.scenario, ck.command, ck.world_model, flight=True)
     info = {
         "format": shipped.SHIPPED_FORMAT,
         "method": ck.method,
+        "reward": reward,
+        "reward_set": folder.parent.name,
         "train_command": ck.command,
         "commit": git_commit(),
         "train_commit": done.get("commit", "unknown"),
@@ -85,8 +95,9 @@ def ship(
         "scenario": ck.scenario,
         "world_model": ck.world_model,
         "evaluation": _figures(trained),
-        "random_on_the_same_runs": _figures(rand),
-        "ship_command": " ".join(sys.argv) if sys.argv and "skycell" in sys.argv[0] else "",
+        "random_on_the_same_runs": _figures(references["random"]),
+        "references_on_the_same_runs": {m: _figures(ev) for m, ev in references.items()},
+        "ship_command": typed_command(),
     }
     (tmp / shipped.SHIPPED_INFO).write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
     if folder.exists():
@@ -104,11 +115,12 @@ def cmd_ship(args: Any) -> int:
         print(f"skycell ship: {exc}", file=sys.stderr)
         return 2
     info = json.loads((folder / shipped.SHIPPED_INFO).read_text())
-    ev, rnd = info["evaluation"], info["random_on_the_same_runs"]
+    ev, refs = info["evaluation"], info["references_on_the_same_runs"]
     key = "energy_efficiency_bits_per_joule"
+    beside = ", ".join(f"{m} {r[key]['mean']:,.0f}" for m, r in refs.items())
     print(
-        f"shipped {info['method']} to {folder}: EE {ev[key]['mean']:,.0f} ± {ev[key]['ci95']:,.0f}"
-        f" bit/J (random {rnd[key]['mean']:,.0f} ± {rnd[key]['ci95']:,.0f}) over "
+        f"shipped {info['method']} (reward {info['reward']!r}) to {folder}: EE "
+        f"{ev[key]['mean']:,.0f} ± {ev[key]['ci95']:,.0f} bit/J ({beside}) over "
         f"{ev['runs']} runs; coverage {ev['coverage_pct']['mean']:.1f} %"
     )
     return 0

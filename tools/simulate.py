@@ -13,7 +13,7 @@ from typing import Literal
 import numpy as np
 
 from skycell.hub.world import World
-from skycell.tools.evaluate import BatchedRandom
+from skycell.tools.evaluate import BatchedRandom, BatchedSpread
 from skycell.tools.progress import progress_bar as tqdm  # a bar on a tty, lines in a log
 from skycell.tools.scenario import Scenario
 from skycell.tools.summary import METRIC_KEYS, mean_ci95
@@ -22,7 +22,7 @@ from skycell.tools.summary import METRIC_KEYS, mean_ci95
 def simulate(
     scenario: Scenario,
     runs: int = 1,
-    policy: Literal["random", "hover"] = "random",
+    policy: Literal["random", "hover", "spread"] = "random",
     progress: bool = True,
 ) -> dict:
     seeds = [scenario.seed + r for r in range(runs)]
@@ -31,6 +31,8 @@ def simulate(
     # one generator per (run, UAV), exactly as the agents' random policies seed theirs, so
     # run r here is `skycell up --method random --seed seeds[r]`
     random = BatchedRandom(seeds, U, scenario.agent.maddpg.max_distance)
+    # and run r of the spread policy is `skycell up --method spread --seed seeds[r]`
+    spread = BatchedSpread(runs, U, scenario.agent) if policy == "spread" else None
     info = world.reset()
     steps = scenario.world.steps
     t0 = time.perf_counter()
@@ -38,11 +40,10 @@ def simulate(
     hover = np.zeros((runs, U, 3))
     for _ in range(steps):
         # moves cross the wire as float32 in the swarm (Action.move): round the same way
-        moves = (
-            random(info.alive).astype(np.float32).astype(np.float64)
-            if policy == "random"
-            else hover
-        )
+        if policy == "random":
+            moves = random(info.alive).astype(np.float32).astype(np.float64)
+        else:
+            moves = spread(info) if spread is not None else hover
         info = world.step(moves)
         bar.update(1)
         if bar.n % 50 == 0:

@@ -16,7 +16,6 @@ from __future__ import annotations
 import csv
 import datetime as dt
 import json
-import shlex
 import sys
 import time
 from dataclasses import dataclass, field
@@ -32,6 +31,7 @@ from skycell.agent.policy import Policy
 from skycell.hub.coordinator import Coordinator
 from skycell.hub.recording.identity import git_commit
 from skycell.hub.world import StepInfo
+from skycell.tools.args import typed_command
 from skycell.tools.local_swarm import build_policies, run_local
 from skycell.tools.progress import progress_bar as tqdm  # a bar on a tty, lines in a log
 from skycell.tools.scenario import Scenario
@@ -122,7 +122,7 @@ def train(
     ckpt_dir = out / "checkpoint"
     out.mkdir(parents=True, exist_ok=True)
     n = scenario.world.uavs.count
-    command = command or " ".join(shlex.quote(a) for a in sys.argv)
+    command = command or typed_command()
     state_path = out / "progress.json"
     commit = git_commit()  # the code that trains (a resumed run records the last one)
     first = 0
@@ -135,6 +135,7 @@ def train(
             n_agents=n,
             world_model=scenario.world.model_fingerprint(),
         )
+        ckpt.refuse_other_reward(scenario.agent)
         policies = ckpt.policies(scenario.agent)
         load_replays(out / "replay", policies)
         if progress:
