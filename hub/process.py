@@ -44,6 +44,7 @@ from skycell.protocol.errors import ProtocolError, RejectLog
 from skycell.protocol.messages import End, Join, Leave, Welcome
 from skycell.protocol.methods import canonical, sends
 from skycell.protocol.process import fast_exit, open_failure, set_title
+from skycell.protocol.report_fence import ReportFence
 from skycell.protocol.reports import (
     TelemetryTally,
     decode_report,
@@ -65,6 +66,9 @@ SETTLE_S = 0.2  # after the last agent is ready, before step 0: declarations set
 REPORT_TIMEOUT_S = 5.0
 STOP_REPORT_TIMEOUT_S = 1.0  # stopped early (a signal): what the agents still report
 PROGRESS_EVERY_S = 0.2
+MAX_FLAGS = 64  # report_invalid events kept (one per session and field); the rest are counted
+FORGED_END = "forged End"  # the stop reason of an End the hub did not send (--insecure)
+FORGED_END_STATUS = 5  # the hub's exit status then
 
 
 # summarise(counters, ledger, wall_s, sends, missed_telemetry=, rejected=, transport=): the
@@ -112,6 +116,7 @@ class HubProcess:
         self.swarm = swarm
         self.prefix = swarm.key_prefix
         self.keys = K.Keys(self.prefix)
+        self._end_key = self.keys.end()
         self.sends = sends(self.method)
         self.summarise = summarise
         self.rejects = RejectLog()
@@ -130,6 +135,12 @@ class HubProcess:
         self.live: set[int] = set()  # ids whose liveliness token is alive
         self.reports: dict[str, dict] = {}  # session -> its end-of-run report
         self.tally = TelemetryTally(self.n)  # the telemetry rows the agents reported
+        # what the hub published, to hold the members' reports against (docs/ZENOH.md)
+        self.fence = ReportFence(self.n, self.prefix, self.sends)
+        self.reports_flagged: list[dict] = []  # report_invalid events: figures left out
+        self._flagged: set[tuple[str, str]] = set()
+        self.ended = False  # this hub has sent End
+        self.forged_ends = 0  # Ends it did not send (an insecure swarm's outsiders)
         self.report_max = report_max_bytes(self.n, scenario["episodes"], world.steps)
         self.sessions: dict[str, int] = {}  # every session ever bound -> its agent id
         self.reports_lost: list[dict] = []
@@ -163,6 +174,8 @@ class HubProcess:
 
     # ---- transport glue -----------------------------------------------------------------
     def _send(self, key: str, payload: bytes) -> None:
+        if key == self._end_key:
+            self.ended = True  # before the put: Zenoh hands a session its own puts too
         self.bus.publish(key, payload)
         if self.recorder is not None:
             self.recorder.message(key, payload)
@@ -176,6 +189,7 @@ class HubProcess:
 
     def _on_step(self, coord: Any, info: Any) -> None:
         self._steps_done += 1
+        self.fence.on_step(coord.episode, int(info.step), coord.observations())
         if int(info.step) == 0:
             self.episode_starts.append(time.perf_counter())
         if self.want_trajectory:
@@ -202,7 +216,22 @@ class HubProcess:
         for j in range(self.n):
             b.publisher(k.obs(j))
         b.publisher(k.end())
+        if not self.secure:  # anyone may put an End here: the hub watches for one not its own
+            b.subscribe_sample(k.end(), self.on_end)
         b.declare_token(k.hub_live())
+
+    def on_end(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        """An End on the swarm's End key. The hub's own comes after `ended` is set; any other
+        is forged (only an insecure swarm lets anyone put one): the agents that got it have
+        left, so the run stops here, marked (docs/ZENOH.md, "Security")."""
+        if self.ended:
+            return
+        self.forged_ends += 1
+        sender = attachment.decode("ascii", "replace") if attachment else None
+        if self.forged_ends == 1:
+            self._event("forged_end", attachment=sender, bytes=len(payload))
+            log.error("an End the hub did not send arrived (--insecure): stopping the run")
+        self.stop_reason = FORGED_END
 
     # ---- membership ---------------------------------------------------------------------
     def on_join(self, key: str, payload: bytes, attachment: bytes | None) -> None:
@@ -254,6 +283,7 @@ class HubProcess:
             scenario=self._scenario_dict,
         )
         self._welcomed[msg.session] = w
+        self.fence.joined(msg.session, j)
         self._event("join", agent=j, session=msg.session, rejoin=previous is not None)
         self.bus.publish(self._welcome_key(w), encode(w))
 
@@ -321,15 +351,37 @@ class HubProcess:
             return
         try:
             rep = decode_report(payload, j, self.n, self.report_max)
-        except ProtocolError as exc:
+        except ProtocolError as exc:  # a type: the whole report refused
             self.rejects.reject(exc, source=key)
+            self._flag(j, sender, exc, "the whole report")
             return
+        bad = self.fence.check_rows(sender, rep)  # against what the hub published
+        if bad is not None:  # refused whole: none of its rows recorded or summed
+            self.rejects.reject(bad, source=key)
+            self._flag(j, sender, bad, "its rows")
+            rep["rows"], rep["through"] = rep["rows"][:0], (-1, -1)
         if self.recorder is not None and len(rep["rows"]):
             self.recorder.telemetry_block(rep["rows"])
         for ev in self.tally.add(sender, rep):
             self._event(ev.pop("kind"), **ev)
         if rep["kind"] == "final":
+            rep["figures"], problems = self.fence.check_final(sender, rep)
+            for p in problems:  # each left out of the totals alone
+                self._flag(j, sender, p, "this figure")
+            if problems:
+                self.rejects.reject(problems[0], source=key)
             self.reports[sender] = rep
+
+    def _flag(self, j: int, session: str, err: ProtocolError, left_out: str) -> None:
+        """A report_invalid event (once per session and field, at most MAX_FLAGS): the
+        session's share of the run's figures is incomplete."""
+        if (session, err.field) in self._flagged or len(self.reports_flagged) >= MAX_FLAGS:
+            return
+        self._flagged.add((session, err.field))
+        ev = {"agent": j, "session": session, "field": err.field, "reason": err.reason,
+              "detail": err.detail[:300], "left_out": left_out}  # fmt: skip
+        self.reports_flagged.append(ev)
+        self._event("report_invalid", **ev)
 
     def _sessions_of(self, j: int) -> set[str]:
         return {s for s, w in self._welcomed.items() if w.agent == j}
@@ -563,8 +615,12 @@ def run_hub(
             )
     except Stop as exc:
         log.warning("hub stopping: %s", exc)
-        rc = 143 if str(exc) == "SIGTERM" else 130 if str(exc) == "SIGINT" else 1
+        rc = {"SIGTERM": 143, "SIGINT": 130, FORGED_END: FORGED_END_STATUS}.get(str(exc), 1)
         stopped = str(exc)
+        if stopped == FORGED_END:
+            print("skycell hub: stopped: an End this hub did not send arrived (--insecure: "
+                  "anyone who reaches the port can send one); the summary is marked "
+                  f"interrupted: {FORGED_END!r}", file=sys.stderr)  # fmt: skip
     except TimeoutError as exc:
         print(f"skycell hub: {exc}", file=sys.stderr)
         rc = 3

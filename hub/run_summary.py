@@ -17,10 +17,16 @@ from skycell.protocol.security import security_bytes
 
 
 def run_summary(hub: Any) -> dict[str, Any]:
-    """The summary of the run `hub` (a HubProcess) ran, so far or whole."""
+    """The summary of the run `hub` (a HubProcess) ran, so far or whole.
+
+    The agents' figures come from their final reports' `figures`: what the hub's ReportFence
+    let through (protocol/report_fence.py). A figure it flagged is left out of every total and
+    listed under `reports_flagged`; `accounting_complete` is false then, as it is when a
+    report was lost or a batch of rows is missing or disagrees with its ledger."""
     ledger = hub.tally.ledger()  # from the rows the recording holds, not the ledgers
-    missed_tel = sum(int(r["counters"].get("missed_telemetry", 0)) for r in hub.reports.values())
-    agent_rejects = sum(int(r.get("rejected", 0)) for r in hub.reports.values())
+    figures = [r.get("figures") or {} for r in hub.reports.values()]
+    missed_tel = sum(f.get("missed_telemetry", 0) for f in figures)
+    agent_rejects = sum(f.get("rejected", 0) for f in figures)
     out = hub.summarise(
         hub.coord.counters,
         ledger,
@@ -32,9 +38,10 @@ def run_summary(hub: Any) -> dict[str, Any]:
     )
     c = hub.coord.counters
     agent_timing: dict[str, float] = {}
-    for r in hub.reports.values():
-        for k, v in (r.get("timing") or {}).items():
+    for f in figures:
+        for k, v in f.get("timing", {}).items():
             agent_timing[k] = agent_timing.get(k, 0.0) + float(v)
+    problems = {e["event"] for e in hub.events} & {"report_gap", "report_mismatch"}
     out.update(
         absent_actions=c.absent_actions,
         stale_actions=c.stale_actions,
@@ -44,14 +51,17 @@ def run_summary(hub: Any) -> dict[str, Any]:
         hub_rejected=hub.rejects.total,
         agent_rejected=agent_rejects,
         rejected_by_cause={f"{k}/{r}": n for (k, r), n in hub.rejects.counts().items()},
-        agent_rejected_by_cause=rejections_by_cause(hub.reports.values()),
+        agent_rejected_by_cause=rejections_by_cause(
+            {"rejected_by_cause": f.get("rejected_by_cause", {})} for f in figures
+        ),
         joins=hub.joins,
         refused_joins=hub.refused_joins,
         agent_reports=len(hub.reports),
         reports_lost=hub.reports_lost,
-        late_telemetry=sum(
-            int(r["counters"].get("late_telemetry", 0)) for r in hub.reports.values()
-        ),
+        reports_flagged=hub.reports_flagged,
+        accounting_complete=not (hub.reports_lost or hub.reports_flagged or problems),
+        forged_ends=hub.forged_ends,
+        late_telemetry=sum(f.get("late_telemetry", 0) for f in figures),
         events=hub.events,
         hub_timing_s=dict(hub.timing),
         episode_wall_s=[

@@ -11,6 +11,9 @@ nothing. No physics and no torch here: only what a reader needs to understand th
 from __future__ import annotations
 
 import dataclasses
+import json
+import zlib
+from collections.abc import Mapping
 from typing import Any
 
 from skycell.protocol import messages as pm
@@ -25,6 +28,11 @@ READABLE_VERSIONS = (1, 2, 3)
 PROFILE = "skycell"
 METADATA_NAME = "skycell.run"
 SCENARIO_ATTACHMENT = "scenario.json"
+# An MCAP metadata record carries no CRC of its own, and the data section's (in the DataEnd
+# record) is only there once the file is finished: the writer adds this entry, the CRC-32 of
+# the record's other entries (`identity_crc`), so a reader checks the run's identity even in
+# a file cut short by a killed writer. Older files have none.
+IDENTITY_CRC = "identity_crc32"
 
 # the hub's own channels
 WORLD = "/world"
@@ -287,3 +295,10 @@ def check_version(identity: dict[str, Any], path: Any = "") -> int:
             f"{', '.join(map(str, READABLE_VERSIONS))}"
         )
     return v
+
+
+def identity_crc(identity: Mapping[str, str]) -> str:
+    """The IDENTITY_CRC entry of a metadata record with these entries (that one left out):
+    the CRC-32 of their sorted JSON, in 8 hex digits."""
+    body = json.dumps(sorted((k, v) for k, v in identity.items() if k != IDENTITY_CRC))
+    return f"{zlib.crc32(body.encode()):08x}"

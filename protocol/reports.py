@@ -30,6 +30,7 @@ and gives the run's `Ledger` of telemetry sent built from exactly the rows recor
 
 from __future__ import annotations
 
+import math
 import sys
 from array import array
 from collections.abc import Iterable, Sequence
@@ -243,11 +244,65 @@ def decode_report(
                    f"({rows[-1, 0]}, {rows[-1, 1]})", list(through))  # fmt: skip
     rep["kind"], rep["seq"], rep["through"], rep["rows"] = kind, seq, tuple(through), rows
     if kind == "final":
-        try:
-            Ledger.from_dict(rep["ledger"])
-        except Exception as exc:  # noqa: BLE001
-            raise _err("ledger", f"does not load: {exc!r}", reason="malformed") from None
+        _check_final(rep)
     return rep
+
+
+# the figures of a final report, by type (the hub's ReportFence checks their ranges against
+# what it saw itself: protocol/report_fence.py); each is optional here, missing is the fence's
+_FINAL_COUNTS = ("rejected",)
+_FINAL_COUNT_MAPS = ("counters", "rejected_by_cause")
+_FINAL_NUMBER_MAPS = ("timing",)
+_COUNT_MAX = 2**53  # a count past this is no run's (and would overflow the hub's int64 sums)
+
+
+def _check_final(rep: dict[str, Any]) -> None:
+    """A final report's ledger loads and its link rows are counts; `counters`,
+    `rejected_by_cause` are maps of names to ints, `rejected` an int, `timing` a map of names
+    to finite numbers. A value of another type refuses the report (the field named): the hub's
+    summary sums these, and a string or a list where a number goes must not reach it."""
+    try:
+        led = rep["ledger"]
+        Ledger.from_dict(led)
+    except Exception as exc:  # noqa: BLE001
+        raise _err("ledger", f"does not load: {exc!r}", reason="malformed") from None
+    for i, link in enumerate(led.get("links", ())):
+        if not (isinstance(link, list | tuple) and len(link) == 5 and all(map(_is_count, link))):
+            raise _err(
+                "ledger.links",
+                f"entry {i}: {_short(link)}; each must be [sender, receiver, messages, "
+                "payload, wire], ints in 0..2**53",
+                reason="type",
+            )
+    for name in _FINAL_COUNTS:
+        if name in rep and type(rep[name]) is not int:
+            raise _err(name, f"must be an int, got {_short(rep[name])}", rep[name], reason="type")
+    for name in (*_FINAL_COUNT_MAPS, *_FINAL_NUMBER_MAPS):
+        if name not in rep:
+            continue
+        m = rep[name]
+        if not isinstance(m, dict):
+            raise _err(name, f"must be a map of names to numbers, got {_short(m)}", reason="type")
+        ints = name in _FINAL_COUNT_MAPS
+        for k, v in m.items():
+            if not isinstance(k, str) or len(k) > 128:
+                raise _err(name, f"key {_short(k)}: keys are names (str, <= 128 chars)",
+                           reason="type")  # fmt: skip
+            if ints and type(v) is not int:
+                raise _err(f"{name}.{k}", f"must be an int, got {_short(v)}", reason="type")
+            if not ints and not (type(v) in (int, float) and math.isfinite(v)):
+                raise _err(f"{name}.{k}", f"must be a finite number, got {_short(v)}",
+                           reason="type")  # fmt: skip
+
+
+def _is_count(v: Any) -> bool:
+    return type(v) is int and 0 <= v < _COUNT_MAX
+
+
+def _short(v: Any) -> str:
+    """`v` for an error line: its type and at most 40 characters of it."""
+    text = repr(v)
+    return f"{type(v).__name__} {text[:40]}{'...' if len(text) > 40 else ''}"
 
 
 class _Session:

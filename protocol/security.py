@@ -334,6 +334,17 @@ def from_args(args: Any) -> Credentials | None:
     return Credentials.load(args.ca, args.cert, args.key)
 
 
+def insecure_warning(who: str) -> str:
+    """The line `skycell hub`, `agent` and `up` print on stderr when started with --insecure
+    (docs/ZENOH.md, "Security")."""
+    return (
+        f"skycell {who}: WARNING: --insecure: plain TCP, no TLS, no access control: anyone who "
+        "reaches the port can read every message and speak for any member (a forged End stops "
+        "the run; the summary says security 'off'). Only on a network you trust; drop "
+        "--insecure for mutual TLS"
+    )
+
+
 def default_endpoint(endpoint: str, secure: bool) -> str:
     """A built-in default endpoint (tcp/...) in the protocol the session speaks."""
     return "tls/" + endpoint.split("/", 1)[1] if secure else endpoint

@@ -140,3 +140,104 @@ def test_tally_gap_mismatch_and_lost():
     assert lost[0]["recorded_messages"] == n20 > 0
     assert lost[0]["recorded_payload_bits"] == 8 * sum(r[4] for r in led2.rows if r[1] < 20)
     assert lost[1]["reported_through"] == [-1, -1] and lost[1]["recorded_messages"] == 0
+
+
+FINAL = {"counters": {"missed_telemetry": 1, "late_telemetry": 0}, "rejected": 0,
+         "rejected_by_cause": {}, "timing": {"compute_s": 0.1, "steps": 3}}  # fmt: skip
+
+
+def final(j: int, **fields) -> bytes:
+    fields = {"ledger": Ledger().to_dict(), **FINAL, **fields}
+    return encode_report("final", j, "s", 0, (-1, -1), [], **fields)
+
+
+@pytest.mark.parametrize(
+    "fields,field",
+    [
+        ({"counters": "lots"}, "counters"),
+        ({"counters": {"missed_telemetry": "lots"}}, "counters.missed_telemetry"),
+        ({"counters": {"missed_telemetry": 1.5}}, "counters.missed_telemetry"),
+        ({"timing": {"compute_s": [1.0, 2.0]}}, "timing.compute_s"),
+        ({"timing": {"compute_s": "fast"}}, "timing.compute_s"),
+        ({"timing": {"compute_s": float("nan")}}, "timing.compute_s"),
+        ({"timing": [1, 2]}, "timing"),
+        ({"rejected": "many"}, "rejected"),
+        ({"rejected": True}, "rejected"),
+        ({"rejected_by_cause": {"Telemetry/range": "x"}}, "rejected_by_cause.Telemetry/range"),
+        ({"ledger": {**Ledger().to_dict(), "links": [[1, 0, 1.5, 30, 43]]}}, "ledger.links"),
+    ],
+)
+def test_a_final_reports_figures_of_the_wrong_type_are_refused_by_field(fields, field):
+    """Issue 23, item 1: these reached the hub's summary, which raised on them."""
+    assert decode_report(final(1), 1, N)["counters"]["missed_telemetry"] == 1
+    with pytest.raises(ProtocolError) as exc:
+        decode_report(final(1, **fields), 1, N)
+    assert exc.value.field == field and exc.value.reason == "type", exc.value
+
+
+def _obs(j: int, step: int, audience: tuple[int, ...], neighbours: tuple[int, ...] = ()):
+    from skycell.protocol.messages import Observation
+
+    return Observation(episode=0, step=step, agent=j, pos=(1.0, 1.0, 100.0), score=0,
+                       energy=1.0, energy_used=1.0, energy_left=1.0, alive=True, executed=True,
+                       neighbours=neighbours, audience=audience, neighbourhood_score=0,
+                       score_free=0, fairness_free=1.0, n_users=10, done=False)  # fmt: skip
+
+
+def test_the_fence_holds_rows_and_figures_against_what_the_hub_published():
+    """Issue 23, item 2, without a network: protocol/report_fence.py refuses every row and
+    figure that no agent of the run could have sent, naming the field."""
+    from skycell.protocol.report_fence import ReportFence
+
+    fence = ReportFence(N, "sc", "neighbours")
+    fence.joined("s1", 1)  # before step 0
+    for t in range(10):  # agent 1 is told to send to 0 and 2, to wait for 0
+        fence.on_step(0, t, [_obs(j, t, (0, 2) if j == 1 else (), (0,) if j == 1 else ())
+                             for j in range(N)])  # fmt: skip
+
+    def row(step, rcv=0, pay=40, wire=None):
+        return (0, step, 1, rcv, pay, pay + len(telemetry(rcv)) + 7 if wire is None else wire)
+
+    def check(rows, through=None, session="s1"):
+        through = through or (0, max(r[1] for r in rows))
+        rep = decode_report(encode_report("telemetry", 1, session, 0, through, rows), 1, N)
+        err = fence.check_rows(session, rep)
+        return None if err is None else err.field
+
+    assert check([row(0), row(0, 2), row(1)]) is None
+    cases = [
+        ([row(1)], "rows.step"),  # step 1 already reported
+        ([row(4, pay=2**31 - 1, wire=2**31 - 1)], "rows.payload_bytes"),
+        ([row(4, wire=10**6)], "rows.wire_bytes"),
+        ([row(4), row(4)], "rows.receiver"),  # twice to 0 in one step
+        ([row(4, rcv=3)], "rows.receiver"),  # 3 is not in its audience
+        ([row(12)], "through"),  # the hub published steps 0..9 only
+    ]
+    for rows, field in cases:
+        assert check(rows) == field, (rows, field)
+    assert check([row(2)]) is None  # refused rows moved nothing
+    fence.joined("s2", 1)  # a later session of agent 1: nothing before its Welcome
+    assert check([row(3)], session="s2") == "rows.step"
+    fence.on_step(0, 10, [_obs(j, 10, (0,) if j == 1 else ()) for j in range(N)])
+    assert check([row(10)], session="s2") is None
+    # a final report's figures: what passes is kept, each that does not is named
+    rep = decode_report(final(1), 1, N)
+    figures, bad = fence.check_final("s1", rep)
+    assert bad == [] and figures["missed_telemetry"] == 1 and figures["timing"]["steps"] == 3
+    lies = {
+        "counters": {"missed_telemetry": 10**12, "late_telemetry": -1},
+        "rejected": -(10**9),
+        "timing": {"compute_s": 1e300, "steps": 10**6},
+    }
+    figures, bad = fence.check_final("s1", decode_report(final(1, **lies), 1, N))
+    assert {e.field for e in bad} == {
+        "counters.missed_telemetry", "counters.late_telemetry", "rejected", "timing.compute_s",
+        "timing.steps",
+    }  # fmt: skip
+    assert all(e.reason == "implausible" for e in bad)
+    assert "missed_telemetry" not in figures and "rejected" not in figures
+    assert figures["timing"] == {}
+    no_counters = {k: v for k, v in FINAL.items() if k != "counters"}
+    rep = decode_report(encode_report("final", 1, "s1", 0, (-1, -1), [],
+                                      ledger=Ledger().to_dict(), **no_counters), 1, N)  # fmt: skip
+    assert [e.field for e in fence.check_final("s1", rep)[1]] == ["counters"]

@@ -267,3 +267,108 @@ def test_a_shipped_checkpoint_flies_like_the_full_one_but_cannot_learn(shipped_t
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert out.returncode == 2 and "cannot learn" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_a_run_that_would_learn_on_with_another_reward_is_refused_by_name(shipped_tiny, tmp_path):
+    """The tiny run learnt with reward "ee": `up --learn` from its full checkpoint and a
+    resumed `train` with the paper's reward are refused, naming both rewards, and nothing is
+    written over; with its own reward `up --learn` goes on."""
+    s, base, folder = shipped_tiny
+    full = folder.parents[3] / "train"
+    common = ["--no-log", "--quiet", *[f"--set={x}" for x in (*TINY, *FAST)]]
+    cli = [sys.executable, "-m", "skycell.tools.cli"]
+    up = [*cli, "up", "--transport", "local", "--agents", "3", "--steps", "5", "--learn",
+          "--checkpoint", str(full), *common]  # fmt: skip
+    out = subprocess.run([*up, "--reward", "paper"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert "learnt with agent.reward = 'ee', this run sets 'paper'" in out.stderr
+    ok = subprocess.run(up, capture_output=True, text=True, timeout=120)
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    before = (full / "progress.json").read_text()
+    train = [*cli, "train", "--method", "cmad", "--reward", "paper", "--out", str(full),
+             "--quiet", *[f"--set={x}" for x in (*TINY, *FAST, "episodes=3")]]  # fmt: skip
+    out = subprocess.run(train, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "agent.reward = 'ee'" in out.stderr
+    assert "Traceback" not in out.stderr
+    assert (full / "progress.json").read_text() == before
+
+
+def _claimed(reward_set: str, method: str) -> dict:
+    return json.loads(
+        (shipped.root() / "paper-gmm" / reward_set / method / "shipped.json").read_text()
+    )
+
+
+def test_the_shipped_ee_agents_raise_ee_above_hovering_and_the_paper_ones_do_not():
+    """What README's "Shipped agents" says of the shipped sets, from their shipped.json (whose
+    numbers test_the_shipped_agents_fit_paper_gmm_and_beat_random reproduces): on the same 100
+    runs of 1500 steps, the ee CMAD-DDQN agents' EE is above hovering's with the CIs apart, at
+    hovering's energy within 5 %, losing at most a tenth of the UAVs the paper-reward agents
+    lose to their batteries (0.01 against 0.46 a run), and above the ee MAD-DDQN's, itself
+    above MADDPG's; the agents that learnt the paper's Eq. 9-10 stay below hovering."""
+    key = "energy_efficiency_bits_per_joule"
+
+    def low(ev):
+        return ev[key]["mean"] - ev[key]["ci95"]
+
+    def high(ev):
+        return ev[key]["mean"] + ev[key]["ci95"]
+
+    cmad, mad, maddpg = (_claimed("ee", m) for m in SHIPPED_METHODS)
+    seeds = {c["evaluation"]["seed"] for c in (cmad, mad, maddpg)}
+    assert len(seeds) == 1  # the same runs for every method and reference
+    hover = cmad["references_on_the_same_runs"]["hover"]
+    ev = cmad["evaluation"]
+    assert low(ev) > high(hover)
+    assert ev["total_energy_j"]["mean"] < 1.05 * hover["total_energy_j"]["mean"]
+    assert ev["deaths"]["mean"] <= 0.1 * _claimed("paper", "cmad")["evaluation"]["deaths"]["mean"]
+    assert low(ev) > high(mad["evaluation"]) and low(mad["evaluation"]) > high(maddpg["evaluation"])
+    for method in ("cmad", "mad"):
+        paper = _claimed("paper", method)
+        assert high(paper["evaluation"]) < low(paper["references_on_the_same_runs"]["hover"])
+
+
+@pytest.mark.parametrize("reward_set", list(shipped.REWARD_SETS))
+def test_reward_flag_picks_the_shipped_set_and_the_run_names_it(reward_set):
+    """`skycell up --reward SET` (and compose's SKYCELL_REWARD, which passes it) flies that
+    set's agents, says which on stderr, and names the reward in its summary; without the flag
+    the scenario's reward (ee for paper-gmm) picks."""
+    flag = [] if reward_set == "ee" else ["--reward", reward_set]
+    out = subprocess.run(
+        [sys.executable, "-m", "skycell.tools.cli", "up", "--transport", "local", "--steps",
+         "3", "--no-log", "--quiet", *flag],
+        capture_output=True, text=True, timeout=180,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    reward = shipped.REWARD_SETS[reward_set]["cmad"]
+    assert (
+        f"flying the shipped cmad agents (checkpoints/paper-gmm/{reward_set}/cmad: "
+        f"reward {reward!r}" in out.stderr
+    )
+    assert f"8 agents, cmad, reward {reward!r}" in out.stdout
+    # a standalone agent (compose's) picks with its own --reward among the sets that fit the
+    # hub's world (MADDPG's coverage range follows its reward, so compose gives hub and agents
+    # the same SKYCELL_REWARD)
+    hub = sc.load("paper-gmm", ["method=cmad", *shipped.reward_overrides("ee")])
+    picked = shipped.with_reward("cmad", hub.to_dict(), reward)
+    found, why = shipped.find("cmad", picked, hub.world.model_fingerprint())
+    assert found is not None and found.reward_set == reward_set, why
+    s = sc.load("paper-gmm", ["method=maddpg", *shipped.reward_overrides(reward_set)])
+    found, why = shipped.find("maddpg", s.to_dict(), s.world.model_fingerprint())
+    assert found is not None and found.reward_set == reward_set, why
+
+
+def test_compare_writes_the_summary_json_it_accepts(tmp_path):
+    """Every flag compare accepts does what it says: --summary-json writes its rows."""
+    path = tmp_path / "c.json"
+    out = subprocess.run(
+        [sys.executable, "-m", "skycell.tools.cli", "compare", "--runs", "2", "--steps", "20",
+         "--quiet", "--reward", "paper", "--summary-json", str(path)],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    got = json.loads(path.read_text())
+    assert got["reward"] == "paper" and "reward 'paper'" in out.stdout
+    methods = [r["method"] for r in got["rows"]]
+    assert methods == ["cmad", "mad", "maddpg", "random", "hover", "spread"]
+    assert {r["runs"] for r in got["rows"]} == {2}

@@ -69,7 +69,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def cmd_up(args: argparse.Namespace) -> int:
     from skycell.tools.summary import format_table, write_json
-    from skycell.tools.up import replay_hint, run_up, shipped_checkpoint
+    from skycell.tools.up import replay_hint, run_status, run_up, shipped_checkpoint
 
     reward_flag_overrides(args)
     extra = [f"uavs.count={args.agents}"]
@@ -100,12 +100,17 @@ def cmd_up(args: argparse.Namespace) -> int:
         allow_model_mismatch=args.allow_model_mismatch,
         secure=not args.insecure,
     )
+    from skycell.agent.shipped import reward_of
+
     title = f"up ({args.transport}) {scenario.name}: {args.agents} agents, {scenario.method}"
+    reward = reward_of(scenario.method, scenario.to_dict())
+    if reward:  # a learner: say what it learnt (or learns) with
+        title += f", reward {reward!r}"
     print(format_table(out, title))
     if out.get("log"):
         print(replay_hint(out["log"]))
     write_json(args.summary_json, out)
-    return 0
+    return run_status(out)  # not 0 where a forged End stopped the run (docs/ZENOH.md)
 
 
 def cmd_train(args: argparse.Namespace) -> int:

@@ -105,26 +105,31 @@ def plot(rows: list[dict[str, Any]], path: str | Path, title: str) -> None:
 
 
 def cmd_compare(args: Any) -> int:
-    from skycell.tools.args import load_scenario
+    from skycell.tools.args import load_scenario, reward_flag_overrides
+    from skycell.tools.summary import write_json
 
+    reward_flag_overrides(args)
     scenario = load_scenario(args)
     rows = compare(scenario, args.runs, args.eval_seed, progress=not args.quiet)
-    print(f"compare on {scenario.name}, {scenario.world.uavs.count} UAVs:\n")
+    reward = scenario.agent.reward
+    print(f"compare on {scenario.name}, {scenario.world.uavs.count} UAVs, reward {reward!r}:\n")
     print(table(rows))
     if args.png:
-        plot(rows, args.png, f"{scenario.name}: shipped agents vs reference policies")
+        plot(rows, args.png, f"{scenario.name}: shipped agents ({reward}) vs reference policies")
         print(f"\nplot: {args.png}")
+    write_json(args.summary_json, {"scenario": scenario.name, "reward": reward, "rows": rows})
     return 0
 
 
 def register(sub: Any) -> None:
-    from skycell.tools.args import positive_int, scenario_args
+    from skycell.tools.args import add_reward_flag, positive_int, scenario_args
 
     p = sub.add_parser(
         "compare",
         help="the shipped agents beside random, hover and spread on the same seeded runs",
     )
     scenario_args(p)
+    add_reward_flag(p, "which shipped set to compare")
     p.add_argument("--runs", type=positive_int, default=50, help="evaluation runs (default 50)")
     p.add_argument(
         "--eval-seed",

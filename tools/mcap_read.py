@@ -22,11 +22,27 @@ A chunk whose CRC does not match, or that does not decompress, is skipped instea
 as other values, and listed in `corrupt` (a `CorruptChunk`: its place among the file's chunks and
 the steps it held, between the last /world record read before it and the first after it); the
 chunks after it are read as usual. `check()` reads the whole file and returns that list.
+
+Every other CRC the format carries is checked too, and a failure refuses the file with a
+`RecordingCorrupt` (an McapError) whose one line names the file and the damaged part: each
+attachment's CRC (the scenario), the data section's in the DataEnd record (mcap's StreamReader
+with `validate_crcs`: everything before it, the header and the metadata included; a file with a
+corrupt chunk fails it anyway, so there the chunks' own CRCs say where), the summary section's
+in the footer; and the writer's CRC of the run's metadata record (`IDENTITY_CRC`: an MCAP
+metadata record has none, and a file cut short has no DataEnd). mcap 1.6.0 checks none of the
+attachment, footer and metadata CRCs itself, so this module does.
+
+Cut short or damaged: a file that does not end with the closing magic was not finished (a
+killed writer): it reads up to its last whole record and says `truncated`, with `error` naming
+where it stops. Anything else that does not parse refuses the file: an empty file, a bad magic,
+no header record after the magic, an unknown record type, a record longer than any this writer
+writes, a record that reads past its own length, or, in a finished file, a record cut short.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import struct
 import zlib
 from collections.abc import Iterable, Iterator
@@ -41,12 +57,13 @@ import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.records import Attachment, Channel, Chunk, Footer, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Metadata, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.well_known import MessageEncoding
 
 from skycell.protocol.recording import (
     CHANNELS,
+    IDENTITY_CRC,
     METADATA_NAME,
     PROTOCOL,
     SCENARIO_ATTACHMENT,
@@ -54,6 +71,7 @@ from skycell.protocol.recording import (
     WORLD,
     RecordingVersionError,
     check_version,
+    identity_crc,
     raw_kind,
     raw_schema_name,
 )
@@ -62,6 +80,7 @@ __all__ = [
     "CorruptChunk",
     "RawMessage",
     "Recording",
+    "RecordingCorrupt",
     "RecordingVersionError",
     "episode_figures",
     "open_recording",
@@ -70,6 +89,35 @@ __all__ = [
 _MAGIC = b"\x89MCAP0\r\n"
 _HUB_TOPICS = frozenset(CHANNELS) | frozenset(VIZ_CHANNELS)  # all but the protocol keys
 _MSG = struct.Struct("<HIQQ")
+_RECORD_MAX = 1 << 30  # no record this writer writes comes near (chunks are a few MB)
+_OPCODES = frozenset(int(o) for o in Opcode)
+
+
+class RecordingCorrupt(McapError):
+    """A recording that fails one of its checks (module docstring): the message is one line
+    that names the file and the damaged part."""
+
+
+class _Tap:
+    """The file object mcap's StreamReader reads through: it keeps the bytes read since the
+    last `take()` (one record's), so the CRCs mcap does not check can be."""
+
+    __slots__ = ("f", "parts", "count")
+
+    def __init__(self, f: Any):
+        self.f = f
+        self.parts: list[bytes] = []
+        self.count = 0
+
+    def read(self, n: int = -1) -> bytes:
+        data = self.f.read(n)
+        self.parts.append(data)
+        self.count += len(data)
+        return data
+
+    def take(self) -> list[bytes]:
+        parts, self.parts = self.parts, []
+        return parts
 
 
 @dataclass(frozen=True, slots=True)
@@ -170,38 +218,149 @@ class Recording:
         self.channels: dict[int, Channel] = {}
         self.schemas: dict[int, Schema] = {}
         self.corrupt: list[CorruptChunk] = []  # of the last full iteration (module docstring)
+        self.data_crc_error: str | None = None  # the DataEnd's CRC failed (records())
+        self.identity_error: str | None = None  # the metadata record's CRC failed
         self._at: tuple[int, int] | None = None  # the last /world (episode, step) read
         self._raw_topics: dict[str, str] = {}  # protocol keys seen in bundles -> schema name
         self._raw_seq: dict[str, int] = {}
 
     # -- low level --------------------------------------------------------------------------
     def records(self) -> Iterator[Any]:
-        """Top-level records in file order (chunks not opened). Stops quietly at a torn
-        record and sets `truncated`."""
+        """Top-level records in file order (chunks not opened), every CRC but the chunks'
+        checked (module docstring). A file not finished stops quietly at its first torn record
+        and sets `truncated`; damage raises RecordingCorrupt. A data section CRC that fails is
+        left in `data_crc_error` for the caller to judge (a corrupt chunk fails it too)."""
         self.truncated = False
         self.error = None
-        with open(self.path, "rb") as f:
-            reader = StreamReader(f, emit_chunks=True, record_size_limit=1 << 30)
-            it = reader.records
+        self.data_crc_error = None
+        p = self.path
+        size = p.stat().st_size
+        if size == 0:
+            raise RecordingCorrupt(f"{p}: an empty file (0 bytes), not a recording")
+        with open(p, "rb") as f:
+            fd = f.fileno()
+            head = os.pread(fd, 8, 0)
+            if head != _MAGIC[: len(head)]:
+                raise RecordingCorrupt(f"{p}: bad magic ({head.hex(' ')}): not an MCAP file")
+            finished = size >= 16 and os.pread(fd, 8, size - 8) == _MAGIC
+            if len(head) < 8:
+                self._cut(finished, 0, f"{size} of the magic's 8 bytes")
+                return
+            tap = _Tap(f)
+            it = StreamReader(
+                tap, emit_chunks=True, validate_crcs=True, record_size_limit=_RECORD_MAX
+            ).records
+            offset, summary_crc = 8, None
             while True:
+                hdr = os.pread(fd, 9, offset)
+                if len(hdr) < 9:
+                    torn = f"{len(hdr)} of a record header's 9 bytes" if hdr else "no footer"
+                    self._cut(finished, offset, f"at byte {offset}: {torn}")
+                    return
+                op, length = hdr[0], int.from_bytes(hdr[1:], "little")
+                if offset == 8 and op != Opcode.HEADER:
+                    raise RecordingCorrupt(
+                        f"{p}: no header record after the magic (opcode 0x{op:02x} at byte 8)"
+                    )
+                if op not in _OPCODES:
+                    raise RecordingCorrupt(
+                        f"{p}: byte {offset}: unknown record opcode 0x{op:02x}: damaged"
+                    )
+                name = Opcode(op).name
+                if length > _RECORD_MAX:
+                    raise RecordingCorrupt(
+                        f"{p}: byte {offset}: a {name} record of {length} bytes, longer than "
+                        "any this writer writes: damaged"
+                    )
+                end = offset + 9 + length
+                if end > size:
+                    self._cut(finished, offset, f"at byte {offset}: a {name} record of "
+                              f"{length} bytes, {size - offset - 9} there")  # fmt: skip
+                    return
+                tap.take()
                 try:
                     rec = next(it)
                 except StopIteration:
                     return
-                except (
-                    McapError,
-                    EOFError,
-                    struct.error,
-                    ValueError,
-                    UnicodeDecodeError,
-                    MemoryError,
-                ) as exc:
-                    self.truncated = True
-                    self.error = f"{type(exc).__name__}: {exc}"
+                except CRCValidationError as exc:  # at the DataEnd: only the summary follows
+                    self.data_crc_error = (
+                        f"CRC-32 {exc.actual:08x}, the data end record says {exc.expected:08x}"
+                    )
                     return
+                except Exception as exc:  # noqa: BLE001 - any parse failure of a whole record
+                    part = "" if summary_crc is None else " the summary section is damaged:"
+                    raise RecordingCorrupt(
+                        f"{p}:{part} byte {offset}: the {name} record does not parse "
+                        f"({type(exc).__name__}: {str(exc)[:120]})"
+                    ) from None
+                raw = tap.take()
+                if tap.count != end:
+                    raise RecordingCorrupt(
+                        f"{p}: byte {offset}: the {name} record reads {tap.count - offset - 9} "
+                        f"bytes, its header says {length}: damaged"
+                    )
+                if offset == 8:  # the first read took the magic too
+                    raw = [b"".join(raw)[8:]]
+                offset = end
+                if isinstance(rec, Attachment):
+                    self._check_attachment(rec, b"".join(raw))
+                elif isinstance(rec, Metadata) and rec.name == METADATA_NAME:
+                    self._check_identity(rec)
+                elif isinstance(rec, DataEnd):
+                    summary_crc = 0  # the summary section starts after it
+                elif isinstance(rec, Footer):
+                    self._check_footer(rec, b"".join(raw), summary_crc, fd, end, size)
+                    yield rec
+                    return
+                elif summary_crc is not None:
+                    for part in raw:
+                        summary_crc = zlib.crc32(part, summary_crc)
                 yield rec
-                if isinstance(rec, Footer):
-                    return
+
+    def _cut(self, finished: bool, offset: int, detail: str) -> None:
+        """The file stops at `offset`: cut short (a writer killed), or in a finished file
+        (it ends with the closing magic) damage."""
+        if finished:
+            raise RecordingCorrupt(
+                f"{self.path}: {detail}, in a finished file (it ends with the closing magic): "
+                "damaged, not cut short"
+            )
+        self.truncated = True
+        self.error = f"cut short {detail}"
+
+    def _check_attachment(self, rec: Attachment, raw: bytes) -> None:
+        stored = int.from_bytes(raw[-4:], "little")
+        crc = zlib.crc32(raw[9:-4])  # the record's fields before its CRC
+        if stored and stored != crc:
+            raise RecordingCorrupt(
+                f"{self.path}: the attachment {rec.name!r} is damaged: CRC-32 {crc:08x}, its "
+                f"record says {stored:08x}"
+            )
+
+    def _check_identity(self, rec: Metadata) -> None:
+        """Left in `identity_error` for open_recording, which checks the version first."""
+        stored = rec.metadata.get(IDENTITY_CRC)
+        if stored is not None and stored != identity_crc(rec.metadata):
+            self.identity_error = (
+                f"{self.path}: the metadata record {METADATA_NAME!r} is damaged: CRC-32 "
+                f"{identity_crc(rec.metadata)}, its {IDENTITY_CRC} says {stored[:16]!r}"
+            )
+
+    def _check_footer(
+        self, rec: Footer, raw: bytes, summary_crc: int | None, fd: int, end: int, size: int
+    ) -> None:
+        if rec.summary_crc and summary_crc is not None:
+            crc = zlib.crc32(raw[:25], summary_crc)  # through the footer's summary offset
+            if crc != rec.summary_crc:
+                raise RecordingCorrupt(
+                    f"{self.path}: the summary section (schemas, indexes, statistics) is "
+                    f"damaged: CRC-32 {crc:08x}, the footer says {rec.summary_crc:08x}"
+                )
+        if size - end != 8 or os.pread(fd, 8, end) != _MAGIC:
+            raise RecordingCorrupt(
+                f"{self.path}: after the footer {size - end} bytes where the 8 of the closing "
+                "magic go: damaged"
+            )
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[RawMessage]:
         """Every message (optionally of `topics` only), in file order. A /protocol bundle
@@ -241,7 +400,9 @@ class Recording:
                 self.channels[rec.id] = rec
             elif isinstance(rec, Metadata):
                 if rec.name == METADATA_NAME:
-                    self._identity = dict(rec.metadata)
+                    if self.identity_error:
+                        raise RecordingCorrupt(self.identity_error)
+                    self._identity = _identity(rec)
             elif isinstance(rec, Attachment):
                 if self._attachments is None:
                     self._attachments = {}
@@ -251,6 +412,11 @@ class Recording:
                 n_chunks += 1
                 if data is not None:
                     yield from self._chunk_messages(data, wanted)
+        if self.data_crc_error and not self.corrupt:
+            raise RecordingCorrupt(
+                f"{self.path}: the data section is damaged outside its chunks (header, "
+                f"metadata or message indexes): {self.data_crc_error}"
+            )
 
     def _open_chunk(self, rec: Chunk, dctx: Any, index: int) -> bytes | None:
         """The chunk's records, or None (and an entry in `corrupt`) where it does not
@@ -331,7 +497,7 @@ class Recording:
         self._attachments = self._attachments or {}
         for rec in self.records():
             if isinstance(rec, Metadata) and rec.name == METADATA_NAME:
-                self._identity = dict(rec.metadata)
+                self._identity = _identity(rec)
             elif isinstance(rec, Attachment):
                 self._attachments[rec.name] = rec.data
             elif isinstance(rec, Schema):
@@ -395,17 +561,22 @@ class Recording:
         return last
 
 
+def _identity(rec: Metadata) -> dict[str, str]:
+    return {k: v for k, v in rec.metadata.items() if k != IDENTITY_CRC}
+
+
 def open_recording(path: str | Path) -> Recording:
+    """The recording at `path`, its head read and checked: FileNotFoundError, a
+    RecordingVersionError or a RecordingCorrupt (module docstring) naming what is wrong."""
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"no recording at {p}")
-    with open(p, "rb") as f:
-        if f.read(8) != _MAGIC:
-            raise McapError(f"{p} is not an MCAP file (bad magic)")
     rec = Recording(p)
     ident = rec.identity
     if ident:
-        check_version(ident, p)
+        check_version(ident, p)  # an edited version is named as such, before the CRC
+        if rec.identity_error:
+            raise RecordingCorrupt(rec.identity_error)
     elif not rec.truncated:  # a finished file that skycell did not write
         raise McapError(f"{p}: an MCAP file without the metadata record {METADATA_NAME!r}")
     return rec  # (a file still being started has no identity yet: readable as it is)

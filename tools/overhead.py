@@ -12,7 +12,14 @@ A recording whose accounting is incomplete says so, and so does this report: the
 `report_lost` (an agent's final report never came, e.g. it was killed: what it sent after
 `reported_through` is missing), `report_gap` (a batch of rows missing) and `report_mismatch`
 (rows and the agent's own ledger disagree) are listed under `report_problems`, and
-`complete` is false then (or when the file is truncated).
+`complete` is false then (or when the file is truncated). So is `report_invalid` where the
+hub refused a member's report or its rows (protocol/report_fence.py: a type, or a figure that
+does not fit what the hub saw; its rows are then not in the recording): that member's share is
+incomplete. A `report_invalid` of a final report's other figures alone (its counters, timing)
+does not touch the overhead and is not listed here.
+
+A damaged file (a CRC that fails, tools/mcap_read.py) is refused with one line naming the
+damaged part and exit status 2.
 """
 
 from __future__ import annotations
@@ -24,11 +31,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from mcap.exceptions import McapError
 
 from skycell.protocol.accounting import paper_bound_bits
-from skycell.protocol.recording import EVENTS, TELEMETRY, WORLD
+from skycell.protocol.recording import EVENTS, TELEMETRY, WORLD, RecordingVersionError
 from skycell.protocol.security import security_bytes
 from skycell.tools.mcap_read import open_recording
+from skycell.tools.pipe import stdout_gone
 
 GLOBAL_METHODS = {"maddpg"}
 REPORT_PROBLEMS = ("report_lost", "report_gap", "report_mismatch")
@@ -53,7 +62,10 @@ def report(path: str | Path) -> dict[str, Any]:
             world_steps += 1  # an exchange: telemetry flows at the reset snapshot too
             continue
         if topic == EVENTS:
-            if m.get("kind") in REPORT_PROBLEMS:
+            kind = m.get("kind")
+            if kind in REPORT_PROBLEMS or (
+                kind == "report_invalid" and m.get("left_out") != "this figure"
+            ):
                 problems.append({k: v for k, v in m.items() if k != "wall_time"})
             continue
         key = (m["episode"], m["step"])
@@ -166,6 +178,11 @@ def _problem_line(p: dict[str, Any]) -> str:
         return f"  INCOMPLETE: {who} never sent its final report: its telemetry {after} is missing"
     if p["kind"] == "report_gap":
         return f"  INCOMPLETE: {who}: report batch {p.get('expected_seq')} missing"
+    if p["kind"] == "report_invalid":
+        return (
+            f"  INCOMPLETE: {who}: the hub refused {p.get('left_out')} of a report, "
+            f"{p.get('field')} ({p.get('reason')}): {p.get('detail')}"
+        )
     return f"  MISMATCH: {who}: rows {p.get('rows')} vs its ledger {p.get('ledger')}"
 
 
@@ -207,14 +224,22 @@ def cmd_overhead(args: argparse.Namespace) -> int:
     if not path.is_file():
         print(f"skycell overhead: no such recording: {path}", file=sys.stderr)
         return 2
-    r = report(path)
-    if args.json:
-        full = r if args.per_step else {k: v for k, v in r.items() if k != "per_step"}
-        print(json.dumps(full, indent=2))
-    else:
-        print(format_report(r))
-    if args.plot:
-        print(f"wrote {plot(r, args.plot)}", file=sys.stderr if args.json else sys.stdout)
+    try:
+        r = report(path)
+    except (McapError, RecordingVersionError) as exc:  # one line naming the damaged part
+        print(f"skycell overhead: {exc}", file=sys.stderr)
+        return 2
+    try:
+        if args.json:
+            full = r if args.per_step else {k: v for k, v in r.items() if k != "per_step"}
+            print(json.dumps(full, indent=2))
+        else:
+            print(format_report(r))
+        if args.plot:
+            print(f"wrote {plot(r, args.plot)}", file=sys.stderr if args.json else sys.stdout)
+        sys.stdout.flush()
+    except BrokenPipeError:  # `skycell overhead RUN.mcap | head`
+        return stdout_gone()
     return 0
 
 

@@ -86,6 +86,7 @@ def cmd_hub(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(1)
     scenario = hub_scenario(args)
+    _warn_if_insecure(args, "hub")
 
     def recorder() -> Any:
         # the MCAP hook, opened like the in-process hub's ("auto" is runs/<time>/run.mcap)
@@ -106,7 +107,19 @@ def cmd_hub(args: argparse.Namespace) -> int:
 def cmd_agent(args: argparse.Namespace) -> int:
     from skycell.agent.process import run_agent
 
+    _warn_if_insecure(args, "agent")
     return run_agent(args)
+
+
+def _warn_if_insecure(args: argparse.Namespace, who: str) -> None:
+    """One loud line on stderr for a process started with --insecure (alone: with
+    credentials beside it the process refuses to start, naming the flag)."""
+    import sys
+
+    from skycell.protocol.security import insecure_warning
+
+    if args.insecure and not any(getattr(args, f, None) for f in ("ca", "cert", "key")):
+        print(insecure_warning(who), file=sys.stderr, flush=True)
 
 
 def _register_hub(sub: Any) -> None:

@@ -31,8 +31,16 @@ from typing import Any
 
 import numpy as np
 
-from skycell.protocol.recording import EPISODE, EVENTS, METRICS, TELEMETRY, WORLD
+from skycell.protocol.recording import (
+    EPISODE,
+    EVENTS,
+    METRICS,
+    TELEMETRY,
+    WORLD,
+    RecordingVersionError,
+)
 from skycell.tools.mcap_read import decode_message, open_recording
+from skycell.tools.pipe import stdout_gone
 
 PALETTE = np.array(
     [
@@ -486,12 +494,29 @@ def _stop_group(proc: subprocess.Popen) -> None:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    import rerun as rr
+    """`skycell replay`: a damaged recording (tools/mcap_read.py) is refused with one line
+    naming the damaged part, exit status 2, and no .rrd of it is left; output into a pipe
+    that closes early ends quietly (tools/pipe.py)."""
+    from mcap.exceptions import McapError
 
     path = Path(args.recording)
     if not path.is_file():
         print(f"skycell replay: no such recording: {path}", file=sys.stderr)
         return 2
+    try:
+        return _replay(args, path)
+    except (McapError, RecordingVersionError) as exc:
+        if args.save:
+            Path(args.save).unlink(missing_ok=True)  # no rendering of a damaged file
+        print(f"skycell replay: {exc}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:
+        return stdout_gone()
+
+
+def _replay(args: argparse.Namespace, path: Path) -> int:
+    import rerun as rr
+
     n_uavs = _n_uavs(path)
     t0 = time.perf_counter()
     if args.save or args.screenshot:
@@ -530,6 +555,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
                     time.sleep(1.0)
             except KeyboardInterrupt:
                 pass
+    sys.stdout.flush()
     return 0
 
 

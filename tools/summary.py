@@ -112,4 +112,23 @@ def format_table(summary: Mapping[str, Any], title: str) -> str:
         if ci:
             text += f"  (± {fmt.format(ci).split(' ')[0]})"
         lines.append(f"  {label:<26} {text}")
+    lines += _marks(summary)
     return "\n".join(lines)
+
+
+def _marks(summary: Mapping[str, Any]) -> list[str]:
+    """What makes a Zenoh run's figures less than whole, said under the table: no security,
+    a run stopped early, a member's figures left out (docs/ZENOH.md, "Security")."""
+    out = []
+    if summary.get("security") == "off":
+        out.append(f"  {'security':<26} OFF (--insecure: no TLS, no access control)")
+    if summary.get("interrupted"):
+        out.append(f"  INTERRUPTED: {summary['interrupted']}")
+    for e in summary.get("reports_lost") or ():
+        out.append(f"  INCOMPLETE: agent {e.get('agent')}: its final report never came")
+    for e in summary.get("reports_flagged") or ():
+        out.append(
+            f"  INCOMPLETE: agent {e.get('agent')}: {e.get('field')} refused "
+            f"({e.get('reason')}), {e.get('left_out')} left out of the totals"
+        )
+    return out

@@ -92,7 +92,13 @@ def run_up(
     secure: bool = True,
 ) -> dict[str, Any]:
     """`secure` (Zenoh only): mutual TLS and access control with credentials made for this run
-    (docs/ZENOH.md, "Security"); off, plain TCP as before."""
+    (docs/ZENOH.md, "Security"); off, plain TCP as before, and a warning on stderr says so."""
+    if transport != "local" and not secure:
+        import sys
+
+        from skycell.protocol.security import insecure_warning
+
+        print(insecure_warning("up"), file=sys.stderr, flush=True)
     if log is not None and str(log) == "auto":  # resolved here, so the summary can name it
         log = str(default_log_path())
     if transport != "local":
@@ -174,6 +180,25 @@ def run_up(
         _restore_signals(old)
         if recorder is not None:
             recorder.close()
+
+
+def run_status(out: dict[str, Any]) -> int:
+    """`skycell up`'s exit status for the run's summary `out`: 0, or the hub's
+    FORGED_END_STATUS (5) with a loud line on stderr where an End the hub did not send stopped
+    the run (only an --insecure swarm lets anyone send one; docs/ZENOH.md, "Security")."""
+    import sys
+
+    from skycell.hub.process import FORGED_END, FORGED_END_STATUS
+
+    if out.get("interrupted") != FORGED_END:
+        return 0
+    print(
+        f"skycell up: WARNING: an End its hub did not send stopped the run after "
+        f"{out.get('steps', 0)} steps (security {out.get('security', 'off')!r}: anyone who "
+        f"reaches the port can send one); the summary is marked interrupted: {FORGED_END!r}",
+        file=sys.stderr,
+    )
+    return FORGED_END_STATUS
 
 
 def _catch_signals(got: list[int]) -> dict[int, Any] | None:

@@ -43,6 +43,7 @@ from skycell.protocol.messages import Observation
 from skycell.protocol.recording import (
     CHANNELS,
     EVENTS,
+    IDENTITY_CRC,
     METADATA_NAME,
     METRICS,
     PROFILE,
@@ -55,6 +56,7 @@ from skycell.protocol.recording import (
     VIZ_UAVS,
     VIZ_USERS,
     WORLD,
+    identity_crc,
     raw_kind,
 )
 
@@ -100,7 +102,11 @@ class RunFile:
         self.path = Path(path)
         self.dt = float(dt)
         self._file = open(self.path, "wb")  # noqa: SIM115 - closed in finish()
-        self._w = Writer(self._file, chunk_size=_NEVER, compression=CompressionType.ZSTD)
+        # every CRC the format has: each chunk's and attachment's (on by default), the data
+        # section's in the DataEnd record (off by default), the summary's in the footer
+        self._w = Writer(
+            self._file, chunk_size=_NEVER, compression=CompressionType.ZSTD, enable_data_crcs=True
+        )
         self._w.start(PROFILE, f"skycell-recorder/{RECORDING_VERSION}")
         self._schema_ids: dict[str, int] = {}
         self._cid_of: dict[str, int] = {}
@@ -118,7 +124,9 @@ class RunFile:
         c = self._cid_of
         self._world_cids = np.array([c[WORLD], c[VIZ_USERS], c[VIZ_UAVS], c[VIZ_POSES]])
         self._viz = viz.VizBuilder()
-        self._w.add_metadata(METADATA_NAME, dict(identity))
+        meta = dict(identity)
+        meta[IDENTITY_CRC] = identity_crc(meta)  # a metadata record has no CRC of its own
+        self._w.add_metadata(METADATA_NAME, meta)
         now = time.time_ns()
         self._w.add_attachment(now, now, SCENARIO_ATTACHMENT, "application/json", scenario_json)
         self._w.flush()  # header, identity and scenario are on disk before the first step
