@@ -31,7 +31,7 @@ from typing import Any
 
 import torch
 
-from skycell.agent.config import REWARD_FIELD, AgentConfig
+from skycell.agent.config import REWARD_FIELD, AgentConfig, reward_of
 from skycell.agent.methods import ALIASES, make_policy
 from skycell.agent.policy import Policy
 from skycell.protocol.config import from_mapping, to_mapping
@@ -232,29 +232,17 @@ class Checkpoint:
         """The reward it learnt with, by name: `agent.reward` for the DDQN methods,
         `agent.maddpg.reward` for MADDPG. Checkpoints saved before rewards were a choice
         learnt the paper's ("paper"; MADDPG: "interference-free")."""
-        hyper = next(iter(self.agents.values()))["hyperparameters"] or {}
-        field, old = REWARD_FIELD.get(self.method, (None, ""))
-        if field is None:
-            return ""
-        node: Any = hyper
-        for part in field:
-            node = node.get(part) if isinstance(node, dict) else None
-        return str(node) if node is not None else old
+        return reward_of(self.method, next(iter(self.agents.values()))["hyperparameters"] or {})
 
     def refuse_other_reward(self, cfg: AgentConfig) -> None:
         """A CheckpointError when this run would go on learning with another reward than the
         one the networks learnt (their values estimate that reward's return, not this one's)."""
-        field, _ = REWARD_FIELD.get(self.method, (None, ""))
-        if field is None:
-            return
-        node: Any = cfg
-        for part in field:
-            node = getattr(node, part)
-        if node != self.reward:
-            name = "agent." + ".".join(field)
+        wanted = reward_of(self.method, to_mapping(cfg))
+        if wanted != self.reward:
+            name = "agent." + ".".join(REWARD_FIELD[self.method][0])
             raise CheckpointError(
                 f"{self.directory}: learnt with {name} = {self.reward!r}, this run sets "
-                f"{node!r}: a learner goes on only with the reward it learnt (set {name} = "
+                f"{wanted!r}: a learner goes on only with the reward it learnt (set {name} = "
                 f"{self.reward!r}, or train anew)"
             )
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 from skycell.protocol.config import ConfigError, check
 
@@ -23,6 +24,19 @@ REWARD_FIELD: dict[str, tuple[tuple[str, ...], str]] = {
     "mad": (("reward",), "paper"),
     "maddpg": (("maddpg", "reward"), "interference-free"),
 }
+
+
+def reward_of(method: str, agent: dict[str, Any]) -> str:
+    """`method`'s reward in an agent-config mapping (a scenario's `agent` section, a
+    checkpoint's hyperparameters): "" for a method without one, the paper's where a mapping
+    written before rewards were a choice names none."""
+    field, old = REWARD_FIELD.get(method, (None, ""))
+    if field is None:
+        return ""
+    node: Any = agent
+    for part in field:
+        node = node.get(part) if isinstance(node, dict) else None
+    return str(node) if node is not None else old
 
 
 @dataclass

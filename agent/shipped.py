@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from skycell.agent.config import REWARD_FIELD
+from skycell.agent.config import reward_of as config_reward_of
 
 SHIPPED_INFO = "shipped.json"
 SHIPPED_FORMAT = "skycell-shipped-agents"
@@ -108,19 +109,11 @@ REWARD_SETS: dict[str, dict[str, str]] = {
     "ee": {"cmad": "ee", "mad": "ee", "maddpg": "coverage-range"},
     "paper": {"cmad": "paper", "mad": "paper", "maddpg": "interference-free"},
 }
-DEFAULT_SET = "ee"  # what `make run`, `up`, `agent` and compose fly
 
 
 def reward_of(method: str, scenario: dict[str, Any]) -> str:
-    """`method`'s reward in a scenario mapping ("" for a method without one); a mapping
-    written before rewards were a choice names none: the paper's."""
-    field, old = REWARD_FIELD.get(method, (None, ""))
-    if field is None:
-        return ""
-    node: Any = scenario.get("agent", {})
-    for part in field:
-        node = node.get(part) if isinstance(node, dict) else None
-    return str(node) if node is not None else old
+    """`method`'s reward in a scenario mapping (agent/config.py reward_of)."""
+    return config_reward_of(method, scenario.get("agent", {}))
 
 
 def with_reward(method: str, scenario: dict[str, Any], reward: str | None) -> dict[str, Any]:
