@@ -4,7 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from skycell.hub.config import UserGroup, WorldConfig
+from skycell.hub.world import World
 
 DRUMCONDRA = Path(__file__).resolve().parents[2] / "shared/data/drumcondra_bins_126.csv"
 
@@ -29,3 +32,19 @@ def mixed_cfg(uavs: int = 4) -> WorldConfig:
     )
     cfg.uavs.count = uavs
     return cfg
+
+
+def trajectory(cfg: WorldConfig, seeds, rows=None, steps: int = 25, episodes: int = 2):
+    """Run `seeds` with random actions; run r takes row rows[r] of a fixed action table, so a
+    single run can be given exactly the actions its twin had in a batch. Returns every step's
+    info and the episode summary."""
+    rows = list(range(len(seeds))) if rows is None else rows
+    w = World(cfg, seeds)
+    rng = np.random.default_rng(123)
+    out = []
+    for _ in range(episodes):
+        out.append(w.reset())
+        for _ in range(steps):
+            a = rng.integers(0, 7, (8, cfg.uavs.count))
+            out.append(w.step(World.discrete_moves(a[rows], cfg)))
+    return out, w.episode_summary()

@@ -11,6 +11,7 @@ import math
 import numpy as np
 import pytest
 from _world_helpers import mixed_cfg
+from _world_helpers import trajectory as world_trajectory
 
 from skycell.agent.methods import MaddpgPolicy
 from skycell.hub import channel
@@ -108,18 +109,7 @@ def test_the_range_makes_interference_free_coverage_depend_on_the_placement():
 
 
 def trajectory(cfg, seeds, rows=None, steps=12, episodes=2):
-    """Random moves, run r taking row rows[r] of one action table (a single run can be given
-    its twin's actions in a batch)."""
-    rows = list(range(len(seeds))) if rows is None else rows
-    w = World(cfg, seeds)
-    rng = np.random.default_rng(123)
-    out = []
-    for _ in range(episodes):
-        out.append(w.reset())
-        for _ in range(steps):
-            a = rng.integers(0, 7, (8, cfg.uavs.count))
-            out.append(w.step(World.discrete_moves(a[rows], cfg)))
-    return out, w.episode_summary()
+    return world_trajectory(cfg, seeds, rows, steps, episodes)
 
 
 def _equal(a, b, r=None):

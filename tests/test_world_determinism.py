@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 from _world_helpers import mixed_cfg
+from _world_helpers import trajectory as world_trajectory
 
 from skycell.hub import channel
 from skycell.hub.world import StepInfo, World
@@ -15,19 +16,8 @@ FIELDS = [f.name for f in dataclasses.fields(StepInfo)]
 
 
 def trajectory(seeds, rows=None, steps=25, episodes=2):
-    """Run `seeds` with random actions; run r takes row rows[r] of a fixed action table, so a
-    single run can be given exactly the actions its twin had in a batch."""
-    cfg = mixed_cfg()
-    rows = list(range(len(seeds))) if rows is None else rows
-    w = World(cfg, seeds)
-    rng = np.random.default_rng(123)
-    out = []
-    for _ in range(episodes):
-        out.append(w.reset())
-        for _ in range(steps):
-            a = rng.integers(0, 7, (8, cfg.uavs.count))
-            out.append(w.step(World.discrete_moves(a[rows], cfg)))
-    return out, w.episode_summary()
+    """The mixed world's random-action runs (_world_helpers.trajectory)."""
+    return world_trajectory(mixed_cfg(), seeds, rows, steps, episodes)
 
 
 def test_batch_equals_single_runs():
