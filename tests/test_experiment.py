@@ -190,7 +190,8 @@ def test_a_half_trained_cell_resumes_to_the_uninterrupted_result(tmp_path):
 
 
 def test_every_shipped_experiment_reads_and_its_cells_match_the_paper_s_design():
-    assert spec.available() == ["channel", "cmad-mobility", "dublin", "mobility", "uav-count"]
+    assert spec.available() == [
+        "channel", "cmad-mobility", "dublin", "mobility", "study", "uav-count"]  # fmt: skip
     uav = spec.load_experiment("uav-count")
     assert [p.label for p in uav.points()] == ["2", "4", "6", "8", "10", "12"]
     assert uav.methods == ["cmad", "mad", "maddpg", "random", "hover", "spread"]
@@ -208,6 +209,7 @@ def test_every_shipped_experiment_reads_and_its_cells_match_the_paper_s_design()
         exp = spec.load_experiment(name)
         for sched in ("cpu", "paper"):
             assert exp.schedule(sched).seeds >= 3  # at least 3 training seeds at 8 UAVs
+        assert exp.schedule("study").seeds >= 10 and exp.schedule("study").eval_steps == 1500
         if name == "dublin" and not DUBLIN_CSV.is_file():
             continue
         cells = spec.cells(exp, "cpu")
@@ -244,7 +246,7 @@ def test_a_missing_csv_is_refused_naming_the_flag(tmp_path):
     "argv, field, allowed",
     [
         (["teleport"], "experiment", "uav-count"),
-        (["uav-count", "--schedule", "fast"], "--schedule", "smoke, cpu, paper"),
+        (["uav-count", "--schedule", "fast"], "--schedule", "smoke, cpu, study, paper"),
         (["uav-count", "--methods", "cmad,ppo"], "--methods", "cmad, mad, maddpg, random"),
         (["cmad-mobility", "--methods", "mad"], "--methods", "has only: cmad"),
         (["uav-count", "--workers", "0"], "--workers", ">= 1"),
@@ -286,13 +288,22 @@ def test_a_foreign_folder_or_cell_is_refused_untouched(tmp_path, capsys):
     exp = spec.load_experiment("uav-count")
     cell = spec.cells(exp, "smoke", ["random"])[0]
     (out / cell.folder).mkdir(parents=True)
-    (out / "experiment.json").write_text(json.dumps({"experiment": "uav-count",
-                                                     "schedule": "smoke"}))  # fmt: skip
+    manifest = {"experiment": "uav-count", "schedule": "smoke", "schema": spec.SCHEMA}
+    (out / "experiment.json").write_text(json.dumps(manifest))
     (out / cell.folder / "cell.json").write_text(json.dumps({**cell.recipe(), "runs": 99}))
     before = _snapshot(out)
     assert main(["experiment", "uav-count", "--methods", "random", "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "holds a cell made with other runs" in err
+    assert _snapshot(out) == before
+    # a campaign folder of another schema (an older commit's layout) is refused, untouched,
+    # even when asked only to rebuild its report
+    (out / "experiment.json").write_text(json.dumps({**manifest, "schema": 1, "commit": "abc"}))
+    before = _snapshot(out)
+    for extra in ([], ["--report-only"]):
+        assert main(["experiment", "uav-count", "--out", str(out), *extra]) == 2
+        err = capsys.readouterr().err
+        assert "campaign schema 1 (commit abc)" in err and f"schema {spec.SCHEMA}" in err
     assert _snapshot(out) == before
 
 
@@ -308,6 +319,28 @@ def test_an_experiment_file_with_an_unknown_method_or_key_is_refused_by_name(tmp
     path.write_text('reference = "9"\n' + base)
     with pytest.raises(ConfigError, match="reference.*points: 2"):
         spec.load_experiment(str(path))
+    # an interval over training seeds needs two: a schedule of one is refused by name
+    path.write_text(base + "[schedules.smoke]\nseeds = 1\n")
+    with pytest.raises(ConfigError, match="seeds = 1.*>= 2: an interval"):
+        spec.load_experiment(str(path)).schedule("smoke")
+    rewards = 'name = "mine"\n[[axes]]\nname = "r"\nreward = true\nvalues = ["ee", "joy"]\n'
+    path.write_text(rewards)
+    with pytest.raises(ConfigError, match=r"values.*'joy'.*reward sets are ee, paper"):
+        spec.load_experiment(str(path))
+    path.write_text(rewards.replace(', "joy"', "") + 'key = "uavs.count"\n')
+    with pytest.raises(ConfigError, match="exactly one of key"):
+        spec.load_experiment(str(path))
+
+
+def test_a_reward_axis_trains_each_point_with_its_reward_set():
+    exp = spec.load_experiment("study")
+    by_point = {c.point: c for c in spec.cells(exp, "smoke", ["cmad"]) if c.seed == 0}
+    ee, paper = by_point["ee"].load(), by_point["paper"].load()
+    assert (ee.agent.reward, ee.agent.maddpg.reward) == ("ee", "coverage-range")
+    assert (paper.agent.reward, paper.agent.maddpg.reward) == ("paper", "interference-free")
+    study = [c for c in spec.cells(exp, "study") if c.method == "cmad"]
+    assert len(study) == 20 and study[0].run_steps == 1500 and study[0].load().world.steps == 500
+    assert study[0].load_eval().world.steps == 1500
 
 
 def test_overhead_from_recordings_cmad_within_its_bound_maddpg_grows(tmp_path):

@@ -240,6 +240,8 @@ def evaluate(
     out["per_run_energy_efficiency"] = [
         float(v) for v in per_run["energy_efficiency_bits_per_joule"]
     ]
+    # every metric run by run, in run-seed order: what paired comparisons across cells need
+    out["per_run"] = {key: [float(v) for v in per_run[key]] for key in METRIC_KEYS}
     out["wall_s"] = wall
     out["run_steps_per_second"] = runs * steps / wall if wall > 0 else float("inf")
     return out

@@ -9,7 +9,10 @@ with a greedy evaluation of the agents every `greedy_every` episodes (`greedy.cs
 markers of the learning curves), then `skycell eval` on the point's evaluation runs
 (`eval.json`, written last: a cell with one is done and never recomputed; one without resumes
 where its training stopped, since train() resumes from its folder). `--workers N` runs
-independent cells in N processes (spawned, one torch thread each), longest first.
+independent cells in N processes (spawned, one torch thread each), training seed by training
+seed, longest first within one. `--report-only` computes nothing: it rewrites the tables,
+figures and report from the cells already done (a campaign folder committed under results/
+rebuilds on any machine without its checkpoints).
 
 `OUT/experiment.json` says whose cells a folder holds: another experiment's or another
 schedule's folder, or a non-empty folder that is no experiment's, is refused before anything is
@@ -49,12 +52,44 @@ GREEDY_FIELDS = (
 )
 
 
+def provenance(commit: str) -> dict[str, str]:
+    """Where a cell was computed: only these columns may differ between two runs of one cell."""
+    import platform
+
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "commit": commit,
+        "cpu": cpu,
+        "node": platform.node(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "device": "cpu",
+    }
+
+
 def prepare_out(out: Path, exp: spec.Experiment, schedule: str, commit: str) -> None:
     """Claim `out` for (experiment, schedule), or refuse it naming whose cells it holds;
     nothing is written unless the folder is new, empty or already this run's."""
     manifest = out / MANIFEST
     if manifest.is_file():
         held = json.loads(manifest.read_text())
+        if held.get("schema", 1) != spec.SCHEMA:
+            raise ConfigError(
+                "--out",
+                str(out),
+                f"holds cells of campaign schema {held.get('schema', 1)} (commit "
+                f"{held.get('commit', '?')}); this skycell reads and writes schema {spec.SCHEMA}: "
+                "give a new folder, or run the commit that wrote it",
+            )
         if (held.get("experiment"), held.get("schedule")) != (exp.name, schedule):
             raise ConfigError(
                 "--out",
@@ -78,6 +113,7 @@ def prepare_out(out: Path, exp: spec.Experiment, schedule: str, commit: str) -> 
         "source": exp.source,
         "created": dt.datetime.now().isoformat(timespec="seconds"),
         "commit": commit,
+        "schema": spec.SCHEMA,
     }
     manifest.write_text(json.dumps(data, indent=1) + "\n")
 
@@ -154,6 +190,7 @@ def run_cell(recipe: dict[str, Any], out: str, commit: str) -> dict[str, Any]:
     folder.mkdir(parents=True, exist_ok=True)
     _write_json(folder / "cell.json", cell.recipe())
     scenario = cell.load()
+    eval_scenario = cell.load_eval()  # the same world, run for the evaluation's steps
     t0 = time.perf_counter()
     policies = None
     if cell.learner:
@@ -170,7 +207,7 @@ def run_cell(recipe: dict[str, Any], out: str, commit: str) -> dict[str, Any]:
             if any(int(r["episode"]) == mark for r in greedy):
                 continue
             res = evaluate(
-                scenario,
+                eval_scenario,
                 _policies(scenario, folder, mark),
                 runs=cell.greedy_runs,
                 seed=cell.greedy_seed(scenario),
@@ -180,11 +217,12 @@ def run_cell(recipe: dict[str, Any], out: str, commit: str) -> dict[str, Any]:
             _write_greedy(greedy_path, greedy)
         policies = _policies(scenario, folder, cell.episodes)
     result = evaluate(
-        scenario, policies, runs=cell.runs, seed=cell.eval_seed(scenario), progress=False
+        eval_scenario, policies, runs=cell.runs, seed=cell.eval_seed(scenario), progress=False
     )
     result.update(
         cell=cell.recipe(),
         commit=commit,
+        provenance=provenance(commit),
         eval_seeds=[cell.eval_seed(scenario), cell.eval_seed(scenario) + cell.runs - 1],
         cell_wall_s=time.perf_counter() - t0,
         finished=dt.datetime.now().isoformat(timespec="seconds"),
@@ -259,9 +297,10 @@ def run_experiment(
     methods: list[str] | None = None,
     csv: str | None = None,
     progress: bool = True,
+    report_only: bool = False,
 ) -> dict[str, Any]:
-    """Run every cell not yet done (in `workers` processes), then write the tables, figures
-    and report from all of them. Returns counts and paths."""
+    """Run every cell not yet done (in `workers` processes; none with `report_only`), then
+    write the tables, figures and report from the cells done. Returns counts and paths."""
     if not isinstance(workers, int) or workers < 1:
         raise ConfigError("--workers", workers, "must be a whole number >= 1 (processes)")
     exp = spec.load_experiment(name)
@@ -270,11 +309,25 @@ def run_experiment(
     all_cells = spec.cells(exp, schedule, methods, csv)
     out = Path(out) if out is not None else Path("results") / f"{exp.name}-{schedule}"
     commit = git_commit()  # HEAD, with -dirty when tracked files differ
+    if report_only and not (out / MANIFEST).is_file():
+        raise ConfigError(
+            "--out", str(out), f"holds no {MANIFEST}: --report-only needs a campaign folder"
+        )
     prepare_out(out, exp, schedule, commit)
     for cell in all_cells:
         check_cell_folder(out, cell)
     todo = [c for c in all_cells if not (out / c.folder / "eval.json").is_file()]
-    todo.sort(key=lambda c: -c.cost())
+    if report_only:
+        done_cells = [c for c in all_cells if c not in todo]
+        if not done_cells:
+            raise ConfigError("--out", str(out), "holds no finished cell (eval.json) to report")
+        results = [json.loads((out / c.folder / "eval.json").read_text()) for c in done_cells]
+        paths = write_outputs(exp, exp.schedule(schedule), out, done_cells, results)
+        return {"cells": len(all_cells), "computed": 0, "missing": len(todo), "out": str(out),
+                **paths}  # fmt: skip
+    # training seed by training seed, longest first within one: an interrupted campaign
+    # leaves whole seeds (every method) rather than every seed of the slowest method
+    todo.sort(key=lambda c: (c.seed, -c.cost()))
     if progress:
         done = len(all_cells) - len(todo)
         state = "nothing to compute" if not todo else f"{len(todo)} to run"
@@ -352,6 +405,11 @@ def register(sub) -> None:
     p.add_argument("--methods", default=None, help="a comma-separated subset of the file's")
     p.add_argument("--csv", default=None, metavar="PATH", help="user positions (dublin)")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="compute nothing: rebuild tables, figures and report from the finished cells",
+    )
     p.set_defaults(func=_cmd)
 
 
@@ -365,9 +423,11 @@ def _cmd(args) -> int:
         methods=methods,
         csv=args.csv,
         progress=not args.quiet,
+        report_only=args.report_only,
     )
+    missing = f", {res['missing']} not yet computed" if res.get("missing") else ""
     print(
-        f"experiment: {res['cells']} cells ({res['computed']} computed now); "
+        f"experiment: {res['cells']} cells ({res['computed']} computed now{missing}); "
         f"{res['cells_csv']}, {res['summary_csv']}, {res['report']} and the figures in {res['out']}"
     )
     return 0

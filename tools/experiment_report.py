@@ -99,10 +99,13 @@ def tidy_rows(
             train_seed=scenario.seed if cell.learner else "",
             episodes=cell.episodes if cell.learner else 0,
             steps=cell.steps,
+            eval_steps=cell.run_steps,
             schedule=cell.schedule,
             commit=res["commit"],
             cell_wall_s=round(res["cell_wall_s"], 2),
         )
+        prov = res.get("provenance", {})  # where it ran: these columns only may differ
+        row.update({k: prov.get(k, "") for k in ("cpu", "node", "python", "torch", "device")})
         rows.append(row)
     return rows
 
@@ -116,7 +119,8 @@ def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
     tmp.replace(path)
 
 
-TEXT_COLUMNS = {"experiment", "point", "method", "schedule", "commit", "ci_over"}
+TEXT_COLUMNS = {"experiment", "point", "method", "schedule", "commit", "ci_over", "cpu", "node",
+                "python", "torch", "device"}  # fmt: skip
 
 
 def read_csv(path: Path, text: tuple[str, ...] = ()) -> list[dict[str, Any]]:

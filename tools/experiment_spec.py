@@ -4,8 +4,10 @@ they make.
 An experiment names a base scenario, the methods, and one or more axes; its points are the
 product of the axes' values (a point of two axes is labelled `static-8`). An axis either sets
 one scenario field per value (`key = "uavs.count"`) or picks a scenario per value
-(`scenario = "paper-{}"`). A schedule (`experiments/schedules.toml`, refined by the file's own
-`[schedules.NAME]` table) says how long to train and how many runs to evaluate.
+(`scenario = "paper-{}"`) or a reward set per value (`reward = true`, values such as "ee" and
+"paper": agent/shipped.py REWARD_SETS, the reward every learner trains with). A schedule
+(`experiments/schedules.toml`, refined by the file's own `[schedules.NAME]` table) says how
+long to train and how many runs to evaluate.
 
 A cell is (point, method, training seed): one training run in its own folder, evaluated on
 seeded runs no training episode used; a reference policy (random, hover, spread: nothing to
@@ -27,6 +29,7 @@ from typing import Any, Literal
 
 import skycell.experiments
 from skycell.agent.methods import LEARNERS
+from skycell.agent.shipped import REWARD_SETS, reward_overrides
 from skycell.protocol.config import ConfigError, check, from_mapping
 from skycell.tools import scenario as sc
 from skycell.tools.evaluate import EVAL_SEED_OFFSET
@@ -34,7 +37,11 @@ from skycell.tools.evaluate import EVAL_SEED_OFFSET
 # experiments/ is installed as the package skycell.experiments (package data), like scenarios/
 EXPERIMENT_DIR = Path(skycell.experiments.__file__).resolve().parent
 SCHEDULES_FILE = EXPERIMENT_DIR / "schedules.toml"
-SCHEDULES = ("smoke", "cpu", "paper")
+SCHEDULES = ("smoke", "cpu", "study", "paper")
+# The layout of a campaign folder (experiment.json, cell.json, eval.json): a folder written by
+# another schema is refused, never resumed into or overwritten. 2: eval_steps, per-run metrics
+# and provenance in eval.json, reward axes.
+SCHEMA = 2
 # LEARNERS (agent/methods.py), then the reference policies (docs/MODEL.md, Reference
 # policies): random, hover, spread run once per point, untrained, beside the learners
 METHODS = ("cmad", "mad", "maddpg", "random", "hover", "spread")
@@ -58,24 +65,34 @@ FigureName = Literal[
 
 @dataclass
 class Axis:
-    """One dimension of an experiment: a scenario field (`key`) or a scenario name template
-    (`scenario`, "{}" replaced by the value) per value."""
+    """One dimension of an experiment: a scenario field (`key`), a scenario name template
+    (`scenario`, "{}" replaced by the value) or a reward set (`reward = true`) per value."""
 
     name: str = ""
     label: str = ""
     key: str = ""
     scenario: str = ""
+    reward: bool = False
     values: list[Any] = field(default_factory=list)
 
     def validate(self) -> None:
         check(bool(self.name), "name", self.name, "must name the axis")
         check(
-            bool(self.key) != bool(self.scenario),
+            sum((bool(self.key), bool(self.scenario), bool(self.reward))) == 1,
             "key",
             self.key,
-            "give exactly one of key (a scenario field) and scenario (a name template)",
+            "give exactly one of key (a scenario field), scenario (a name template) and "
+            "reward = true (reward sets)",
         )
         check(len(self.values) >= 1, "values", self.values, "must list at least one value")
+        if self.reward:
+            bad = [v for v in self.values if v not in REWARD_SETS]
+            check(not bad, "values", bad, "reward sets are " + ", ".join(REWARD_SETS))
+
+    def overrides(self, value: Any) -> list[str]:
+        if self.key:
+            return [f"{self.key}={value}"]
+        return reward_overrides(str(value)) if self.reward else []
         labels = [str(v) for v in self.values]
         check(len(set(labels)) == len(labels), "values", self.values, "must be distinct")
 
@@ -86,8 +103,9 @@ class Schedule:
 
     episodes: int = 1
     steps: int = 1
+    eval_steps: int = 0  # steps of an evaluation run (greedy and final); 0: `steps`
     runs: int = 1
-    seeds: int = 1
+    seeds: int = 2
     greedy_every: int = 1
     greedy_runs: int = 1
     set: list[str] = field(default_factory=list)
@@ -95,8 +113,15 @@ class Schedule:
     note: str = ""
 
     def validate(self) -> None:
-        for name in ("episodes", "steps", "runs", "seeds", "greedy_every", "greedy_runs"):
+        for name in ("episodes", "steps", "runs", "greedy_every", "greedy_runs"):
             check(getattr(self, name) >= 1, name, getattr(self, name), "must be >= 1")
+        check(self.eval_steps >= 0, "eval_steps", self.eval_steps, "must be >= 0 (0: steps)")
+        check(
+            self.seeds >= 2,
+            "seeds",
+            self.seeds,
+            "must be >= 2: an interval over training seeds needs at least two",
+        )
         check(self.seeds < EVAL_SEED_OFFSET, "seeds", self.seeds, f"< {EVAL_SEED_OFFSET}")
 
 
@@ -136,9 +161,8 @@ class Experiment:
             scenario, overrides, coords = self.scenario, [], {}
             for axis, value in zip(self.axes, combo, strict=True):
                 coords[axis.name] = value
-                if axis.key:
-                    overrides.append(f"{axis.key}={value}")
-                else:
+                overrides += axis.overrides(value)
+                if axis.scenario:
                     scenario = axis.scenario.replace("{}", str(value))
             label = "-".join(str(v) for v in combo)
             out.append(Point(label, scenario, overrides, coords))
@@ -183,6 +207,12 @@ class Cell:
     runs: int
     greedy_every: int
     greedy_runs: int
+    eval_steps: int = 0
+
+    @property
+    def run_steps(self) -> int:
+        """Steps of one evaluation run (greedy and final)."""
+        return self.eval_steps or self.steps
 
     @property
     def folder(self) -> Path:
@@ -196,15 +226,20 @@ class Cell:
     def recipe(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
-    def load(self) -> sc.Scenario:
+    def load(self, steps: int | None = None) -> sc.Scenario:
+        """The training scenario, or with `steps` the same world run for that many steps (an
+        evaluation run)."""
         base = sc.load(self.scenario)
         extra = [
             f"method={self.method}",
             f"episodes={self.episodes}",
-            f"steps={self.steps}",
+            f"steps={self.steps if steps is None else steps}",
             f"seed={base.seed + self.seed}",
         ]
         return sc.load(self.scenario, [*self.overrides, *extra], csv=self.csv)
+
+    def load_eval(self) -> sc.Scenario:
+        return self.load(steps=self.run_steps)
 
     def eval_seed(self, scenario: sc.Scenario) -> int:
         return scenario.seed - self.seed + EVAL_SEED_OFFSET
@@ -224,7 +259,8 @@ class Cell:
         if self.learner:
             per = 0.43 * u if self.method != "maddpg" else 19.0 * (u / 8.0) ** 1.7
             train = self.episodes * (self.steps * per + 500.0)
-        return train + 0.0075 * u * self.steps * self.runs + 300.0
+        greedy = self.greedy_runs * (self.episodes // self.greedy_every + 1) if self.learner else 0
+        return train + 0.0075 * u * self.run_steps * (self.runs + greedy) + 300.0
 
 
 def _count(cell: Cell) -> int:
@@ -310,6 +346,7 @@ def cells(
                     runs=sched.runs,
                     greedy_every=sched.greedy_every,
                     greedy_runs=sched.greedy_runs,
+                    eval_steps=sched.eval_steps,
                 )
                 if seed == 0:
                     _check_csv(cell.load())
