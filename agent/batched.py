@@ -91,15 +91,25 @@ class BatchedGreedy:
 class BatchedActor:
     """MADDPG's deterministic actions of U trained actors over R runs (learning off)."""
 
-    def __init__(self, actors: Sequence[nn.Module], max_distance: float, device: str = "cpu"):
+    def __init__(
+        self,
+        actors: Sequence[nn.Module],
+        max_distance: float,
+        device: str = "cpu",
+        form: str = "cartesian",
+    ):
         self.net = StackedMLP.from_modules(actors).to(device)
         self.device = torch.device(device)
         self.max_distance = max_distance
+        self.form = form
 
     @classmethod
     def from_policies(cls, policies: Sequence, device: str = "cpu") -> BatchedActor:
-        d = policies[0].cfg.maddpg.max_distance
-        return cls([p.learner.actor for p in policies], d, device)
+        m = policies[0].cfg.maddpg
+        forms = {p.cfg.maddpg.action_form for p in policies}
+        if len(forms) != 1:
+            raise ValueError(f"MADDPG actors of several action forms {sorted(forms)}")
+        return cls([p.learner.actor for p in policies], m.max_distance, device, m.action_form)
 
     @torch.no_grad()
     def __call__(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -107,7 +117,13 @@ class BatchedActor:
         the same mapping as `maddpg.u_to_heading_distance`."""
         x = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)
         u = self.net(x.transpose(0, 1)).transpose(0, 1).cpu().numpy().astype(np.float64)
-        heading = np.fmod(np.pi * (u[..., 0] + 1.0), 2.0 * np.pi)
         reach = self.max_distance * (1.0 - MOVE_SLACK)
-        distance = np.clip(self.max_distance * (u[..., 1] + 1.0) / 2.0, 0.0, reach)
+        if self.form == "polar":
+            heading = np.fmod(np.pi * (u[..., 0] + 1.0), 2.0 * np.pi)
+            distance = np.clip(self.max_distance * (u[..., 1] + 1.0) / 2.0, 0.0, reach)
+            return heading, distance
+        r = np.hypot(u[..., 0], u[..., 1])
+        heading = np.where(r > 0.0, np.mod(np.arctan2(u[..., 1], u[..., 0]), 2.0 * np.pi), 0.0)
+        heading = np.where(heading >= 2.0 * np.pi, 0.0, heading)
+        distance = np.clip(self.max_distance * np.minimum(r, 1.0), 0.0, reach)
         return heading, distance

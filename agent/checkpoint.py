@@ -19,6 +19,7 @@ manifests existed loads with a warning that it cannot be checked (docs/ZENOH.md,
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -32,6 +33,7 @@ from typing import Any
 import torch
 
 from skycell.agent.config import REWARD_FIELD, AgentConfig, reward_of
+from skycell.agent.maddpg import state_form
 from skycell.agent.methods import ALIASES, make_policy
 from skycell.agent.policy import Policy
 from skycell.protocol.config import from_mapping, to_mapping
@@ -258,7 +260,11 @@ class Checkpoint:
                 f"{self.directory}: no checkpoint for agent {agent_id} (has {sorted(self.agents)})"
             )
         st = self.agents[agent_id]
-        pol = make_policy(self.method, agent_id, self.n_agents, st["seed"], cfg or self.config())
+        cfg = cfg or self.config()
+        if self.method == "maddpg":  # the networks' own form, whatever the run sets
+            form = state_form(st["learner"])
+            cfg = dataclasses.replace(cfg, maddpg=dataclasses.replace(cfg.maddpg, action_form=form))
+        pol = make_policy(self.method, agent_id, self.n_agents, st["seed"], cfg)
         if getattr(pol, "state_size", 0) != self.state_size:
             raise CheckpointError(
                 f"{self.directory}: state size differs: checkpoint {self.state_size}, "

@@ -139,6 +139,9 @@ class DDQNConfig:
 # (docs/MODEL.md, MADDPG); the first is the default
 MADDPG_REWARDS = ("coverage-range", "interference-free")
 COVERAGE_RANGE_M = 250.0  # agent.maddpg.coverage_range_m's default (MADDPGConfig says why)
+# agent.maddpg.action_form: how the actor's tanh output maps onto the disc of moves
+# (agent/maddpg.py); the first is the default, "polar" is Liu's and every checkpoint's before it
+MADDPG_ACTION_FORMS = ("cartesian", "polar")
 
 
 @dataclass
@@ -156,7 +159,11 @@ class MADDPGConfig:
     et al. score coverage within each UAV's range. The scenario loader turns it into the hub's
     world.channel.free_range_m (tools/scenario.py). 250 m: from 100 m altitude to the edge of
     one eighth of the 1 km^2 area (a 200 m radius), sqrt(200^2 + 100^2) = 224 m, rounded up,
-    so eight UAVs can cover the area only by spreading out."""
+    so eight UAVs can cover the area only by spreading out.
+
+    `action_form` (agent/maddpg.py says why): "cartesian", the default, or "polar" (Liu's
+    heading and distance outputs, in which every trained actor collapsed onto hovering). A
+    checkpoint flies and learns with the form it was trained in, whatever the run sets."""
 
     altitude: float = 100.0
     max_distance: float = 20.0
@@ -183,6 +190,7 @@ class MADDPGConfig:
     torch_threads: int = 1
     reward: str = MADDPG_REWARDS[0]
     coverage_range_m: float = COVERAGE_RANGE_M
+    action_form: str = MADDPG_ACTION_FORMS[0]
 
     def __post_init__(self) -> None:
         self.actor_hidden = tuple(int(h) for h in self.actor_hidden)
@@ -205,6 +213,12 @@ class MADDPGConfig:
         check(self.noise_start >= 0, "noise_start", self.noise_start, "must be >= 0")
         check(self.noise_end >= 0, "noise_end", self.noise_end, "must be >= 0")
         check(self.episodes >= 1, "episodes", self.episodes, "must be >= 1")
+        check(
+            self.action_form in MADDPG_ACTION_FORMS,
+            "action_form",
+            self.action_form,
+            "allowed: " + ", ".join(MADDPG_ACTION_FORMS),
+        )
         _check_replay(self)
         check(math.isfinite(self.leave_penalty), "leave_penalty", self.leave_penalty, "finite")
         check(

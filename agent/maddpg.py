@@ -17,10 +17,24 @@ sampled, on-behaviour estimate of their policies rather than the target policies
 2017 Sec. 4.2 infer others' policies; we use the samples directly). The episode's last
 (truncated) transition has no next action from anyone: there we hold the others' last actions.
 
-Actions enter the critic as (cos heading, sin heading, distance / max_distance): the heading
-is circular, so 0 and 2 pi must look the same. The actor's tanh output u in [-1, 1]^2 maps to
-heading = pi (u0 + 1) and distance = max_distance (u1 + 1) / 2; exploration adds Gaussian noise
-in u space (clipped to [-1, 1]), its std linear in the episode index.
+The action space is Liu's (a heading and a distance up to max_distance: the disc of moves), and
+(heading, distance) is what goes over the wire; the actor parametrises that disc in Cartesian
+form. Its tanh output u in [-1, 1]^2 is the move over max_distance, pulled onto the unit disc
+when it lies outside: move = max_distance u / max(1, |u|). Actions enter the critic the same
+way, (dx, dy, distance) / max_distance, computed from a reported (heading, distance) for the
+others. Why not the polar form (heading = pi (u0 + 1), distance = max_distance (u1 + 1) / 2,
+critic features cos and sin of the heading), as before: there the heading's gradient is
+proportional to the distance, so an actor whose first moves point the wrong way learns to
+shorten them, and at distance 0 it can no longer learn where to go: every trained MADDPG
+collapsed onto hovering (87 % of its steps under 1 m) although its reward pays a spread
+placement 30 % more per step than hovering where it starts (docs/MODEL.md, MADDPG). In
+Cartesian form the hover point is an ordinary interior point whose gradient points at the
+better direction. `agent.maddpg.action_form = "polar"` keeps the old form, for the record
+and for checkpoints trained in it (every one saved before the choice; the shipped `paper`
+set's). Exploration adds Gaussian noise in u space (clipped to [-1, 1]), its std linear in
+the episode index. A learner's state records its form (`action_form`, "polar" where absent);
+a checkpoint's policies are built in that form (agent/checkpoint.py), and a state of another
+form than the learner's is refused, never flown with a mapping it was not trained for.
 """
 
 from __future__ import annotations
@@ -36,31 +50,69 @@ from skycell.agent.ddqn import linear_schedule, mlp, seed_streams, torch_device
 from skycell.agent.policy import MOVE_SLACK
 from skycell.agent.replay import ReplayBuffer
 
-ACTION_FEATURES = 3  # cos heading, sin heading, distance / max_distance
+ACTION_FEATURES = 3  # cartesian: dx, dy, distance over max_distance; polar: cos, sin, distance
+ACTION_FORM = "cartesian"  # the default form (agent/config.py MADDPG_ACTION_FORMS)
+OLD_FORM = "polar"  # a learner state that names none was trained before the choice
 TWO_PI = 2.0 * math.pi
 NETS = ("actor", "actor_target", "critic", "critic_target")
+_NORM_EPS = 1e-12  # keeps the gradient of |u| finite at u = 0
 
 
-def u_to_heading_distance(u: np.ndarray, max_distance: float) -> tuple[float, float]:
-    """The actor's u in [-1, 1]^2 -> heading in [0, 2 pi), distance in [0, max_distance],
-    the distance kept MOVE_SLACK below the step limit (agent/policy.py) so that its float32
-    move is never refused."""
-    heading = math.fmod(math.pi * (float(u[0]) + 1.0), TWO_PI)
-    distance = max_distance * (float(u[1]) + 1.0) / 2.0
+def u_to_heading_distance(
+    u: np.ndarray, max_distance: float, form: str = ACTION_FORM
+) -> tuple[float, float]:
+    """The actor's u in [-1, 1]^2 -> heading in [0, 2 pi), distance in [0, max_distance]
+    (cartesian: the move max_distance u / max(1, |u|); polar: heading pi (u0 + 1), distance
+    max_distance (u1 + 1) / 2), the distance kept MOVE_SLACK below the step limit
+    (agent/policy.py) so that its float32 move is never refused."""
+    x, y = float(u[0]), float(u[1])
+    if form == "polar":
+        heading = math.fmod(math.pi * (x + 1.0), TWO_PI)
+        distance = max_distance * (y + 1.0) / 2.0
+    else:
+        r = math.hypot(x, y)
+        heading = math.atan2(y, x) % TWO_PI if r > 0.0 else 0.0
+        if heading >= TWO_PI:  # -tiny % 2 pi rounds to 2 pi
+            heading = 0.0
+        distance = max_distance * min(r, 1.0)
     return heading, min(max(distance, 0.0), max_distance * (1.0 - MOVE_SLACK))
 
 
-def encode_action(heading, distance, max_distance: float) -> np.ndarray:
-    """(heading, distance) -> critic features (..., 3), numpy."""
+def encode_action(heading, distance, max_distance: float, form: str = ACTION_FORM) -> np.ndarray:
+    """(heading, distance) -> critic features (..., 3), numpy: (dx, dy, distance) over
+    max_distance (cartesian) or (cos heading, sin heading, distance over max_distance)."""
     heading = np.asarray(heading, dtype=np.float64)
-    distance = np.asarray(distance, dtype=np.float64)
-    return np.stack([np.cos(heading), np.sin(heading), distance / max_distance], axis=-1)
+    d = np.asarray(distance, dtype=np.float64) / max_distance
+    if form == "polar":
+        return np.stack([np.cos(heading), np.sin(heading), d], axis=-1)
+    return np.stack([d * np.cos(heading), d * np.sin(heading), d], axis=-1)
 
 
-def encode_u(u: torch.Tensor) -> torch.Tensor:
-    """The actor's tanh output (B, 2) -> critic features (B, 3), differentiably."""
-    heading = math.pi * (u[:, 0] + 1.0)
-    return torch.stack([torch.cos(heading), torch.sin(heading), (u[:, 1] + 1.0) / 2.0], dim=1)
+def encode_u(u: torch.Tensor, form: str = ACTION_FORM) -> torch.Tensor:
+    """The actor's tanh output (..., 2) -> critic features (..., 3), differentiably
+    (cartesian: u pulled onto the unit disc, and its length)."""
+    if form == "polar":
+        heading = math.pi * (u[..., 0] + 1.0)
+        return torch.stack([torch.cos(heading), torch.sin(heading), (u[..., 1] + 1.0) / 2.0], -1)
+    r = torch.sqrt((u * u).sum(dim=-1, keepdim=True) + _NORM_EPS)
+    v = u / torch.clamp(r, min=1.0)
+    return torch.cat([v, torch.clamp(r, max=1.0)], dim=-1)
+
+
+def state_form(st: dict) -> str:
+    """The action form a saved learner state was trained in."""
+    return str(st.get("action_form", OLD_FORM))
+
+
+def check_action_form(st: dict, form: str) -> None:
+    """Refuse a learner state saved with another actor parametrisation than `form`."""
+    if state_form(st) != form:
+        from skycell.agent.checkpoint import CheckpointError
+
+        raise CheckpointError(
+            f"MADDPG state with action_form {state_form(st)!r}; this learner flies {form!r} "
+            "(agent.maddpg.action_form, agent/maddpg.py): set it to the state's form, or retrain"
+        )
 
 
 def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
@@ -174,7 +226,7 @@ class MADDPG:
         term = torch.as_tensor(batch["terminal"], device=dev)
 
         with torch.no_grad():
-            act2[:, i] = encode_u(self.actor_target(obs2[:, i]))
+            act2[:, i] = encode_u(self.actor_target(obs2[:, i]), c.action_form)
             q_next = self.critic_target(self.critic_input(obs2, act2)).squeeze(1)
             y = r + c.gamma * (1.0 - term) * q_next
         q = self.critic(self.critic_input(obs, act)).squeeze(1)
@@ -185,7 +237,7 @@ class MADDPG:
 
         act_pi = act.clone()
         pre = self.actor[:-1](obs[:, i])  # before the final tanh
-        act_pi[:, i] = encode_u(torch.tanh(pre))
+        act_pi[:, i] = encode_u(torch.tanh(pre), c.action_form)
         actor_loss = -self.critic(self.critic_input(obs, act_pi)).mean()
         if c.actor_reg:  # keeps the tanh out of saturation (docs/MODEL.md, MADDPG)
             actor_loss = actor_loss + c.actor_reg * (pre * pre).mean()
@@ -221,6 +273,7 @@ class MADDPG:
             "torch_rng": self.torch_gen.get_state(),
             "replay_rng": self.replay.rng.bit_generator.state,
             "noise_rng": self.noise_rng.bit_generator.state,
+            "action_form": self.cfg.action_form,
         }
 
     def flight_state(self) -> dict:
@@ -228,11 +281,12 @@ class MADDPG:
         states; no critics, targets or optimiser state. Such a learner cannot go on
         learning (its critic would start from scratch)."""
         keep = ("actor", "env_steps", "grad_steps", "episode", "noise_std", "torch_rng",
-                "replay_rng", "noise_rng")  # fmt: skip
+                "replay_rng", "noise_rng", "action_form")  # fmt: skip
         st = self.learner_state()
         return {"flight": True, **{k: st[k] for k in keep}}
 
     def load_learner_state(self, st: dict) -> None:
+        check_action_form(st, self.cfg.action_form)
         if st.get("flight"):
             self.actor.load_state_dict(st["actor"])
             self.actor_target.load_state_dict(st["actor"])

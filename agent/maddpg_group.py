@@ -47,7 +47,7 @@ from skycell.agent.grouped import (
     stacked_views,
     step_dtype,
 )
-from skycell.agent.maddpg import ACTION_FEATURES, MADDPG
+from skycell.agent.maddpg import ACTION_FEATURES, MADDPG, encode_u
 
 BETAS = (0.9, 0.999)  # torch.optim.Adam's defaults, which MADDPG's optimisers use
 ADAM_EPS = 1e-8
@@ -89,12 +89,6 @@ def _forward(layers, x: torch.Tensor, tanh_out: bool) -> torch.Tensor:
     return torch.tanh(x) if tanh_out else x
 
 
-def _encode(u: torch.Tensor) -> torch.Tensor:
-    """maddpg.encode_u over an agent axis: (U, B, 2) -> (U, B, 3)."""
-    heading = math.pi * (u[..., 0] + 1.0)
-    return torch.stack([torch.cos(heading), torch.sin(heading), (u[..., 1] + 1.0) / 2.0], dim=-1)
-
-
 def _leaves(layers) -> list[torch.Tensor]:
     """The stacked weights as autograd leaves sharing their storage."""
     return [t.detach().requires_grad_() for w, b in layers for t in (w, b)]
@@ -112,6 +106,7 @@ class MaddpgGroup:
         first = learners[0]
         self.learners = learners
         self.cfg = c = first.cfg
+        self.form = c.action_form  # alike(): every learner's cfg is the same
         self.device = dev = first.device
         self.U = U = len(learners)
         self.B = B = c.batch_size
@@ -239,7 +234,9 @@ class MaddpgGroup:
 
         with torch.no_grad():
             obs2, act2 = d["next_obs"], d["next_act"].clone()
-            act2[rows, :, own] = _encode(_forward(self.actor.T, obs2[rows, :, own], True))
+            act2[rows, :, own] = encode_u(
+                _forward(self.actor.T, obs2[rows, :, own], True), self.form
+            )
             q_next = _forward(self.critic.T, critic_in(obs2, act2), False).squeeze(2)
             y = r + c.gamma * (1.0 - d["terminal"]) * q_next
         # the critic's step
@@ -255,7 +252,7 @@ class MaddpgGroup:
         leaves = _leaves(self.actor.P)
         act_pi = act.clone()
         pre = _forward(_pairs(leaves), obs[rows, :, own], False)  # before the final tanh
-        act_pi[rows, :, own] = _encode(torch.tanh(pre))
+        act_pi[rows, :, own] = encode_u(torch.tanh(pre), self.form)
         q_pi = _forward(self.critic.P, critic_in(obs, act_pi), False).squeeze(2)
         actor_losses = -q_pi.mean(dim=1)
         if c.actor_reg:  # as the per-agent step: the tanh kept out of saturation

@@ -235,7 +235,7 @@ class MaddpgPolicy(Policy):
                 tel = inbox.get(k)
                 la = tel.last_action if is_fresh(obs, tel) else None
             if la is not None and len(la) == 2:
-                out[k] = encode_action(la[0], la[1], dmax)
+                out[k] = encode_action(la[0], la[1], dmax, self.cfg.maddpg.action_form)
         return out
 
     def _store(self, o, a, r, o2, a2, terminal) -> None:
@@ -297,7 +297,7 @@ class MaddpgPolicy(Policy):
             return hover(obs)
         m = self.cfg.maddpg
         u = self.learner.act_u(joint[self.agent_id], explore=self.learning)
-        heading, distance = u_to_heading_distance(u, m.max_distance)
+        heading, distance = u_to_heading_distance(u, m.max_distance, m.action_form)
         heading, distance = float(np.float32(heading)), float(np.float32(distance))
         if heading >= 2 * math.pi:  # float32 rounding may land on 2 pi
             heading = 0.0
