@@ -11,9 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from skycell.agent.shipped import reward_overrides
 from skycell.protocol.config import ConfigError
 from skycell.protocol.sizes import telemetry_sizes
 from skycell.tools import experiment_spec as spec
+from skycell.tools import experiment_stats as st
 from skycell.tools.cli import main
 from skycell.tools.experiment import run_cell, run_experiment
 from skycell.tools.experiment_claims import order, rankings
@@ -35,7 +37,8 @@ def _rows(path: Path) -> list[dict[str, str]]:
 
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory):
-    """uav-count at the smoke schedule (points 2, 8, 10; 2 training seeds), two workers."""
+    """uav-count at the smoke schedule (points 2-ee, 8-ee, 8-paper, 10-ee: UAVs and reward
+    set; 2 training seeds), two workers."""
     out = tmp_path_factory.mktemp("exp") / "uav-count-smoke"
     result = run_experiment("uav-count", "smoke", out=out, workers=2, progress=True)
     return out, result
@@ -47,24 +50,31 @@ def test_smoke_writes_the_csv_every_figure_and_the_report_and_a_rerun_recomputes
     out, result = smoke
     exp = spec.load_experiment("uav-count")
     rows = _rows(out / "cells.csv")
-    # 3 points x (3 learners x 2 training seeds + random, hover and spread once each)
-    assert result["cells"] == result["computed"] == len(rows) == 27
-    assert {r["point"] for r in rows} == {"2", "8", "10"}
+    # 4 points x (3 learners x 2 training seeds + random, hover and spread once each)
+    points = ("2-ee", "8-ee", "8-paper", "10-ee")
+    assert result["cells"] == result["computed"] == len(rows) == 36
+    assert {r["point"] for r in rows} == set(points)
+    assert {(r["point"], r["reward"]) for r in rows} == {(p, p.split("-")[1]) for p in points}
     for r in rows:
         assert r["schedule"] == "smoke" and r["commit"] and int(r["runs"]) == 4
         assert int(r["eval_seed_first"]) == 1_000_000 and int(r["eval_seed_last"]) == 1_000_003
         assert float(r["energy_efficiency_bits_per_joule"]) > 0
     seeds = sorted((r["point"], r["method"], r["seed"]) for r in rows if r["method"] == "cmad")
-    assert seeds == [("10", "cmad", "0"), ("10", "cmad", "1"), ("2", "cmad", "0"),
-                     ("2", "cmad", "1"), ("8", "cmad", "0"), ("8", "cmad", "1")]  # fmt: skip
+    assert seeds == sorted((p, "cmad", k) for p in points for k in ("0", "1"))
     summary = _rows(out / "summary.csv")
-    assert len(summary) == 18 and {s["seeds"] for s in summary} == {"1", "2"}
+    assert len(summary) == 24 and {s["seeds"] for s in summary} == {"1", "2"}
+    # the learners' intervals are over their 2 training seeds, the references' over their runs
+    assert {(s["method"] in spec.LEARNERS, s["interval_over"]) for s in summary} == {
+        (True, "training seeds"), (False, "evaluation runs")}  # fmt: skip
+    for s in summary:
+        lo, hi = float(s[f"{EE}_lo"]), float(s[f"{EE}_hi"])
+        assert 0 < lo <= float(s[EE]) <= hi and float(s["ee_normalised_lo"]) > 0
     # the reference policies: untrained, one cell per point, in the summary beside the learners
     refs = [r for r in rows if r["method"] in ("random", "hover", "spread")]
-    assert len(refs) == 9
+    assert len(refs) == 12
     assert {(r["seed"], r["episodes"], r["train_seed"]) for r in refs} == {("0", "0", "")}
     assert {(s["point"], s["method"]) for s in summary if s["method"] in ("hover", "spread")} == {
-        (p, m) for p in ("2", "8", "10") for m in ("hover", "spread")
+        (p, m) for p in points for m in ("hover", "spread")
     }
     assert all(float(s["ee_normalised"]) == 1.0 for s in summary if s["method"] == "cmad")
     stems = {
@@ -79,19 +89,25 @@ def test_smoke_writes_the_csv_every_figure_and_the_report_and_a_rerun_recomputes
     for name in exp.figures:
         if name != "curves":
             assert (out / f"{stems[name]}.png").stat().st_size > 5_000, name
-    for point in ("2", "8", "10"):
+    for point in points:
         assert (out / "curves" / f"{point}.png").stat().st_size > 5_000
     report = (out / "report.md").read_text()
     assert (
-        "## The paper's claims" in report and "| EE of CMAD-DDQN vs MADDPG at 8 | +65 % |" in report
+        "## The paper's claims" in report
+        and "| EE of CMAD-DDQN vs MADDPG at 8-ee | +65 % |" in report
+        and "| EE of CMAD-DDQN vs MADDPG at 8-paper | +65 % |" in report  # each reward set
     )
-    ranking = report.split("## The ranking at each point")[1].split("## What may")[0]
-    for point in ("2", "8", "10"):
-        assert sum(ln.startswith(f"| {point} | ") for ln in ranking.splitlines()) == 1
-        line = next(ln for ln in ranking.splitlines() if ln.startswith(f"| {point} | "))
+    ranking = report.split("## The ranking at each point")[1].split("## Where the")[0]
+    chains, pairs = ranking.split("Every pair, the higher")
+    for point in points:
+        assert sum(ln.startswith(f"| {point} | ") for ln in chains.splitlines()) == 1
+        line = next(ln for ln in chains.splitlines() if ln.startswith(f"| {point} | "))
         assert "Hover" in line.split(" | ")[1] and "Spread" in line.split(" | ")[1]  # by EE
+        assert sum(ln.startswith(f"| {point} | ") for ln in pairs.splitlines()) == 15  # 6 C 2
     assert "Random, Hover, Spread: reference policies" in ranking
-    cell = out / "cells" / "8" / "maddpg" / "seed-1"
+    assert "| 8 | CMAD-DDQN: ee / paper |" in report  # the reward sets, paired
+    assert "| 2-ee | CMAD-DDQN vs Hover |" in report  # the floors
+    cell = out / "cells" / "8-ee" / "maddpg" / "seed-1"
     greedy = _rows(cell / "greedy.csv")
     assert [int(float(g["episode"])) for g in greedy] == [0, 1, 2, 3]
     assert int(float(greedy[0]["seed"])) == 2_000_000  # greedy runs: neither training nor eval
@@ -102,7 +118,7 @@ def test_smoke_writes_the_csv_every_figure_and_the_report_and_a_rerun_recomputes
     again = run_experiment("uav-count", "smoke", out=out, workers=2, progress=True)
     assert again["computed"] == 0
     assert _snapshot(out / "cells") == before
-    assert "27 cells, 27 done, nothing to compute" in capsys.readouterr().err
+    assert "36 cells, 36 done, nothing to compute" in capsys.readouterr().err
     assert _rows(out / "cells.csv") == rows
 
 
@@ -115,44 +131,56 @@ def test_the_report_s_gain_is_the_csv_s(smoke):
             [
                 float(r["energy_efficiency_bits_per_joule"])
                 for r in rows
-                if r["point"] == "8" and r["method"] == method
+                if r["point"] == "8-ee" and r["method"] == method
             ]  # fmt: skip
         )
 
     gain = 100 * (ee("cmad") / ee("mad") - 1)
     line = next(ln for ln in (out / "report.md").read_text().splitlines()
-                if ln.startswith("| EE of CMAD-DDQN vs MAD-DDQN at 8 |"))  # fmt: skip
+                if ln.startswith("| EE of CMAD-DDQN vs MAD-DDQN at 8-ee |"))  # fmt: skip
     assert line.split("|")[3].strip().startswith(f"{gain:+.1f} % (")
 
 
-def _agg(point, method, ee, ci, coverage=50.0):
-    return {"point": point, "method": method, EE: ee, f"{EE}_ci95": ci,
-            "coverage_pct": coverage, "coverage_pct_ci95": 1.0}  # fmt: skip
+def _group(point, method, ee, coverage=50.0):
+    """A made-up method at a point: a learner's values by training seed, a reference's by
+    evaluation run (its one cell's mean as its seed-0 value)."""
+    learner = method in spec.LEARNERS
+    vals = [{EE: e, "coverage_pct": c} for e, c in zip(ee, np.broadcast_to(coverage, len(ee)),
+                                                          strict=True)]  # fmt: skip
+    if learner:
+        return st.Group(point, method, True, dict(enumerate(vals)), {})
+    mean = {k: float(np.mean([v[k] for v in vals])) for k in (EE, "coverage_pct")}
+    runs = {k: [v[k] for v in vals] for k in (EE, "coverage_pct")}
+    return st.Group(point, method, False, {0: mean}, runs)
 
 
 def test_the_ranking_joins_only_settled_pairs_with_a_strict_sign_and_says_when_it_changes():
-    agg = [
-        _agg("a2g", "cmad", 100.0, 5.0, coverage=60.0),
-        _agg("a2g", "mad", 97.0, 5.0, coverage=40.0),  # within the CIs: not settled
-        _agg("a2g", "maddpg", 300.0, 10.0, coverage=45.0),
-        _agg("a2g", "random", 50.0, 2.0, coverage=30.0),
-        _agg("disk", "cmad", 200.0, 5.0),
-        _agg("disk", "mad", 100.0, 5.0),
-        _agg("disk", "maddpg", 150.0, 5.0),
-        _agg("disk", "random", 50.0, 2.0),
+    jitter = np.array([1.0, 1.02, 0.98, 1.01, 0.99])
+    gs = [
+        _group("a2g", "cmad", 100.0 * jitter, coverage=60.0 * jitter),
+        _group("a2g", "mad", 100.0 * jitter[::-1], coverage=40.0 * jitter),  # not settled
+        _group("a2g", "maddpg", 300.0 * jitter, coverage=45.0 * jitter),
+        _group("a2g", "random", 50.0 * jitter, coverage=30.0 * jitter),
+        _group("disk", "cmad", 200.0 * jitter),
+        _group("disk", "mad", 100.0 * jitter),
+        _group("disk", "maddpg", 150.0 * jitter),
+        _group("disk", "random", 50.0 * jitter),
     ]
-    assert order(agg, "a2g") == "MADDPG > CMAD-DDQN ≈ MAD-DDQN > Random"
-    assert order(agg, "a2g", "coverage_pct") == "CMAD-DDQN > MADDPG > MAD-DDQN > Random"
-    rows, verdict = rankings(agg)
+    grp = {(g.point, g.method): g for g in gs}
+    assert order(grp, "a2g") in ("MADDPG > CMAD-DDQN ≈ MAD-DDQN > Random",
+                                 "MADDPG > MAD-DDQN ≈ CMAD-DDQN > Random")  # fmt: skip
+    assert order(grp, "a2g", "coverage_pct") == "CMAD-DDQN > MADDPG > MAD-DDQN > Random"
+    rows, pairs, verdict = rankings(grp)
     assert [r.split(" | ")[0] for r in rows] == ["| a2g", "| disk"]
-    assert "| -66.7 % (" in rows[0] and "| +100.0 % (" in rows[1]  # CMAD vs MADDPG, vs MAD
+    assert len(pairs) == 12  # 4 C 2 at each point
+    assert any(p.startswith("| a2g | MADDPG / CMAD-DDQN | +200.0 % (") for p in pairs)
+    assert any(p.startswith("| disk | CMAD-DDQN / MAD-DDQN | +100.0 % (") for p in pairs)
     assert verdict.startswith("The order by mean EE changes between points: ")
-    assert "MADDPG, CMAD-DDQN, MAD-DDQN, Random at a2g;" in verdict
     assert "CMAD-DDQN, MADDPG, MAD-DDQN, Random at disk." in verdict
-    same = [a for a in agg if a["point"] == "a2g"] + [dict(a, point="los") for a in agg[:4]]
-    assert rankings(same)[1].startswith(
-        "The order by mean EE is the same at every point: MADDPG, CMAD-DDQN, MAD-DDQN, Random."
-    )
+    same = {**{k: v for k, v in grp.items() if k[0] == "a2g"},
+            **{("los", m): _group("los", m, v.values(EE)) for (p, m), v in grp.items()
+               if p == "a2g"}}  # fmt: skip
+    assert rankings(same)[2].startswith("The order by mean EE is the same at every point: ")
 
 
 def test_cmad_overhead_within_its_bound_while_maddpg_s_grows_with_the_fleet(smoke):
@@ -169,7 +197,7 @@ def test_cmad_overhead_within_its_bound_while_maddpg_s_grows_with_the_fleet(smok
     for u in (2, 8, 10):
         e_max = 8 * int(telemetry_sizes(u - 1, 0, steps, n_users))
         assert 0 < max(bits("cmad", u)) <= min(6, u - 1) * e_max
-        assert bits("mad", u) == [0.0, 0.0] and bits("random", u) == [0.0]
+        assert set(bits("mad", u)) == {0.0} and set(bits("random", u)) == {0.0}
     maddpg = [np.mean(bits("maddpg", u)) for u in (2, 8, 10)]
     assert maddpg[0] < maddpg[1] < maddpg[2]
     e_min = 8 * int(telemetry_sizes(0, 0, 0, 0, n_last_action=0))
@@ -179,7 +207,7 @@ def test_cmad_overhead_within_its_bound_while_maddpg_s_grows_with_the_fleet(smok
 
 def test_a_half_trained_cell_resumes_to_the_uninterrupted_result(tmp_path):
     exp = spec.load_experiment("uav-count")
-    cell = next(c for c in spec.cells(exp, "smoke", ["cmad"]) if c.point == "2" and c.seed == 1)
+    cell = next(c for c in spec.cells(exp, "smoke", ["cmad"]) if c.point == "2-ee" and c.seed == 1)
     whole = run_cell(cell.recipe(), str(tmp_path / "a"), "test")
     folder = tmp_path / "b" / cell.folder
     train(cell.load(), folder, progress=False, command="test", stop_after=2)  # killed here
@@ -193,14 +221,17 @@ def test_every_shipped_experiment_reads_and_its_cells_match_the_paper_s_design()
     assert spec.available() == [
         "channel", "cmad-mobility", "dublin", "mobility", "study", "uav-count"]  # fmt: skip
     uav = spec.load_experiment("uav-count")
-    assert [p.label for p in uav.points()] == ["2", "4", "6", "8", "10", "12"]
+    rewards = ("ee", "paper")  # the second axis of uav-count, mobility and channel
+    assert [p.label for p in uav.points()] == [f"{u}-{r}" for u in (2, 4, 6, 8, 10, 12)
+                                               for r in rewards]  # fmt: skip
     assert uav.methods == ["cmad", "mad", "maddpg", "random", "hover", "spread"]
     mob = spec.load_experiment("mobility")
     assert [p.scenario for p in mob.points()] == [
-        "paper-static", "paper-gmm", "paper-rw", "paper-rwp"]  # fmt: skip
+        f"paper-{m}" for m in ("static", "gmm", "rw", "rwp") for _ in rewards]  # fmt: skip
     ch = spec.load_experiment("channel")
     assert [p.overrides for p in ch.points()] == [
-        ["channel.model=a2g"], ["channel.model=los"], ["channel.model=disk"]]  # fmt: skip
+        [f"channel.model={m}", *reward_overrides(r)] for m in ("a2g", "los", "disk")
+        for r in rewards]  # fmt: skip
     cm = spec.load_experiment("cmad-mobility")
     assert cm.methods == ["cmad", "hover", "spread"] and len(cm.points()) == 24
     paper = uav.schedule("paper")
@@ -219,7 +250,7 @@ def test_every_shipped_experiment_reads_and_its_cells_match_the_paper_s_design()
             s = scenarios[c.point]
             assert s.episodes == 36 and s.world.steps == 200 and s.agent.ddqn.batch_size == 128
     # the same point's training seeds differ, their evaluation runs do not
-    a, b = [c for c in spec.cells(uav, "smoke", ["mad"]) if c.point == "8"]
+    a, b = [c for c in spec.cells(uav, "smoke", ["mad"]) if c.point == "8-ee"]
     sa, sb = a.load(), b.load()
     assert sa.seed != sb.seed and a.eval_seed(sa) == b.eval_seed(sb) == 1_000_000
 

@@ -17,7 +17,8 @@ rebuilds on any machine without its checkpoints).
 `OUT/experiment.json` says whose cells a folder holds: another experiment's or another
 schedule's folder, or a non-empty folder that is no experiment's, is refused before anything is
 written. Outputs (tools/experiment_report.py): `cells.csv` (one row per cell), `summary.csv`
-(over training seeds), the figures, the learning curves and `report.md`.
+(over training seeds: mean, IQM, bootstrap interval), the figures, the learning curves and
+`report.md`.
 """
 
 from __future__ import annotations
@@ -371,20 +372,27 @@ def write_outputs(
     cells: list[spec.Cell],
     results: list[dict[str, Any]],
 ) -> dict[str, str]:
-    """cells.csv, then everything else from it read back: summary.csv, figures, report.md
-    (tools/experiment_report.py, tools/experiment_claims.py)."""
+    """cells.csv, then everything else from it read back (and the reference policies' runs
+    from `results`, their eval.json): summary.csv, figures, report.md
+    (tools/experiment_report.py, tools/experiment_stats.py, tools/experiment_claims.py)."""
     cells_csv = out / "cells.csv"
     report.write_csv(cells_csv, report.tidy_rows(exp, cells, results))
     rows = report.read_csv(cells_csv, tuple(a.name for a in exp.axes))
-    agg = report.aggregate(rows, [a.name for a in exp.axes])
+    # the reference policies' intervals and comparisons are over their runs (eval.json)
+    per_run = {
+        (c.point, c.method, c.seed): r.get("per_run", {})
+        for c, r in zip(cells, results, strict=True)
+    }
+    grp = report.groups(rows, per_run)
+    agg = report.aggregate(rows, [a.name for a in exp.axes], grp)
     summary_csv = out / "summary.csv"
     report.write_csv(summary_csv, agg)
     figures = report.plot_figures(exp, agg, out)
-    if "curves" in exp.figures:
-        figures += report.plot_curves(exp, out, cells)
-    report_md = out / "report.md"
     learning = {p: report.curves(out, cells, p) for p in dict.fromkeys(c.point for c in cells)}
-    report_md.write_text(report_markdown(exp, sched, rows, agg, learning, figures, out))
+    if "curves" in exp.figures:
+        figures += report.plot_curves(exp, out, learning)
+    report_md = out / "report.md"
+    report_md.write_text(report_markdown(exp, sched, rows, agg, grp, learning, figures, out))
     return {
         "cells_csv": str(cells_csv),
         "summary_csv": str(summary_csv),

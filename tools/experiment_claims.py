@@ -1,11 +1,25 @@
-"""report.md of `skycell experiment`: the paper's claims beside what the tidy CSV measured.
+"""report.md of `skycell experiment`: the paper's claims beside what the cells measured.
 
-Every number comes from the rows of cells.csv as read back from disk and their aggregate over
-training seeds (tools/experiment_report.py). A gain's verdict reads its 95 % CI: "holds" when
-the CI is above zero and holds the paper's value; "direction holds" when it is above zero but
-misses the paper's size; "not settled" when it spans zero; "does not hold" when it lies
-wholly below. The explanations are the ones the measurements point to (budget, flat or rising
-learning curves, the channel model), said as possibilities, not findings.
+Every number comes from the rows of cells.csv as read back from disk (and the reference
+policies' runs from their eval.json), through the intervals and paired comparisons of
+tools/experiment_stats.py. Each paper claim gets exactly one of three verdicts, by the rule
+written there and printed in the report (experiment_stats.RULE):
+
+- "consistent with the paper": the 95 % interval is settled in the paper's direction (a
+  gain's interval wholly above no difference; a level's, the coverage, wholly inside the
+  paper's range); whether the paper's magnitude lies in the interval is said beside it;
+- "contradicts it": settled in the opposite direction;
+- "not settled": the interval includes no difference, or there is none (fewer than 2 seeds).
+
+The claims are judged at the experiment's reference point and, where the experiment has a
+reward axis, at every reward set of it. Every learner is also set against the floors, hover
+and spread, at every point. The ranking at a point prints a chain of groups: ">" between two
+groups only when every pair across them is settled, "≈" inside a group only when no pair in
+it is; a group holding a settled pair that cannot be cut is printed in parentheses; and every
+pair's verdict is listed beneath, so a settled pair is never hidden. The learning curves say
+where training stands (greedy EE over the last third, mean over seeds; more than 5 %: still
+moving), and the compute it took is summed from the cells. The explanations are the ones the
+measurements point to, said as possibilities, not findings.
 """
 
 from __future__ import annotations
@@ -17,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from skycell.tools import experiment_spec as spec
+from skycell.tools import experiment_stats as st
 from skycell.tools.experiment_report import (
     BITS,
     EE,
@@ -24,76 +39,60 @@ from skycell.tools.experiment_report import (
     PAPER_COVERAGE,
     PAPER_GAIN,
     PAPER_STEPS,
-    ratio,
 )
 
-
-def gain_verdict(g: float, half: float, paper: float) -> str:
-    lo, hi = g - half, g + half
-    if math.isnan(half):
-        return "not settled (no CI)"
-    if lo > 0:
-        if lo <= paper <= hi:
-            return "holds"
-        return "direction holds; " + ("smaller" if paper > hi else "larger") + " than the paper's"
-    if hi < 0:
-        return "does not hold: CMAD-DDQN is behind"
-    if paper > hi:
-        return "does not hold: no gain measurable, the paper's value is outside the CI"
-    return "not settled: the CI spans no gain and the paper's value"
+COV = "coverage_pct"
+MOVING = 0.05  # greedy EE change over the last third beyond which training is still moving
+Groups = dict[tuple[str, str], st.Group]
 
 
-def coverage_verdict(m: float, half: float) -> str:
-    lo, hi = m - half, m + half
-    if hi < PAPER_COVERAGE[0]:
-        return "does not hold: below the paper's range"
-    if lo > PAPER_COVERAGE[1]:
-        return "does not hold: above the paper's range"
-    if PAPER_COVERAGE[0] <= m <= PAPER_COVERAGE[1]:
-        return "holds"
-    return "consistent within the CI"
+def claim_points(exp: spec.Experiment, points: list[str]) -> list[str]:
+    """The reference point and, with a reward axis, every point that differs from it only in
+    the reward set, in the order given."""
+    coords = {p.label: p.coords for p in exp.points()}
+    ref = coords.get(exp.reference, {})
+    keep = [a.name for a in exp.axes if not a.reward]
+    return [
+        p
+        for p in points
+        if p == exp.reference
+        or (p in coords and all(str(coords[p][k]) == str(ref.get(k)) for k in keep) and ref)
+    ]
 
 
-def _pct(g: float, half: float) -> str:
-    return f"{g:+.1f} % ({g - half:+.1f} to {g + half:+.1f})"
+def _points(grp: Groups) -> list[str]:
+    return list(dict.fromkeys(p for p, _ in grp))
 
 
-def _val(r: dict[str, Any], key: str, digits: int = 1) -> str:
-    return f"{r[key]:,.{digits}f} ± {r[f'{key}_ci95']:,.{digits}f}"
-
-
-def _find(agg, point, method):
-    return next((a for a in agg if a["point"] == point and a["method"] == method), None)
-
-
-def claims(exp: spec.Experiment, agg: list[dict[str, Any]]) -> list[tuple[str, str, str, str]]:
-    """(claim, paper, measured, verdict) rows."""
+def claims(exp: spec.Experiment, agg: list[dict[str, Any]], grp: Groups) -> list[tuple[str, ...]]:
+    """(claim, paper, measured with its 95 % interval, verdict) rows."""
     out = []
-    ref = exp.reference
-    cmad = _find(agg, ref, "cmad")
-    for other, paper in PAPER_GAIN.items():
-        base = _find(agg, ref, other)
-        name = f"EE of CMAD-DDQN vs {LABEL[other]} at {ref}"
-        if cmad is None or base is None:
-            out.append((name, f"+{paper:.0f} %", "not measured by this experiment", "n/a"))
+    at = claim_points(exp, _points(grp)) or [exp.reference]
+    for point in at:
+        cmad = grp.get((point, "cmad"))
+        for other, paper in PAPER_GAIN.items():
+            base = grp.get((point, other))
+            name = f"EE of CMAD-DDQN vs {LABEL[other]} at {point}"
+            if cmad is None or base is None:
+                out.append((name, f"+{paper:.0f} %", "not measured by this experiment", "n/a"))
+                continue
+            iv = st.compare(cmad, base, EE)
+            out.append((name, f"+{paper:.0f} %", st.gain_text(iv),
+                        st.verdict(iv, 1 + paper / 100)))  # fmt: skip
+    at8 = [g for g in grp.values() if g.method == "cmad" and _uavs(agg, g.point) == 8]
+    paper_cov = f"{PAPER_COVERAGE[0]:.0f}-{PAPER_COVERAGE[1]:.0f} %"
+    for g in at8 or [None]:
+        name = "coverage of CMAD-DDQN at 8 UAVs" + (f" ({g.point})" if g else "")
+        if g is None:
+            out.append((name, paper_cov, "not measured by this experiment", "n/a"))
             continue
-        r, half = ratio(cmad, base, EE)
-        g, h = 100 * (r - 1), 100 * half
-        out.append((name, f"+{paper:.0f} %", _pct(g, h), gain_verdict(g, h, paper)))
-    at8 = [a for a in agg if a["method"] == "cmad" and int(a["uavs"]) == 8]
-    for a in at8 if at8 else [None]:
-        name = "coverage of CMAD-DDQN at 8 UAVs" + (f" ({a['point']})" if a else "")
-        paper = f"{PAPER_COVERAGE[0]:.0f}-{PAPER_COVERAGE[1]:.0f} %"
-        if a is None:
-            out.append((name, paper, "not measured by this experiment", "n/a"))
-            continue
-        m, h = a["coverage_pct"], a["coverage_pct_ci95"]
-        out.append((name, paper, f"{m:.1f} % ± {h:.1f}", coverage_verdict(m, h)))
+        iv = g.interval(COV)
+        out.append((name, paper_cov, _level(iv, 1), st.level_verdict(iv, *PAPER_COVERAGE)))
     beyond = [
         (c, m)
-        for c in agg
-        if c["method"] == "cmad" and int(c["uavs"]) > 8
-        for m in [_find(agg, c["point"], "maddpg")]
+        for c in grp.values()
+        if c.method == "cmad" and _uavs(agg, c.point) > 8
+        for m in [grp.get((c.point, "maddpg"))]
         if m is not None
     ]
     if not beyond:
@@ -106,67 +105,164 @@ def claims(exp: spec.Experiment, agg: list[dict[str, Any]]) -> list[tuple[str, s
             )
         )
     for c, m in beyond:
-        lower = c[BITS] + c[f"{BITS}_ci95"] < m[BITS] - m[f"{BITS}_ci95"]
+        iv = st.compare(m, c, BITS)  # MADDPG / CMAD-DDQN: the paper says above 1
         out.append(
             (
-                f"bits per UAV per step: CMAD-DDQN below MADDPG at {c['point']}",
+                f"bits per UAV per step: CMAD-DDQN below MADDPG at {c.point}",
                 "fewer",
-                f"{c[BITS]:,.0f} ± {c[f'{BITS}_ci95']:,.0f} vs {m[BITS]:,.0f} ± "
-                f"{m[f'{BITS}_ci95']:,.0f}",
-                "holds" if lower else "does not hold",
+                f"MADDPG / CMAD-DDQN {st.gain_text(iv)}",
+                st.verdict(iv),
             )
         )
     mine = [a for a in agg if a["method"] == "cmad"]
     if mine:
         worst = max(mine, key=lambda a: a[BITS] / max(a["overhead_bound_bits_per_uav_step"], 1))
-        within = all(a[BITS] <= a["overhead_bound_bits_per_uav_step"] for a in mine)
+        within = all(
+            a[f"{BITS}_hi"] <= a["overhead_bound_bits_per_uav_step"]
+            if math.isfinite(a[f"{BITS}_hi"])
+            else a[BITS] <= a["overhead_bound_bits_per_uav_step"]
+            for a in mine
+        )
         out.append(
             (
                 "CMAD-DDQN's bits per UAV per step within its bound (U_L - 1) E at every point",
                 "within",
                 f"highest {worst[BITS]:,.0f} of {worst['overhead_bound_bits_per_uav_step']:,.0f} "
                 f"({worst['point']})",
-                "holds" if within else "does not hold",
+                st.CONSISTENT if within else f"{st.CONTRADICTS}: above the bound",
             )
         )
     return out
 
 
-def _ranked(agg: list[dict[str, Any]], point: str, key: str) -> list[dict[str, Any]]:
-    return sorted((a for a in agg if a["point"] == point), key=lambda a: -float(a[key]))
+def _uavs(agg: list[dict[str, Any]], point: str) -> int:
+    return next((int(a["uavs"]) for a in agg if str(a["point"]) == point), 0)
 
 
-def order(agg: list[dict[str, Any]], point: str, key: str = EE) -> str:
-    """The methods at `point` from best to worst by mean `key`, each neighbouring pair joined
-    by ">" when the ratio's 95 % CI lies above 1 (settled) and by "≈" when it does not."""
-    here = _ranked(agg, point, key)
-    if not here:
-        return ""
-    text = LABEL[here[0]["method"]]
-    for better, worse in zip(here, here[1:], strict=False):
-        r, half = ratio(better, worse, key)
-        text += (" > " if r - half > 1 else " ≈ ") + LABEL[worse["method"]]
-    return text
+def _level(iv: st.Interval, digits: int) -> str:
+    if not math.isfinite(iv.value):
+        return "n/a"
+    if not iv.has:
+        return f"{iv.value:,.{digits}f} ({iv.why})"
+    return f"{iv.value:,.{digits}f} ({iv.lo:,.{digits}f} to {iv.hi:,.{digits}f})"
 
 
-def rankings(agg: list[dict[str, Any]]) -> tuple[list[str], str]:
-    """Table rows (point, order by EE, order by coverage, CMAD-DDQN's EE gain over each
-    baseline) and one sentence: is the order by mean EE the same at every point?"""
-    points = list(dict.fromkeys(str(a["point"]) for a in agg))
-    rows, by_mean = [], {}
-    for p in points:
-        gains = []
-        cmad = _find(agg, p, "cmad")
-        for other in PAPER_GAIN:
-            base = _find(agg, p, other)
-            if cmad is None or base is None:
-                gains.append("")
+def side_words(iv: st.Interval, a: str, b: str) -> str:
+    """A pair's verdict: which is settled higher, or not settled (and why)."""
+    side = iv.side(1.0)
+    if side > 0:
+        return f"settled: {a} higher"
+    if side < 0:
+        return f"settled: {b} higher"
+    return "not settled" + ("" if iv.has else f" ({iv.why})")
+
+
+def floors(grp: Groups) -> list[str]:
+    """Table rows: every learner against hover and spread at every point (EE)."""
+    rows = []
+    for point in _points(grp):
+        for learner in spec.LEARNERS:
+            g = grp.get((point, learner))
+            if g is None:
                 continue
-            r, half = ratio(cmad, base, EE)
-            gains.append(_pct(100 * (r - 1), 100 * half))
-        rows.append(f"| {p} | {order(agg, p)} | {order(agg, p, 'coverage_pct')} | "
-                    + " | ".join(gains) + " |")  # fmt: skip
-        by_mean[p] = ", ".join(LABEL[a["method"]] for a in _ranked(agg, p, EE))
+            for floor in ("hover", "spread"):
+                f = grp.get((point, floor))
+                if f is None:
+                    continue
+                iv = st.compare(g, f, EE)
+                side = iv.side(1.0)
+                word = ("clears it" if side > 0 else "below it") if side else "not settled"
+                if not iv.has:
+                    word += f" ({iv.why})"
+                rows.append(f"| {point} | {LABEL[learner]} vs {LABEL[floor]} | "
+                            f"{st.gain_text(iv)} | {word} |")  # fmt: skip
+    return rows
+
+
+def reward_pairs(exp: spec.Experiment, grp: Groups) -> list[str]:
+    """With a reward axis: per learner and per value of the other axes, the first reward set's
+    EE and coverage over the others', paired by training seed on the same evaluation runs (a
+    point's runs and training worlds do not depend on the reward)."""
+    axis = next((a for a in exp.axes if a.reward), None)
+    if axis is None:
+        return []
+    coords = {p.label: p.coords for p in exp.points()}
+    rows = []
+    for label, c in coords.items():
+        if str(c[axis.name]) != str(axis.values[0]):
+            continue
+        for value in axis.values[1:]:
+            other = next(
+                (q for q, d in coords.items() if d == {**c, axis.name: value}), None
+            )  # fmt: skip
+            for method in spec.LEARNERS:
+                a, b = grp.get((label, method)), grp.get((other, method))
+                if a is None or b is None:
+                    continue
+                where = "-".join(str(v) for k, v in c.items() if k != axis.name) or "all"
+                cells = [where, f"{LABEL[method]}: {axis.values[0]} / {value}"]
+                for key in (EE, COV):
+                    iv = st.compare(a, b, key)
+                    cells += [st.gain_text(iv), side_words(iv, str(axis.values[0]), str(value))]
+                rows.append("| " + " | ".join(cells) + " |")
+    return rows
+
+
+def _ranked(grp: Groups, point: str, key: str) -> list[st.Group]:
+    here = [g for g in grp.values() if g.point == point]
+    return sorted(here, key=lambda g: -g.interval(key).value)
+
+
+def chain(grp: Groups, point: str, key: str = EE) -> tuple[str, list[tuple[Any, ...]]]:
+    """The methods at `point` by mean `key`, best first, as groups: ">" between two groups
+    only when every pair across them is settled that way, "≈" inside one only when none of its
+    pairs is settled, parentheses around a group that holds a settled pair; and every pair
+    (better by mean, worse, the interval of better / worse) for the table beneath."""
+    here = _ranked(grp, point, key)
+    if not here:
+        return "", []
+    n = len(here)
+    ivs = {(i, j): st.compare(here[i], here[j], key) for i in range(n) for j in range(i + 1, n)}
+    side = {k: iv.side(1.0) for k, iv in ivs.items()}
+    cuts = [k for k in range(1, n) if all(side[i, j] > 0 for i in range(k) for j in range(k, n))]
+    bounds = [0, *cuts, n]
+    parts = []
+    for lo, hi in zip(bounds, bounds[1:], strict=False):
+        names = [LABEL[g.method] for g in here[lo:hi]]
+        if len(names) == 1:
+            parts.append(names[0])
+        elif all(side[i, j] == 0 for i in range(lo, hi) for j in range(i + 1, hi)):
+            parts.append(" ≈ ".join(names))
+        else:
+            parts.append("(" + ", ".join(names) + ")")
+    return " > ".join(parts), [(here[i], here[j], iv) for (i, j), iv in ivs.items()]
+
+
+def order(grp: Groups, point: str, key: str = EE) -> str:
+    return chain(grp, point, key)[0]
+
+
+CHAIN_LEGEND = (
+    '">" joins two groups of methods only when every pair across them is settled (the 95 % '
+    'interval of the paired ratio of means lies above 1); "≈" joins methods of which no pair '
+    "is settled; parentheses hold methods, in order of mean, among which some pair is settled "
+    "but no chain can be cut. Every pair's verdict is in the table beneath."
+)
+
+
+def rankings(grp: Groups) -> tuple[list[str], list[str], str]:
+    """Chain rows (point, by EE, by coverage), every pair's rows (EE and coverage) and one
+    sentence: is the order by mean EE the same at every point?"""
+    rows, pair_rows, by_mean = [], [], {}
+    for p in _points(grp):
+        by_ee, pairs_ee = chain(grp, p, EE)
+        rows.append(f"| {p} | {by_ee} | {chain(grp, p, COV)[0]} |")
+        for ga, gb, iv in pairs_ee:
+            a, b = LABEL[ga.method], LABEL[gb.method]
+            cov = st.compare(ga, gb, COV)
+            pair_rows.append(f"| {p} | {a} / {b} | {st.gain_text(iv)} | {side_words(iv, a, b)} "
+                             f"| {st.gain_text(cov)} | {side_words(cov, a, b)} |")  # fmt: skip
+        by_mean[p] = ", ".join(LABEL[g.method] for g in _ranked(grp, p, EE))
     if len(set(by_mean.values())) <= 1:
         verdict = (
             f"The order by mean EE is the same at every point: {next(iter(by_mean.values()))}."
@@ -179,23 +275,62 @@ def rankings(agg: list[dict[str, Any]]) -> tuple[list[str], str]:
             groups.setdefault(o, []).append(p)
         changes = "; ".join(f"{o} at {', '.join(ps)}" for o, ps in groups.items())
         verdict = f"The order by mean EE changes between points: {changes}."
-    legend = (
-        ' In the table, ">" joins two methods whose ratio of means has a 95 % CI above 1, "≈" '
-        "two whose CI holds 1."
-    )
-    return rows, verdict + legend
+    return rows, pair_rows, verdict
 
 
-def flatness(entry: dict[str, Any]) -> float | None:
-    """Change of the greedy EE over the last third of training, relative to its last value
-    (None with fewer than three greedy evaluations)."""
+def curve_state(entry: dict[str, Any]) -> tuple[int, int, float, float, float] | None:
+    """(episode at the start of the last third, last episode, mean greedy EE at each, change
+    relative to the first) on the mean over seeds; None with fewer than 3 greedy points."""
     eps = entry["greedy_episode"]
     if len(eps) < 3:
         return None
     m = entry[f"greedy_{EE}"][0]
     k = int(np.searchsorted(eps, eps[-1] - (eps[-1] - eps[0]) / 3))
     k = min(k, len(eps) - 2)
-    return float((m[-1] - m[k]) / abs(m[-1])) if m[-1] else None
+    change = float((m[-1] - m[k]) / abs(m[k])) if m[k] else math.nan
+    return int(eps[k]), int(eps[-1]), float(m[k]), float(m[-1]), change
+
+
+def learning_rows(learning: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
+    rows = []
+    for point, by_method in learning.items():
+        for method, entry in by_method.items():
+            s = curve_state(entry)
+            if s is None:
+                rows.append(f"| {point} | {LABEL[method]} | {entry['seeds']} | fewer than 3 "
+                            "greedy evaluations | | | |")  # fmt: skip
+                continue
+            k, last, a, b, change = s
+            state = (
+                f"> {100 * MOVING:.0f} %: still moving, train longer"
+                if abs(change) > MOVING
+                else "flat"
+            )
+            rows.append(
+                f"| {point} | {LABEL[method]} | {entry['seeds']} | {a:,.0f} (episode {k}) | "
+                f"{b:,.0f} (episode {last}) | {100 * change:+.1f} % | {state} |"
+            )
+    return rows
+
+
+def compute_lines(rows: list[dict[str, Any]]) -> list[str]:
+    """Cell wall time summed by method, and every provenance (commit, CPU, torch, device)."""
+    by: dict[str, list[float]] = {}
+    for r in rows:
+        by.setdefault(str(r["method"]), []).append(float(r["cell_wall_s"]))
+    total = sum(sum(v) for v in by.values())
+    out = ["| method | cells | wall time (s) | hours |", "| --- | --- | --- | --- |"]
+    for m, v in by.items():
+        out.append(f"| {LABEL.get(m, m)} | {len(v)} | {sum(v):,.0f} | {sum(v) / 3600:.2f} |")
+    out.append(f"| all | {len(rows)} | {total:,.0f} | {total / 3600:.2f} |")
+    prov: dict[tuple[str, ...], int] = {}
+    for r in rows:
+        k = tuple(str(r.get(f, "")) for f in ("commit", "cpu", "torch", "device", "python"))
+        prov[k] = prov.get(k, 0) + 1
+    out += ["", "| commit | CPU | torch | device | Python | cells |",
+            "| --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    out += [f"| {' | '.join(k)} | {n} |" for k, n in sorted(prov.items())]
+    return out
 
 
 def explanations(
@@ -213,34 +348,27 @@ def explanations(
             f"({sched.note}). Gains that need long training (coordination through the "
             "neighbours' telemetry) may not have appeared yet."
         )
-    for method, entry in learning.get(exp.reference, {}).items():
-        m, ci = entry[f"greedy_{EE}"]
-        if len(m) >= 2 and m[-1] + ci[-1] < m[0] - ci[0]:
-            out.append(
-                f"{LABEL[method]} at {exp.reference}: the trained agents' greedy EE "
-                f"({m[-1]:,.0f} bit/J) is below the untrained ones' ({m[0]:,.0f}, episode 0), "
-                "beyond both CIs: training traded EE for something else the reward pays for "
-                "(connected users), or has not yet learnt what it pays for; an untrained "
-                "network's argmax can repeat one cheap move."
-            )
-        f = flatness(entry)
-        if f is None:
-            continue
-        state = "flat" if abs(f) < 0.05 else ("still rising" if f > 0 else "falling")
-        out.append(
-            f"Learning curve of {LABEL[method]} at {exp.reference}: the greedy EE changed by "
-            f"{100 * f:+.1f} % over the last third of training ({state}"
-            + ("; more training may change the ranking)." if state != "flat" else ").")
-        )
-    seeds = max((a["seeds"] for a in agg if a["method"] in spec.LEARNERS), default=0)
+    for point in claim_points(exp, list(learning)):
+        for method, entry in learning.get(point, {}).items():
+            m, lo, hi = entry[f"greedy_{EE}"]
+            if len(m) >= 2 and hi[-1] < lo[0]:
+                out.append(
+                    f"{LABEL[method]} at {point}: the trained agents' greedy EE "
+                    f"({m[-1]:,.0f} bit/J) is below the untrained ones' ({m[0]:,.0f}, episode "
+                    "0), beyond both intervals: training traded EE for something else the "
+                    "reward pays for (connected users), or has not yet learnt what it pays for; "
+                    "an untrained network's argmax can repeat one cheap move."
+                )
+    seeds = [a["seeds"] for a in agg if a["method"] in spec.LEARNERS]
     if seeds:
         out.append(
-            f"Training seeds: {seeds} per learner cell; the CIs over them use Student's t "
-            f"({seeds - 1} degrees of freedom), wide when seeds disagree, which is itself the "
-            "finding that one training run cannot rank the methods."
+            f"Training seeds: {_span(seeds)} finished per learner and point; the "
+            "intervals over them are wide when seeds disagree, which is itself the finding "
+            "that one training run cannot rank the methods."
         )
     cov = [a for a in agg if a["method"] == "cmad" and int(a["uavs"]) == 8]
-    if cov and min(a["coverage_pct"] + a["coverage_pct_ci95"] for a in cov) < PAPER_COVERAGE[0]:
+    top = [a[f"{COV}_hi"] if math.isfinite(a[f"{COV}_hi"]) else a[COV] for a in cov]
+    if cov and min(top) < PAPER_COVERAGE[0]:
         out.append(
             "Coverage below the paper's 92-95 %: under world v2's channel, interference at the "
             "5 dB SINR threshold limits how many users 8 UAVs can serve at all (docs/MODEL.md, "
@@ -257,11 +385,43 @@ def explanations(
     return out
 
 
+def _span(x: list[int]) -> str:
+    return f"{min(x)}" if min(x) == max(x) else f"{min(x)} to {max(x)}"
+
+
+def _val(r: dict[str, Any], key: str, digits: int = 1) -> str:
+    m, lo, hi = r[key], r[f"{key}_lo"], r[f"{key}_hi"]
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return f"{m:,.{digits}f} (no interval)"
+    return f"{m:,.{digits}f} ({lo:,.{digits}f} to {hi:,.{digits}f})"
+
+
+def point_rows(agg: list[dict[str, Any]]) -> list[str]:
+    rows = []
+    for a in agg:
+        if math.isnan(a["ee_normalised"]):
+            norm = ""
+        elif math.isfinite(a["ee_normalised_lo"]):
+            norm = f"{a['ee_normalised']:.3f} ({a['ee_normalised_lo']:.3f} to " \
+                   f"{a['ee_normalised_hi']:.3f})"  # fmt: skip
+        else:
+            norm = f"{a['ee_normalised']:.3f} (no interval)"
+        rows.append(
+            f"| {a['point']} | {LABEL[a['method']]} | {a['seeds']} | {a['interval_over']} | "
+            f"{_val(a, EE, 0)} | {a[f'{EE}_iqm']:,.0f} | {norm} | {_val(a, COV)} | "
+            f"{_val(a, 'total_energy_j', 0)} | {_val(a, 'fairness_users', 3)} | "
+            f"{_val(a, 'fairness_load', 3)} | {_val(a, BITS, 0)} | "
+            f"{a['overhead_bound_bits_per_uav_step']:,.0f} |"
+        )
+    return rows
+
+
 def report_markdown(
     exp: spec.Experiment,
     sched: spec.Schedule,
     rows: list[dict[str, Any]],
     agg: list[dict[str, Any]],
+    grp: Groups,
     learning: dict[str, dict[str, dict[str, Any]]],
     figures: list[Path],
     out: Path,
@@ -271,31 +431,70 @@ def report_markdown(
         f"# Experiment `{exp.name}`, schedule `{sched_name(rows)}`",
         "",
         f"{exp.description} (paper: {exp.paper}). Computed from `cells.csv` ({len(rows)} cells; "
-        f"commit {', '.join(commits)}).",
+        f"commit {', '.join(commits)}) and the reference policies' `eval.json`.",
         "",
         f"Schedule: {sched.episodes} episodes x {sched.steps} steps of training, "
         f"{sched.runs} evaluation runs per cell (seeds never used in training), "
         f"{sched.seeds} training seed(s) per learner; {sched.note}.",
         "",
-        "Means over training seeds with their 95 % CI (Student's t over the seeds; a method "
-        "with one cell: over its evaluation runs); ratios by the delta method.",
+        "Intervals: " + st.METHOD_TEXT + ". A learner's is over its training seeds (per seed, "
+        "the mean over the point's evaluation runs), with no interval below 2 finished seeds; "
+        "a reference policy's is over its evaluation runs. Comparisons are paired (the same "
+        "evaluation runs on both sides; two learners also by training seed) and their ratio "
+        "intervals are bootstrapped on the log scale, so no gain goes below -100 %.",
+        "",
+        st.RULE,
         "",
         "## The paper's claims",
         "",
-        "| claim | paper | measured (95 % CI) | verdict |",
+        "| claim | paper | measured (95 % interval) | verdict |",
         "| --- | --- | --- | --- |",
     ]
-    lines += [f"| {c} | {p} | {m} | {v} |" for c, p, m, v in claims(exp, agg)]
-    table, verdict = rankings(agg)
+    lines += [f"| {c} | {p} | {m} | {v} |" for c, p, m, v in claims(exp, agg, grp)]
+    floor = floors(grp)
+    if floor:
+        lines += [
+            "",
+            "## The floors: every learner against hover and spread",
+            "",
+            "Not claims of the paper: a learner that does not clear hovering, or a fixed grid "
+            "placement, has not learnt what a trajectory adds (docs/MODEL.md, Reference "
+            "policies).",
+            "",
+            "| point | pair | EE gain (95 % interval) | verdict |",
+            "| --- | --- | --- | --- |",
+            *floor,
+        ]
+    rewards = reward_pairs(exp, grp)
+    if rewards:
+        lines += [
+            "",
+            "## The reward sets compared",
+            "",
+            "Paired by training seed on the same evaluation runs (a point's runs and training "
+            "worlds do not depend on the reward set).",
+            "",
+            "| where | method: reward sets | EE ratio (95 % interval) | EE | coverage ratio | "
+            "coverage |",
+            "| --- | --- | --- | --- | --- | --- |",
+            *rewards,
+        ]
+    table, pair_rows, verdict = rankings(grp)
     lines += [
         "",
         "## The ranking at each point",
         "",
-        verdict,
+        verdict + " " + CHAIN_LEGEND,
         "",
-        "| point | by EE | by coverage | CMAD-DDQN vs MAD-DDQN | vs MADDPG | vs Random |",
-        "| --- | --- | --- | --- | --- | --- |",
+        "| point | by EE | by coverage |",
+        "| --- | --- | --- |",
         *table,
+        "",
+        "Every pair, the higher by mean EE first:",
+        "",
+        "| point | pair | EE ratio (95 % interval) | EE | coverage ratio | coverage |",
+        "| --- | --- | --- | --- | --- | --- |",
+        *pair_rows,
     ]
     refs = [LABEL[m] for m in spec.REFERENCES if any(a["method"] == m for a in agg)]
     if refs:
@@ -305,35 +504,50 @@ def report_markdown(
             "untrained, one cell per point; a learner ranked below one has not cleared that "
             "floor.",
         ]
+    curve = learning_rows(learning)
+    if curve:
+        lines += [
+            "",
+            "## Where the learning curves stand",
+            "",
+            f"Greedy EE (every {sched.greedy_every} episodes on {sched.greedy_runs} runs), mean "
+            f"over the training seeds, from the start of the last third of training to its end; "
+            f"a change beyond {100 * MOVING:.0f} % means the curve is still moving.",
+            "",
+            "| point | method | seeds | start of the last third | end | change | state |",
+            "| --- | --- | --- | --- | --- | --- | --- |",
+            *curve,
+        ]
     lines += ["", "## What may explain it", ""]
     lines += [f"- {e}" for e in explanations(exp, sched, agg, learning)]
     lines += [
         "",
         "## Every point",
         "",
-        "| point | method | seeds | EE (bit/J) | EE / CMAD-DDQN | coverage (%) | energy (J) | "
-        "fairness users | fairness load | bits/UAV/step | bound |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "Mean (95 % interval); IQM: the interquartile mean over the same values; EE / "
+        "CMAD-DDQN: the paired ratio to CMAD-DDQN at the point (CMAD-DDQN's row: its own "
+        "interval over its mean).",
+        "",
+        "| point | method | seeds | interval over | EE (bit/J) | EE IQM | EE / CMAD-DDQN | "
+        "coverage (%) | energy (J) | fairness users | fairness load | bits/UAV/step | bound |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        *point_rows(agg),
+        "",
+        "## Compute",
+        "",
+        "Wall time of the cells (training, greedy and final evaluations), summed; where they ran:",
+        "",
+        *compute_lines(rows),
     ]
-    for a in agg:
-        norm = (
-            ""
-            if math.isnan(a["ee_normalised"])
-            else f"{a['ee_normalised']:.3f} ± {a['ee_normalised_ci95']:.3f}"
-        )
-        lines.append(
-            f"| {a['point']} | {LABEL[a['method']]} | {a['seeds']} | {_val(a, EE, 0)} | {norm} | "
-            f"{_val(a, 'coverage_pct')} | {_val(a, 'total_energy_j', 0)} | "
-            f"{_val(a, 'fairness_users', 3)} | {_val(a, 'fairness_load', 3)} | "
-            f"{_val(a, BITS, 0)} | {a['overhead_bound_bits_per_uav_step']:,.0f} |"
-        )
     lines += ["", "## Figures", ""]
     lines += [f"- `{p.relative_to(out)}`" for p in figures]
     lines += [
         "",
-        "Tables: `cells.csv` (one row per cell: mean and CI over its evaluation runs), "
-        "`summary.csv` (over training seeds); per cell, `cells/POINT/METHOD/seed-K/` holds the "
-        "checkpoint, `curves.csv` (training episodes), `greedy.csv` and `eval.json`.",
+        "Tables: `cells.csv` (one row per cell, so per training seed: mean and CI over its "
+        "evaluation runs), `summary.csv` (per point and method: seeds finished, mean, IQM and "
+        "95 % interval of every metric, what the interval is over and how it was made); per "
+        "cell, `cells/POINT/METHOD/seed-K/` holds the checkpoint, `curves.csv` (training "
+        "episodes), `greedy.csv` and `eval.json` (every metric run by run, the provenance).",
         "",
     ]
     return "\n".join(lines)

@@ -1,20 +1,23 @@
 """What `skycell experiment` writes once its cells are done: the tables, the figures, the
 learning curves and report.md, every one computed from the tidy CSV (cells.csv) read back
-from disk, so the report says nothing the table does not.
+from disk, with the reference policies' run-by-run values from their eval.json, so the report
+says nothing the files do not.
 
-Uncertainty: within a cell, a metric's mean and 95 % CI are over its evaluation runs
-(tools/evaluate.py, normal approximation). Over training seeds (summary.csv), the mean is over
-the cells' means and the CI is Student's t over them (with 3 seeds t = 4.30, not 1.96): a
-ranking of RL methods is about training runs, not evaluation runs. A method with one cell (a
-reference policy, or one seed) keeps its evaluation CI. The claims' gains take the delta
-method's CI, treating the two means as independent; EE normalised to CMAD-DDQN divides each
-mean and CI by CMAD-DDQN's mean at its point, as the paper's figure does.
+Uncertainty: within a cell (cells.csv, one row per cell and so per training seed), a metric's
+mean and 95 % CI are over its evaluation runs (tools/evaluate.py, normal approximation). Over
+training seeds (summary.csv): the mean, the interquartile mean and a 95 % bootstrap interval
+over the seeds, the number of seeds finished, what the interval is over and how it was made;
+a reference policy's interval is over its evaluation runs, and a learner with fewer than 2
+finished seeds has none (tools/experiment_stats.py). EE normalised to CMAD-DDQN is each
+method's paired ratio to CMAD-DDQN at its point, with that ratio's interval, so it carries
+CMAD-DDQN's own spread; CMAD-DDQN's row carries its own interval divided by its mean.
 """
 
 from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -22,10 +25,10 @@ import numpy as np
 
 from skycell.protocol.sizes import telemetry_sizes
 from skycell.tools import experiment_spec as spec
+from skycell.tools import experiment_stats as stats
 from skycell.tools.summary import METRIC_KEYS
 
-LABEL = {"cmad": "CMAD-DDQN", "mad": "MAD-DDQN", "maddpg": "MADDPG", "random": "Random",
-         "hover": "Hover", "spread": "Spread"}  # fmt: skip
+LABEL = stats.LABELS
 METRICS = (*METRIC_KEYS, "overhead_bits_per_uav_step", "overhead_wire_bits_per_uav_step")
 EE = "energy_efficiency_bits_per_joule"
 BITS = "overhead_bits_per_uav_step"
@@ -46,17 +49,6 @@ FIGURES = {
 PAPER_GAIN = {"mad": 15.0, "maddpg": 65.0, "random": 85.0}
 PAPER_COVERAGE = (92.0, 95.0)
 PAPER_STEPS = 250 * 1500
-# Student's t, two-sided 95 %, by degrees of freedom (1..30); beyond, 1.96 + 2.5 / df is
-# within 0.003 of it.
-T95 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
-       2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064,
-       2.060, 2.056, 2.052, 2.048, 2.045, 2.042)  # fmt: skip
-
-
-def t95(df: int) -> float:
-    if df < 1:
-        return math.nan
-    return T95[df - 1] if df <= len(T95) else 1.96 + 2.5 / df
 
 
 def overhead_bound(cell: spec.Cell, scenario) -> float:
@@ -140,47 +132,81 @@ def _num(text: str) -> Any:
     return text
 
 
-def aggregate(rows: list[dict[str, Any]], axes: list[str]) -> list[dict[str, Any]]:
-    """One row per (point, method) over its training seeds (module docstring)."""
-    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+def groups(
+    rows: list[dict[str, Any]], per_run: Mapping[tuple[str, str, int], Mapping[str, Any]]
+) -> dict[tuple[str, str], stats.Group]:
+    """(point, method) -> its cells by training seed, and a reference's values run by run
+    (`per_run`: eval.json's, by (point, method, seed))."""
+    out: dict[tuple[str, str], stats.Group] = {}
     for r in rows:
-        groups.setdefault((str(r["point"]), str(r["method"])), []).append(r)
-    out = []
-    for (point, method), rs in groups.items():
-        agg: dict[str, Any] = {"point": point, **{a: rs[0][a] for a in axes}}
-        agg.update(method=method, uavs=rs[0]["uavs"], seeds=len(rs))
-        agg["ci_over"] = "training seeds" if len(rs) > 1 else "evaluation runs"
-        for key in METRICS:
-            x = np.array([float(r[key]) for r in rs])
-            eval_ci = float(np.mean([float(r[f"{key}_ci95"]) for r in rs]))
-            agg[key] = float(x.mean())
-            if len(rs) > 1:
-                agg[f"{key}_ci95"] = float(t95(len(rs) - 1) * x.std(ddof=1) / math.sqrt(len(rs)))
-            else:
-                agg[f"{key}_ci95"] = eval_ci
-            agg[f"{key}_eval_ci95"] = eval_ci
-        agg["overhead_bound_bits_per_uav_step"] = max(
-            float(r["overhead_bound_bits_per_uav_step"]) for r in rs
+        point, method, seed = str(r["point"]), str(r["method"]), int(r["seed"])
+        g = out.setdefault(
+            (point, method), stats.Group(point, method, method in spec.LEARNERS, {}, {})
         )
-        agg["runs"] = int(rs[0]["runs"])
-        out.append(agg)
-    for agg in out:
-        ref = next((a for a in out if a["point"] == agg["point"] and a["method"] == "cmad"), None)
-        # as the paper plots it: every mean and CI divided by CMAD-DDQN's mean at the point
-        base = ref[EE] if ref is not None and ref[EE] else math.nan
-        agg["ee_normalised"] = agg[EE] / base
-        agg["ee_normalised_ci95"] = agg[f"{EE}_ci95"] / base
+        g.seeds[seed] = {k: float(r[k]) for k in (*METRICS, *(f"{m}_ci95" for m in METRICS))}
+        if not g.learner:
+            runs = per_run.get((point, method, seed), {})
+            g.runs = {k: [float(v) for v in vs] for k, vs in runs.items()}
     return out
 
 
-def ratio(a: dict[str, Any], b: dict[str, Any], key: str) -> tuple[float, float]:
-    """a[key] / b[key] and its 95 % CI half-width (delta method, independent means)."""
-    ma, mb = float(a[key]), float(b[key])
-    if mb == 0 or ma == 0:
-        return (ma / mb if mb else math.nan), math.nan
-    r = ma / mb
-    rel = math.hypot(float(a[f"{key}_ci95"]) / ma, float(b[f"{key}_ci95"]) / mb)
-    return r, abs(r) * rel
+def _over(iv: stats.Interval, g: stats.Group) -> str:
+    if iv.has:
+        return iv.over
+    return f"none: {len(g.seeds)} training seed" if g.learner else f"none: {iv.why}"
+
+
+def aggregate(
+    rows: list[dict[str, Any]], axes: list[str], grp: dict[tuple[str, str], stats.Group]
+) -> list[dict[str, Any]]:
+    """One row per (point, method): seeds finished, and per metric the mean, IQM and 95 %
+    interval (module docstring; tools/experiment_stats.py)."""
+    first: dict[tuple[str, str], dict[str, Any]] = {}
+    wall: dict[tuple[str, str], float] = {}
+    for r in rows:
+        k = (str(r["point"]), str(r["method"]))
+        first.setdefault(k, r)
+        wall[k] = wall.get(k, 0.0) + float(r["cell_wall_s"])
+    out = []
+    for (point, method), g in grp.items():
+        r0 = first[point, method]
+        agg: dict[str, Any] = {"point": point, **{a: r0[a] for a in axes}}
+        agg.update(method=method, uavs=r0["uavs"], seeds=len(g.seeds))
+        ivs = {key: g.interval(key) for key in METRICS}
+        agg["interval_over"] = _over(ivs[EE], g)
+        used = sorted({iv.method for iv in ivs.values() if iv.has})
+        agg["interval_method"] = "+".join(used) if used else "none"
+        for key, iv in ivs.items():
+            vals = g.runs.get(key) if not g.learner and key in g.runs else g.values(key)
+            agg[key] = iv.value
+            agg[f"{key}_iqm"] = stats.iqm(vals)
+            agg[f"{key}_lo"], agg[f"{key}_hi"] = iv.lo, iv.hi
+        agg["overhead_bound_bits_per_uav_step"] = max(
+            float(r["overhead_bound_bits_per_uav_step"]) for r in rows
+            if (str(r["point"]), str(r["method"])) == (point, method)
+        )  # fmt: skip
+        agg["runs"] = int(r0["runs"])
+        agg["cell_wall_s"] = round(wall[point, method], 2)
+        cmad = grp.get((point, "cmad"))
+        if cmad is None:
+            norm = stats.Interval(math.nan)
+        elif method == "cmad":  # its own spread, relative to its mean
+            m = ivs[EE].value
+            norm = stats.Interval(1.0, ivs[EE].lo / m, ivs[EE].hi / m)
+        else:
+            norm = stats.compare(g, cmad, EE)
+        agg["ee_normalised"] = norm.value
+        agg["ee_normalised_lo"], agg["ee_normalised_hi"] = norm.lo, norm.hi
+        out.append(agg)
+    return out
+
+
+def errors(rows: list[dict[str, Any] | None], key: str) -> np.ndarray:
+    """Matplotlib's asymmetric error bars (2 x n) from the rows' interval bounds; 0 without."""
+    m = np.array([r[key] if r else np.nan for r in rows], dtype=np.float64)
+    lo = np.array([r[f"{key}_lo"] if r else np.nan for r in rows], dtype=np.float64)
+    hi = np.array([r[f"{key}_hi"] if r else np.nan for r in rows], dtype=np.float64)
+    return np.nan_to_num(np.stack([m - lo, hi - m]), nan=0.0)
 
 
 def _plt():
@@ -193,22 +219,29 @@ def _plt():
 
 
 def _series(exp: spec.Experiment, agg: list[dict[str, Any]]):
-    """x-axis: the experiment's last axis; one series per method and value of the others."""
-    x_axis = exp.axes[-1]
-    others = [a.name for a in exp.axes[:-1]]
+    """x-axis: the experiment's last axis that is not a reward axis (the last axis if all
+    are); one series per method and value of the others, so one per (method, reward set). A
+    reference policy ignores the reward: its cells at two reward sets are the same runs of the
+    same policy, so it is one series (the first reward set's)."""
+    plain = [a for a in exp.axes if not a.reward]
+    x_axis = plain[-1] if plain else exp.axes[-1]
+    others = [a for a in exp.axes if a is not x_axis]
     xs = [v for v in x_axis.values if any(str(r[x_axis.name]) == str(v) for r in agg)]
     series: dict[str, list[dict[str, Any] | None]] = {}
     for r in agg:
-        label = " ".join([LABEL.get(r["method"], r["method"]), *(str(r[o]) for o in others)])
-        series.setdefault(label, [None] * len(xs))
-    for r in agg:
-        label = " ".join([LABEL.get(r["method"], r["method"]), *(str(r[o]) for o in others)])
-        series[label][[str(v) for v in xs].index(str(r[x_axis.name]))] = r
+        ref = r["method"] in spec.REFERENCES
+        parts = [str(r[o.name]) for o in others if not (ref and o.reward)]
+        label = " ".join([LABEL.get(r["method"], r["method"]), *parts])
+        row = series.setdefault(label, [None] * len(xs))
+        i = [str(v) for v in xs].index(str(r[x_axis.name]))
+        if row[i] is None:
+            row[i] = r
     return x_axis, xs, series
 
 
 def plot_figures(exp: spec.Experiment, agg: list[dict[str, Any]], out: Path) -> list[Path]:
-    """The paper's bar charts: one group per x value, one bar per series, 95 % CI whiskers;
+    """The paper's bar charts: one group per x value, one bar per series, 95 % interval
+    whiskers (summary.csv's bounds);
     the bits figure marks each bar's bound (tidy CSV: overhead_bound_bits_per_uav_step)."""
     plt = _plt()
     x_axis, xs, series = _series(exp, agg)
@@ -223,8 +256,7 @@ def plot_figures(exp: spec.Experiment, agg: list[dict[str, Any]], out: Path) -> 
         for k, (label, cells) in enumerate(series.items()):
             pos = x + (k - (len(series) - 1) / 2) * width
             y = [c[key] if c else np.nan for c in cells]
-            err = [c[f"{key}_ci95"] if c else 0.0 for c in cells]
-            ax.bar(pos, y, width, yerr=np.nan_to_num(err), capsize=2, label=label)
+            ax.bar(pos, y, width, yerr=errors(cells, key), capsize=2, label=label)
             if name == "bits":
                 bound = [c["overhead_bound_bits_per_uav_step"] if c else np.nan for c in cells]
                 ax.scatter(pos, bound, marker="_", s=120, color="k", zorder=3)
@@ -253,16 +285,10 @@ def moving_average(y: np.ndarray, window: int) -> np.ndarray:
     return (c[i] - c[lo]) / (i - lo)
 
 
-def _band(stack: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    m = stack.mean(axis=0)
-    if stack.shape[0] < 2:
-        return m, np.zeros_like(m)
-    return m, t95(stack.shape[0] - 1) * stack.std(axis=0, ddof=1) / math.sqrt(stack.shape[0])
-
-
 def curves(out: Path, cells: list[spec.Cell], point: str) -> dict[str, dict[str, Any]]:
-    """Per learner at `point`: training episodes' values (moving average, mean and CI band
-    over training seeds) and the greedy evaluations (mean and CI over seeds)."""
+    """Per learner at `point`: training episodes' values (moving average; mean and 95 %
+    bootstrap band over training seeds) and the greedy evaluations (the same), each as
+    (mean, lo, hi) arrays."""
     found: dict[str, dict[str, Any]] = {}
     for method in spec.LEARNERS:
         mine = [c for c in cells if c.point == point and c.method == method]
@@ -282,20 +308,24 @@ def curves(out: Path, cells: list[spec.Cell], point: str) -> dict[str, dict[str,
             ma = np.stack(
                 [moving_average(np.array([r[key] for r in t[:n_ep]]), window) for t in train]
             )
-            entry[key] = _band(ma)
+            entry[key] = stats.band(ma, ("curve", point, method, key))
             gr = np.stack([np.array([g[i][key] for i in range(n_gr)]) for g in greedy])
-            entry[f"greedy_{key}"] = _band(gr)
+            entry[f"greedy_{key}"] = stats.band(gr, ("greedy", point, method, key))
         found[method] = entry
     return found
 
 
-def plot_curves(exp: spec.Experiment, out: Path, cells: list[spec.Cell]) -> list[Path]:
-    """The paper's Fig. 4 per point: EE and connected users against training episode."""
+def plot_curves(
+    exp: spec.Experiment, out: Path, learning: dict[str, dict[str, dict[str, Any]]]
+) -> list[Path]:
+    """The paper's Fig. 4 per point: EE and connected users against training episode
+    (`learning`: curves() by point)."""
     plt = _plt()
     paths = []
     (out / "curves").mkdir(exist_ok=True)
-    for point in dict.fromkeys(c.point for c in cells if c.learner):
-        data = curves(out, cells, point)
+    for point, data in learning.items():
+        if not data:
+            continue
         fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), constrained_layout=True)
         for ax, key, ylabel in (
             (axes[0], EE, "total energy efficiency (bit/J)"),
@@ -303,18 +333,21 @@ def plot_curves(exp: spec.Experiment, out: Path, cells: list[spec.Cell]) -> list
         ):
             for k, (method, d) in enumerate(data.items()):
                 color = f"C{k}"
-                m, ci = d[key]
+                m, lo, hi = d[key]
                 ax.plot(d["episode"], m, color=color, label=f"{LABEL[method]} training "
                         f"(moving average of {d['window']}, {d['seeds']} seeds)")  # fmt: skip
-                ax.fill_between(d["episode"], m - ci, m + ci, color=color, alpha=0.2, lw=0)
-                gm, gci = d[f"greedy_{key}"]
-                ax.errorbar(d["greedy_episode"], gm, yerr=gci, fmt="o--", color=color, ms=4,
-                            capsize=2, lw=0.8, label=f"{LABEL[method]} greedy")  # fmt: skip
+                ax.fill_between(d["episode"], lo, hi, color=color, alpha=0.2, lw=0)
+                gm, glo, ghi = d[f"greedy_{key}"]
+                ax.errorbar(d["greedy_episode"], gm, yerr=[gm - glo, ghi - gm], fmt="o--",
+                            color=color, ms=4, capsize=2, lw=0.8,
+                            label=f"{LABEL[method]} greedy")  # fmt: skip
             ax.set_xlabel("episodes trained")
             ax.set_ylabel(ylabel)
             ax.grid(alpha=0.3)
         axes[0].legend(fontsize=7)
-        fig.suptitle(f"{exp.name} at {point}: learning curves (bands: 95 % CI over seeds)")
+        fig.suptitle(
+            f"{exp.name} at {point}: learning curves (bands: 95 % bootstrap interval over seeds)"
+        )
         path = out / "curves" / f"{point}.png"
         fig.savefig(path, dpi=100)
         plt.close(fig)
