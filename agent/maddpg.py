@@ -104,12 +104,14 @@ def state_form(st: dict) -> str:
     return str(st.get("action_form", OLD_FORM))
 
 
+class ActionFormError(ValueError):
+    """A learner state of another action form than the learner's."""
+
+
 def check_action_form(st: dict, form: str) -> None:
     """Refuse a learner state saved with another actor parametrisation than `form`."""
     if state_form(st) != form:
-        from skycell.agent.checkpoint import CheckpointError
-
-        raise CheckpointError(
+        raise ActionFormError(
             f"MADDPG state with action_form {state_form(st)!r}; this learner flies {form!r} "
             "(agent.maddpg.action_form, agent/maddpg.py): set it to the state's form, or retrain"
         )

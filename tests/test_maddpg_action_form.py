@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from skycell.agent.checkpoint import CheckpointError
 from skycell.agent.maddpg import (
     ACTION_FORM,
     MADDPG,
+    ActionFormError,
     encode_action,
     encode_u,
     u_to_heading_distance,
@@ -56,7 +56,7 @@ def test_a_polar_form_checkpoint_is_refused_by_name():
     MADDPG(19, 4, 0, cfg, seed=2).load_learner_state(st)  # its own form loads
     for state in ({k: v for k, v in st.items() if k != "action_form"}, a.flight_state()):
         state.pop("action_form", None)  # a state saved before the choice: the polar form
-        with pytest.raises(CheckpointError, match="action_form 'polar'.*flies 'cartesian'"):
+        with pytest.raises(ActionFormError, match="action_form 'polar'.*flies 'cartesian'"):
             MADDPG(19, 4, 0, cfg, seed=2).load_learner_state(state)
         polar = dataclasses.replace(cfg, action_form="polar")
         MADDPG(19, 4, 0, polar, seed=2).load_learner_state(state)  # in its own form it loads
