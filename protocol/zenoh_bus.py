@@ -16,7 +16,9 @@ accounting against the kernel's counters). Client mode against a router-mode hub
 topology.
 
 A secure swarm (the default of `skycell up`) adds mutual TLS and access control to the same
-configuration (protocol/security.py); nothing else here changes.
+configuration (protocol/security.py), and a patient `open_timeout` (`TLS_OPEN_TIMEOUT_MS`: a
+link's attempt keeps its place in a TLS listener's queue under an outsider's connection churn);
+nothing else here changes.
 
 Publishers are declared once per key with ``express=True`` (no batching: one put, one frame, as
 the wire-byte model assumes) and the default encoding (a custom encoding string would cost its
@@ -53,6 +55,17 @@ _WAKE = object()
 # differ from the in-process one.
 DROP_WAIT_US = 100_000
 
+# How long one attempt to open a link may take before Zenoh gives it up and tries again
+# (`transport/unicast/open_timeout`, Zenoh's default 10 s), on secure sessions. Zenoh's TLS
+# listener pauses its whole accept loop for 100 ms after every failed handshake (zenoh
+# 1.10.2, io/zenoh-links/zenoh-link-tls/src/unicast.rs `accept_task`; a compile-time
+# constant, eclipse-zenoh/zenoh#2685), so an outsider's plain connect-and-close at more than
+# ten a second queues every member's handshake behind its own. An attempt given up at 10 s
+# starts again at the back of that queue; one that waits keeps its place. Measured on
+# loopback, 20 connects a second for 20 s: a member's link 37 s with 10 s, 16-17 s with 60 s
+# (docs/ZENOH.md, "Security"; docs/BENCHMARKS.md, "Connection churn").
+TLS_OPEN_TIMEOUT_MS = 60_000
+
 
 def zenoh_config(
     mode: str = "peer",
@@ -68,8 +81,8 @@ def zenoh_config(
     transport lease from the swarm's `lease_s` (Zenoh's keep-alive is a quarter of it).
 
     `security` (protocol/security.session_security) adds mutual TLS
-    (`transport/link/tls`) and the access control rules (`access_control`); the endpoints
-    are then tls/ ones."""
+    (`transport/link/tls`), the access control rules (`access_control`) and a patient
+    `open_timeout` (`TLS_OPEN_TIMEOUT_MS`); the endpoints are then tls/ ones."""
     if mode not in ("peer", "client", "router"):
         raise ValueError(f"zenoh mode must be peer, client or router, got {mode!r}")
     cfg = zenoh.Config()
@@ -88,6 +101,7 @@ def zenoh_config(
     )
     if security is not None:
         cfg.insert_json5("transport/link/tls", json.dumps(security["tls"]))
+        cfg.insert_json5("transport/unicast/open_timeout", str(TLS_OPEN_TIMEOUT_MS))
         cfg.insert_json5("access_control", json.dumps(security["access_control"]))
     return cfg
 
