@@ -12,14 +12,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from skycell.protocol.config import ConfigError
 from skycell.tools import experiment_spec as spec
 from skycell.tools import experiment_stats as st
-from skycell.tools.experiment import run_experiment
+from skycell.tools.cli import main
+from skycell.tools.experiment import COMMITTED, export_cells, run_experiment
 from skycell.tools.experiment_claims import chain, claims, point_rows, rankings, report_markdown
 from skycell.tools.experiment_report import EE, METRICS, aggregate, groups
 
 VERDICTS = (st.CONSISTENT, st.CONTRADICTS, st.NOT_SETTLED)
-COMMITTED = ("cell.json", "eval.json", "greedy.csv", "curves.csv")  # besides experiment.json
 
 
 def _cells(point, method, per_seed, runs=None, uavs=8):
@@ -225,13 +226,19 @@ def test_the_study_smoke_runs_end_to_end_and_rebuilds_from_the_committed_files(t
     assert "## Compute" in report and "## The reward sets compared" in report
     # a copy holding only what a campaign commits (no checkpoints, no figures, no tables)
     copy = tmp_path / "committed"
-    copy.mkdir()
-    shutil.copy(out / "experiment.json", copy / "experiment.json")
-    for path in (out / "cells").rglob("*"):
-        if path.name in COMMITTED:
-            (copy / path.relative_to(out)).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy(path, copy / path.relative_to(out))
-    assert not list(copy.rglob("*.pt")) and not (copy / "report.md").exists()
+    assert main(["experiment", "study", "--schedule", "smoke", "--out", str(out),
+                 "--report-only", "--export", str(copy), "--quiet"]) == 0  # fmt: skip
+    kept = {p.name for p in copy.rglob("*") if p.is_file()}
+    assert kept == {*COMMITTED, "experiment.json", "cells.csv", "summary.csv", "report.md"}
+    assert len(list(copy.glob("cells/*/*/seed-*/eval.json"))) == 18
+    for name in ("cells.csv", "summary.csv", "report.md"):
+        (copy / name).unlink()  # rebuilt below from the cells alone
+    # a folder of another experiment is not exported into
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "experiment.json").write_text('{"experiment": "uav-count", "schedule": "smoke"}')
+    with pytest.raises(ConfigError, match="--export.*holds experiment 'uav-count'"):
+        export_cells(out, other)
     for _ in range(2):  # and again: the bootstrap is seeded, the rebuild is the same
         again = run_experiment("study", "smoke", out=copy, progress=False, report_only=True)
         assert again["computed"] == 0 and again["missing"] == 0

@@ -27,6 +27,7 @@ import datetime as dt
 import json
 import multiprocessing
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -39,6 +40,11 @@ from skycell.tools import experiment_spec as spec
 from skycell.tools.experiment_claims import report_markdown
 
 MANIFEST = "experiment.json"
+# what a campaign folder commits per finished cell (results/README.md): enough to resume
+# (a cell with eval.json is never recomputed) and to rebuild every table and figure; never
+# its checkpoint, replay buffers or plots
+COMMITTED = ("cell.json", "eval.json", "greedy.csv", "curves.csv")
+TABLES = ("cells.csv", "summary.csv", "report.md")
 GREEDY_FIELDS = (
     "episode",
     "runs",
@@ -418,7 +424,47 @@ def register(sub) -> None:
         action="store_true",
         help="compute nothing: rebuild tables, figures and report from the finished cells",
     )
+    p.add_argument(
+        "--export",
+        default=None,
+        metavar="DIR",
+        help="then copy what a campaign commits (finished cells without checkpoints, the "
+        "tables) to DIR, e.g. results/NAME-SCHEDULE (results/README.md)",
+    )
     p.set_defaults(func=_cmd)
+
+
+def export_cells(out: Path, dest: Path) -> int:
+    """Copy what a campaign commits (the manifest, each finished cell's COMMITTED files, the
+    tables) from `out` to `dest`; returns the cells copied. `dest` must be new or hold the
+    same experiment and schedule; nothing else in it is touched."""
+    out, dest = Path(out), Path(dest)
+    held = json.loads((out / MANIFEST).read_text())
+    if (dest / MANIFEST).is_file():
+        mine = json.loads((dest / MANIFEST).read_text())
+        key = ("experiment", "schedule", "schema")
+        if [mine.get(k) for k in key] != [held.get(k) for k in key]:
+            raise ConfigError(
+                "--export",
+                str(dest),
+                f"holds experiment {mine.get('experiment')!r} at schedule "
+                f"{mine.get('schedule')!r} (schema {mine.get('schema', 1)}), not "
+                f"{held.get('experiment')!r} at {held.get('schedule')!r}: give its own folder",
+            )
+    dest.mkdir(parents=True, exist_ok=True)
+    n = 0
+    for done in sorted((out / "cells").glob("*/*/seed-*/eval.json")):
+        cell = done.parent
+        target = dest / cell.relative_to(out)
+        target.mkdir(parents=True, exist_ok=True)
+        for name in COMMITTED:
+            if (cell / name).is_file():
+                shutil.copy2(cell / name, target / name)
+        n += 1
+    for name in (MANIFEST, *TABLES):
+        if (out / name).is_file():
+            shutil.copy2(out / name, dest / name)
+    return n
 
 
 def _cmd(args) -> int:
@@ -434,6 +480,9 @@ def _cmd(args) -> int:
         report_only=args.report_only,
     )
     missing = f", {res['missing']} not yet computed" if res.get("missing") else ""
+    if args.export:
+        n = export_cells(Path(res["out"]), Path(args.export))
+        print(f"experiment: {n} finished cells and the tables exported to {args.export}")
     print(
         f"experiment: {res['cells']} cells ({res['computed']} computed now{missing}); "
         f"{res['cells_csv']}, {res['summary_csv']}, {res['report']} and the figures in {res['out']}"
