@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 ARGS   ?=
 
-.PHONY: install run test bench lint format clean viewer-deps
+.PHONY: install run test bench lint format clean viewer-deps compose-test
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -23,6 +23,12 @@ run: $(STAMP)
 
 test: $(STAMP) viewer-deps
 	$(PY) -m pytest -n 2 -q $(ARGS)
+
+# The end-to-end compose test (tests/test_compose_e2e.py): builds the image with no registry
+# (a Debian base from .ci/docker-base.sh, wheels from the host), runs `compose up` of the hub
+# and 8 agents and its faults; needs a Docker engine (.ci/docker-engine.sh starts one).
+compose-test: $(STAMP)
+	SKYCELL_COMPOSE_TEST=1 $(PY) -m pytest -n 0 -q -rs tests/test_compose_e2e.py $(ARGS)
 
 bench: $(STAMP)
 	$(PY) -m skycell.tools.bench $(ARGS)

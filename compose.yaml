@@ -7,8 +7,9 @@
 #
 # An agent's id is the one its certificate names (agent-J), so every agent is a service of its
 # own with its own secrets (replicas of one service would share one key). For N agents: make
-# credentials with --agents N, set SKYCELL_AGENTS=N, and give agent-8 ... agent-(N-1) three
-# lines each, like agent-7's. The key files must be readable by uid 1000 (the image's user).
+# credentials with --agents N, set SKYCELL_AGENTS=N, and give agent-8 ... agent-(N-1) four
+# lines each, like agent-7's. SKYCELL_AGENT_ID is the id the service is for: an agent whose
+# certificate names another refuses to start. The key files must be readable by uid 1000 (the image's user).
 #
 # The agents fly the trained agents the image carries (checkpoints/paper-gmm/<reward>/<method>,
 # each agent picks its own once the hub's Welcome shows the run fits them: SKYCELL_METHOD=cmad,
@@ -17,18 +18,21 @@
 # untrained networks, and the agents' logs say which. SKYCELL_METHOD=hover, spread or random
 # fly the reference policies.
 #
-# Summaries and MCAP logs land in the `runs` volume (/data in the hub). `docker compose down`
-# sends SIGTERM: the hub closes its MCAP file and tells the agents to leave; agents send the
-# hub their ledgers and leave.
-name: skycell
+# Summaries and MCAP logs land in the `runs` volume (/data in the hub; no other container has
+# a volume). `docker compose down` sends SIGTERM: the hub closes its MCAP file and tells the
+# agents to leave; agents send the hub their ledgers and leave.
+#
+# No top-level `name:` (Compose 1.x refuses it): the project is the folder's name, or
+# `-p NAME` / COMPOSE_PROJECT_NAME. The file works with `docker compose` (v2) and
+# `docker-compose` 1.29. SKYCELL_IMAGE names the image (default skycell:latest);
+# SKYCELL_BASE_IMAGE and SKYCELL_WHEELS are the Dockerfile's BASE_IMAGE and WHEELS for
+# `--build` (README, Containers: "Air-gapped build").
 
 x-image: &image
-  image: skycell:latest
+  image: "${SKYCELL_IMAGE:-skycell:latest}"
   init: true
   stop_signal: SIGTERM
   stop_grace_period: 10s
-  environment:
-    PYTHONUNBUFFERED: "1"
 
 x-agent: &agent
   <<: *image
@@ -45,7 +49,7 @@ x-agent: &agent
     - --reward
     - "${SKYCELL_REWARD:-ee}"
     - --join-timeout
-    - "120"
+    - "${SKYCELL_JOIN_TIMEOUT:-30}"
     - --ca
     - /run/secrets/ca.pem
     - --cert
@@ -64,6 +68,7 @@ x-agent: &agent
     retries: 60
     start_period: 5s
   # a crashed agent comes back with the same certificate and gets its id back from the hub
+  # (`docker kill` is a manual stop, which no restart policy restarts)
   restart: "on-failure:3"
 
 services:
@@ -72,6 +77,9 @@ services:
     build:
       context: .
       dockerfile: Dockerfile
+      args:
+        BASE_IMAGE: "${SKYCELL_BASE_IMAGE:-python:3.11-slim}"
+        WHEELS: "${SKYCELL_WHEELS:-}"
     command:
       - hub
       - --mode
@@ -96,6 +104,10 @@ services:
       - "${SKYCELL_EPISODES:-1}"
       - --summary-json
       - /data/summary.json
+      # how long the hub waits for every agent to be ready: 8 containers loading torch at
+      # once on a small machine take a while
+      - --set
+      - "swarm.join_timeout_s=${SKYCELL_HUB_WAIT_S:-300}"
       - --log
       - /data/run.mcap
       - --verbose
@@ -115,34 +127,42 @@ services:
 
   agent-0:
     <<: *agent
+    environment: {SKYCELL_AGENT_ID: "0"}
     secrets: [{source: ca, target: ca.pem}, {source: agent-0-cert, target: agent.pem},
               {source: agent-0-key, target: agent.key}]
   agent-1:
     <<: *agent
+    environment: {SKYCELL_AGENT_ID: "1"}
     secrets: [{source: ca, target: ca.pem}, {source: agent-1-cert, target: agent.pem},
               {source: agent-1-key, target: agent.key}]
   agent-2:
     <<: *agent
+    environment: {SKYCELL_AGENT_ID: "2"}
     secrets: [{source: ca, target: ca.pem}, {source: agent-2-cert, target: agent.pem},
               {source: agent-2-key, target: agent.key}]
   agent-3:
     <<: *agent
+    environment: {SKYCELL_AGENT_ID: "3"}
     secrets: [{source: ca, target: ca.pem}, {source: agent-3-cert, target: agent.pem},
               {source: agent-3-key, target: agent.key}]
   agent-4:
     <<: *agent
+    environment: {SKYCELL_AGENT_ID: "4"}
     secrets: [{source: ca, target: ca.pem}, {source: agent-4-cert, target: agent.pem},
               {source: agent-4-key, target: agent.key}]
   agent-5:
     <<: *agent
+    environment: {SKYCELL_AGENT_ID: "5"}
     secrets: [{source: ca, target: ca.pem}, {source: agent-5-cert, target: agent.pem},
               {source: agent-5-key, target: agent.key}]
   agent-6:
     <<: *agent
+    environment: {SKYCELL_AGENT_ID: "6"}
     secrets: [{source: ca, target: ca.pem}, {source: agent-6-cert, target: agent.pem},
               {source: agent-6-key, target: agent.key}]
   agent-7:
     <<: *agent
+    environment: {SKYCELL_AGENT_ID: "7"}
     secrets: [{source: ca, target: ca.pem}, {source: agent-7-cert, target: agent.pem},
               {source: agent-7-key, target: agent.key}]
 

@@ -13,8 +13,13 @@ explains itself and a mismatched one is refused with the reason.
 Integrity: `manifest.json` beside the files holds each file's SHA-256, written at save and
 checked at load before a file is unpickled, so a flipped bit or an edited file is refused with
 the file's name instead of loading as other weights; every floating-point value of a learner's
-state must be finite (a NaN weight is refused naming the tensor). A checkpoint written before
-manifests existed loads with a warning that it cannot be checked (docs/ZENOH.md, "Limits").
+state must be finite (a NaN weight is refused naming the tensor). A folder without a manifest
+(written before manifests existed, or with it deleted) is refused unless the user passes
+`--allow-unverified` (`UNVERIFIED_FLAG`; the command line carries it to the processes it starts
+in `UNVERIFIED_ENV`): then it loads with a warning that it cannot be checked. The same manifest
+format covers a training folder's own files (`skycell train --out`: progress.json, curves.csv,
+replay/*.npz; tools/train.py), so every file read back is checked before it is read. Every
+refusal is one line naming the file.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import hashlib
 import json
 import logging
 import math
+import os
 import re
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -43,6 +49,8 @@ VERSION = 1
 _NAME = re.compile(r"^agent-(\d+)\.pt$")
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "skycell-checkpoint-manifest"
+UNVERIFIED_FLAG = "--allow-unverified"
+UNVERIFIED_ENV = "SKYCELL_ALLOW_UNVERIFIED"  # "1": the flag was given (tools/cli.py sets it)
 
 log = logging.getLogger("skycell.agent.checkpoint")
 
@@ -99,7 +107,7 @@ def save_checkpoint(
     shipped agents are kept; such a checkpoint cannot be trained on."""
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
-    sums = _manifest(d) or {}
+    sums = read_manifest(d) or {}
     paths = []
     for p in policies:
         path = agent_file(d, p.agent_id)
@@ -114,6 +122,61 @@ def save_checkpoint(
     return paths
 
 
+def allow_unverified() -> bool:
+    """Whether the user passed --allow-unverified (to this process or the one that started
+    it)."""
+    return os.environ.get(UNVERIFIED_ENV) == "1"
+
+
+def write_manifest(directory: str | Path, names: Sequence[str]) -> Path:
+    """`directory`'s manifest.json with the SHA-256 of each of `names` (paths relative to
+    it, forward slashes), written under a temporary name and renamed."""
+    d = Path(directory)
+    sums = {n: _sha256(d / n) for n in names}
+    tmp = d / (MANIFEST + ".tmp")
+    tmp.write_text(json.dumps({"format": MANIFEST_FORMAT, "sha256": sums}, indent=1) + "\n")
+    tmp.replace(d / MANIFEST)
+    return d / MANIFEST
+
+
+def unverified(d: Path, what: str, allow: bool | None = None) -> None:
+    """A folder `d` without a manifest: refused, naming the flag that loads it anyway; with
+    the flag, a warning."""
+    if allow is None:
+        allow = allow_unverified()
+    if not allow:
+        raise CheckpointError(
+            f"{d}: no {MANIFEST}, so {what} cannot be checked for damage or changes: refused "
+            f"(give {UNVERIFIED_FLAG} to load it anyway; saving it again adds one)"
+        )
+    log.warning(
+        "%s: no %s (%s given): its files are not checked for damage; save it again to add one",
+        d,
+        MANIFEST,
+        UNVERIFIED_FLAG,
+    )
+
+
+def verify_folder(d: Path, names: Sequence[str], sums: dict[str, str]) -> None:
+    """Every one of `names` (relative to `d`) as the manifest `sums` says, and nothing the
+    manifest lists missing: one CheckpointError naming the first file that is not."""
+    for n in names:
+        _verify(d / n, sums, n)
+    gone = sorted(n for n in sums if not (d / n).is_file())
+    if gone:
+        raise CheckpointError(f"{d / gone[0]}: listed in {MANIFEST} but missing")
+
+
+def one_line(exc: BaseException, limit: int = 160) -> str:
+    """An exception's type and first line, at most `limit` characters (torch's and numpy's
+    own messages run over several lines)."""
+    text = str(exc).strip().splitlines()
+    first = text[0] if text else ""
+    if len(first) > limit:
+        first = first[: limit - 3] + "..."
+    return f"{type(exc).__name__}: {first}" if first else type(exc).__name__
+
+
 def _sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -122,7 +185,7 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _manifest(d: Path) -> dict[str, str] | None:
+def read_manifest(d: Path) -> dict[str, str] | None:
     """File name -> SHA-256 from `d`'s manifest; None where there is none (an older save)."""
     path = d / MANIFEST
     if not path.is_file():
@@ -132,22 +195,28 @@ def _manifest(d: Path) -> dict[str, str] | None:
         sums = m["sha256"]
         ok = m.get("format") == MANIFEST_FORMAT and isinstance(sums, dict)
     except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
-        raise CheckpointError(f"{path}: not a readable checkpoint manifest ({exc})") from None
+        raise CheckpointError(
+            f"{path}: not a readable checkpoint manifest ({one_line(exc)})"
+        ) from None
     if not ok or not all(isinstance(v, str) for v in sums.values()):
         raise CheckpointError(f"{path}: not a skycell checkpoint manifest")
     return sums
 
 
-def _verify(path: Path, sums: dict[str, str] | None) -> None:
-    """Refuses a file whose SHA-256 is not the manifest's (or that the manifest lacks)."""
+def _verify(path: Path, sums: dict[str, str] | None, name: str | None = None) -> None:
+    """Refuses a file whose SHA-256 is not the manifest's (or that the manifest lacks);
+    `name`: its key there (default: the file's name)."""
     if sums is None:
         return
-    want = sums.get(path.name)
+    want = sums.get(name or path.name)
     if want is None:
         raise CheckpointError(
             f"{path}: not in {MANIFEST} (saved apart from the others, or added by hand)"
         )
-    have = _sha256(path)
+    try:
+        have = _sha256(path)
+    except OSError as exc:
+        raise CheckpointError(f"{path}: cannot read it ({exc.strerror})") from None
     if have != want:
         raise CheckpointError(
             f"{path}: checksum mismatch: SHA-256 {have[:16]}..., {MANIFEST} says "
@@ -303,13 +372,22 @@ def _read(path: Path, sums: dict[str, str] | None = None) -> dict[str, Any]:
     try:
         st = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any failure to read is the same to the user
-        raise CheckpointError(f"{path}: not a readable checkpoint ({exc})") from exc
+        raise CheckpointError(f"{path}: not a readable checkpoint ({one_line(exc)})") from None
     if not isinstance(st, dict) or st.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a skycell agent checkpoint")
     if st.get("version") != VERSION:
-        raise CheckpointError(f"{path}: checkpoint version {st.get('version')}, need {VERSION}")
+        raise CheckpointError(f"{path}: checkpoint version {st.get('version')!r}, need {VERSION}")
+    for key, tp in _FIELDS.items():
+        if not isinstance(st.get(key), tp) or isinstance(st.get(key), bool):
+            raise CheckpointError(
+                f"{path}: field {key!r} is {st.get(key)!r:.60}, not a {tp.__name__}"
+            )
     _check_finite(path, st)
     return st
+
+
+_FIELDS = {"method": str, "agent_id": int, "n_agents": int, "state_size": int, "seed": int,
+           "learner": dict, "scenario": dict}  # fmt: skip
 
 
 def load_checkpoint(
@@ -320,12 +398,14 @@ def load_checkpoint(
     agents: Sequence[int] | None = None,
     world_model: dict | None = None,
     allow_model_mismatch: bool = False,
+    allow_unverified: bool | None = None,
 ) -> Checkpoint:
     """Read the files in `directory` (all of them, or only `agents`: an agent process reads
     its own) and refuse, naming what differs, a method, fleet size, state size or world model
     (unless `allow_model_mismatch`) other than expected, or a set of files that disagree
     among themselves. A directory that holds a `checkpoint/` folder (what `skycell train
-    --out` writes) stands for that folder."""
+    --out` writes) stands for that folder. One without a manifest is refused unless
+    `allow_unverified` (None: whether --allow-unverified was given)."""
     d = Path(directory)
     if not d.is_dir():
         raise CheckpointError(f"{d}: no such checkpoint directory")
@@ -340,14 +420,9 @@ def load_checkpoint(
             raise CheckpointError(f"{d}: missing {', '.join(missing)}")
     if not files:
         raise CheckpointError(f"{d}: holds no agent-NNN.pt files")
-    sums = _manifest(d)
+    sums = read_manifest(d)
     if sums is None:
-        log.warning(
-            "%s: no %s (saved before checksums existed): its files cannot be checked for "
-            "damage; save it again to add one",
-            d,
-            MANIFEST,
-        )
+        unverified(d, "its agent-NNN.pt files", allow_unverified)
     states = {}
     for f in files:
         st = _read(f, sums)

@@ -98,7 +98,8 @@ class AgentProcess:
             self.hub_gone_at = None
         elif self.hub_gone_at is None:
             self.hub_gone_at = time.monotonic()
-            log.warning("hub token gone")
+            # after End the hub leaving is the normal end of the run, not news
+            (log.debug if self.ended else log.warning)("hub token gone")
 
     def on_peer_live(self, key: str, alive: bool) -> None:
         j = self.keys.agent_of(key, "l")
@@ -425,13 +426,19 @@ def run_agent(args: argparse.Namespace) -> int:
         secure_id = creds.agent_id
         if secure_id is None:
             raise CredentialError("--cert", str(creds.cert), "the hub's; an agent needs agent-J's")
+        if args.want_id >= 0 and args.want_id != secure_id:  # compose's SKYCELL_AGENT_ID
+            raise CredentialError(
+                "--cert", str(creds.cert), f"agent-{secure_id}'s; this is agent {args.want_id}"
+            )
         sec = session_security(creds, K.Keys(args.prefix), creds.agents, args.mode == "client")
     cfg = zenoh_config(
         args.mode,
         listen=listen,
         connect=connect,
         lease_s=args.lease_s,
-        connect_timeout_ms=-1 if args.mode == "client" else None,
+        # a client gives up on the router after --join-timeout (-1, for ever, would hang a
+        # container whose hub is unreachable)
+        connect_timeout_ms=int(args.join_timeout * 1000) if args.mode == "client" else None,
         security=sec,
     )
     try:

@@ -16,6 +16,9 @@ from skycell.protocol.config import check
 # the level-flight-plus-climb energy, GMM's persistent edge heading and e_ref = largest step energy
 # (docs/MODEL.md, "Why model version 2"). A checkpoint records it (WorldConfig.model_fingerprint).
 WORLD_MODEL_VERSION = 2
+# Steps per episode at most (the paper's are 1500): `--steps 10**12` was accepted, and every
+# per-step figure of a run (the ledger's counters, the recording) grows with it.
+MAX_STEPS = 1_000_000
 
 Placement = Literal["uniform", "clusters", "blocks", "csv"]
 Mobility = Literal["static", "rw", "rwp", "gmm"]
@@ -316,7 +319,7 @@ class WorldConfig:
         for part in (self.area, self.uavs, self.channel, self.energy, self.mobility, self.comms):
             part.validate()
         check(self.dt > 0, "dt", self.dt, "must be > 0 (seconds)")
-        check(self.steps >= 1, "steps", self.steps, "must be >= 1")
+        check(1 <= self.steps <= MAX_STEPS, "steps", self.steps, f"must be 1..{MAX_STEPS}")
         check(self.n_users >= 1, "users", self.n_users, "needs at least one user in all groups")
         check(
             self.uavs.initial_altitude >= self.area.h_min

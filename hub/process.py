@@ -36,6 +36,7 @@ import numpy as np
 
 from skycell.hub.bounds import bounds_of
 from skycell.hub.config import WorldConfig
+from skycell.hub.rebinds import EventBudget, RebindLimit
 from skycell.hub.run_summary import run_summary
 from skycell.protocol import keys as K
 from skycell.protocol.bounds import WELCOME_KEY as BOUNDS_KEY
@@ -148,6 +149,8 @@ class HubProcess:
         self.events: list[dict] = []
         self.joins = 0
         self.refused_joins = 0
+        self.rebinds = RebindLimit()  # binds of one id to new sessions, rate-limited
+        self.event_budget = EventBudget()  # join / report_lost events kept per id
         self.impostors = 0
         self.stop_reason: str | None = None
         self.bounds = bounds_of(world, scenario["episodes"])
@@ -268,6 +271,12 @@ class HubProcess:
             self.refused_joins += 1
             log.warning("join from %s refused: no free id (all %d taken)", sender, self.n)
             return
+        if not self.rebinds.allow(j):  # one certificate's holder binding j again and again
+            self.refused_joins += 1
+            detail = f"agent {j} bound to new sessions too often (hub/rebinds.py)"
+            err = ProtocolError("Join", "session", detail, reason="rebind_rate", value=sender)
+            self.rejects.reject(err, source=key)
+            return
         previous = self.bound.get(j)
         if previous is not None:
             self._welcomed.pop(previous, None)
@@ -284,7 +293,8 @@ class HubProcess:
         )
         self._welcomed[msg.session] = w
         self.fence.joined(msg.session, j)
-        self._event("join", agent=j, session=msg.session, rejoin=previous is not None)
+        if self.event_budget.take("join", j):
+            self._event("join", agent=j, session=msg.session, rejoin=previous is not None)
         self.bus.publish(self._welcome_key(w), encode(w))
 
     def _welcome_key(self, w: Welcome) -> str:
@@ -501,8 +511,9 @@ class HubProcess:
         self.collected = True
         for ev in self.tally.missing(self.sessions):
             ev.pop("kind")
-            self.reports_lost.append(ev)
-            self._event("report_lost", **ev)
+            if self.event_budget.take("report_lost", ev["agent"]):
+                self.reports_lost.append(ev)
+                self._event("report_lost", **ev)
 
     def summary(self) -> dict[str, Any]:
         """The run's summary: the in-process swarm's keys and the Zenoh hub's own
@@ -523,13 +534,15 @@ def run_hub(
     summarise: Summarise,
     open_recorder: Callable[[], Any] | None = None,
     write_summary: Callable[[dict[str, Any]], None] | None = None,
+    format_summary: Callable[[dict[str, Any]], str] | None = None,
 ) -> int:
     """The hub process until the run ends; never returns (`fast_exit`).
 
     `args` carries the `skycell hub` flags (tools/processes.py): Zenoh's mode, listen and
     connect, the test hooks (trajectory, barrier, ready_file, pace), progress, quiet, verbose
     and exit_with_parent. `open_recorder()` opens the MCAP recording (None: no recording),
-    `write_summary(out)` writes --summary-json before the recording is closed with it."""
+    `write_summary(out)` writes --summary-json before the recording is closed with it;
+    `format_summary(out)`, the table `skycell up` prints, ends the log of a run that ended."""
     set_title("skycell hub")
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING,
@@ -548,8 +561,10 @@ def run_hub(
         router = args.mode == "router"
         sec = session_security(creds, K.Keys(swarm.key_prefix), world.uavs.count, router)
     cfg = zenoh_config(
-        args.mode, listen=listen, connect=connect, lease_s=swarm.lease_s, security=sec
-    )
+        args.mode, listen=listen, connect=connect, lease_s=swarm.lease_s, security=sec,
+        # what Zenoh reassembles at most: the largest report of this run (docs/ZENOH.md, Limits)
+        max_message_bytes=report_max_bytes(world.uavs.count, scenario["episodes"], world.steps),
+    )  # fmt: skip
     try:
         bus = ZenohBus.open(cfg)
     except Exception as exc:  # noqa: BLE001 - zenoh.ZError: a port in use, a bad endpoint
@@ -613,6 +628,8 @@ def run_hub(
                     }
                 )
             )
+            if format_summary is not None:
+                print(format_summary(out), flush=True)
     except Stop as exc:
         log.warning("hub stopping: %s", exc)
         rc = {"SIGTERM": 143, "SIGINT": 130, FORGED_END: FORGED_END_STATUS}.get(str(exc), 1)

@@ -56,6 +56,8 @@ def run_summary(hub: Any) -> dict[str, Any]:
         ),
         joins=hub.joins,
         refused_joins=hub.refused_joins,
+        refused_rebinds=dict(hub.rebinds.refused),  # id -> Joins refused: bound too often
+        suppressed_events=hub.event_budget.suppressed,  # kind -> id -> events not kept
         agent_reports=len(hub.reports),
         reports_lost=hub.reports_lost,
         reports_flagged=hub.reports_flagged,

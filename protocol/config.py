@@ -142,6 +142,44 @@ def to_mapping(obj: Any) -> Any:
     return obj
 
 
+# How deep arrays and tables may nest in a scenario or experiment file or a --set value: the
+# deepest a scenario has is 4 (world.users[i].field); Python's TOML reader recurses once per
+# level and a 100,000-deep array ended in a RecursionError 3,000 lines long.
+MAX_TOML_DEPTH = 32
+
+
+def _depth(value: Any) -> int:
+    """How deep lists and tables nest in `value` (a scalar: 0), without recursing."""
+    deepest, todo = 0, [(value, 0)]
+    while todo:
+        v, d = todo.pop()
+        if isinstance(v, dict):
+            v = list(v.values())
+        elif not isinstance(v, list):
+            continue
+        deepest = max(deepest, d + 1)
+        todo.extend((x, d + 1) for x in v)
+    return deepest
+
+
+def loads_toml(text: str, field: str, source: str | None = None) -> dict[str, Any]:
+    """`tomllib.loads(text)`, refusing arrays or tables nested more than `MAX_TOML_DEPTH`
+    deep with one line (ConfigError naming `field` and `source`); a syntax error is left to
+    the caller (tomllib.TOMLDecodeError)."""
+    import tomllib
+
+    too_deep = (
+        f"arrays or tables nest more than {MAX_TOML_DEPTH} deep (allowed: 0..{MAX_TOML_DEPTH})"
+    )
+    try:
+        data = tomllib.loads(text)
+    except RecursionError:
+        raise ConfigError(field, source, too_deep) from None
+    if _depth(data) - 1 > MAX_TOML_DEPTH:  # the document's own table is not a level
+        raise ConfigError(field, source, too_deep)
+    return data
+
+
 def parse_override(text: str) -> tuple[list[str], Any]:
     """`uavs.count=12` -> (['uavs', 'count'], 12). The value is read as a TOML value when it
     parses as one (numbers, booleans, strings in quotes, lists), else taken as a bare string."""
@@ -154,7 +192,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     if not path:
         raise ConfigError("--set", text, "must look like section.field=value")
     try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        value = loads_toml(f"v = {raw.strip()}", "--set", key.strip())["v"]
     except tomllib.TOMLDecodeError:
         value = raw.strip()
     return path, value

@@ -2,9 +2,13 @@
 
 A swarm's credentials are a certificate authority of its own and one key + certificate per
 member, the hub's with common name ``hub``, agent j's with ``agent-j`` (tools/credentials.py
-makes them). Every Zenoh session of the swarm listens and connects on ``tls/`` endpoints only,
-with mutual authentication (`enable_mtls`): a process without a certificate signed by the
-swarm's CA cannot open a link at all, so it can neither publish nor subscribe.
+makes them), or ``agent-j.gG`` once `skycell credentials revoke` has issued the G-th
+generation of j's identity: the hub's certificate then records the generations in force and
+the hub's access control names only those (Zenoh 1.10.2 checks no revocation list). Each
+certificate is checked for its validity dates when it is loaded. Every Zenoh session of
+the swarm listens and connects on ``tls/`` endpoints only, with mutual authentication
+(`enable_mtls`): a process without a certificate signed by the swarm's CA cannot open a link
+at all, so it can neither publish nor subscribe.
 
 Authenticated is not yet authorised: each session also runs Zenoh's access control with
 ``default_permission: deny`` and rules that bind every key expression to the certificate's
@@ -37,7 +41,7 @@ payload + key + 8 where the three-chunk one costs + 7).
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -48,7 +52,12 @@ HUB_NAME = "hub"
 TLS_RECORD_BYTES = 22  # TLS 1.3 record header 5 + inner content type 1 + AEAD tag 16
 KEY_FRAMING_BYTES = 1  # Zenoh's framing of a put on {p}/t/k/j is one byte more than on {p}/t/k
 SWARM_SIZE_RE = re.compile(r"agents=(\d+)")
-_AGENT_RE = re.compile(r"agent-(0|[1-9][0-9]*)")
+# a member's common name: agent-J, or agent-J.gG for the G-th generation of its identity
+# (G >= 2: `skycell credentials revoke` issued it, and the hub's access control names only it)
+_AGENT_RE = re.compile(r"agent-(0|[1-9][0-9]*)(?:\.g([2-9]|[1-9][0-9]+))?")
+# the hub certificate's record of the generations in force (agent id:generation, those >= 2),
+# written by `skycell credentials revoke` into an organizational unit of its subject
+GENERATIONS_RE = re.compile(r"^generations=((?:\d+:\d+)(?:;\d+:\d+)*)?$")
 
 READS = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "reply"]
 ALL_MESSAGES = [
@@ -69,14 +78,57 @@ class CredentialError(ConfigError):
     what is wrong): the command line prints it as one line, exit status 2."""
 
 
-def agent_name(j: int) -> str:
-    return f"agent-{j}"
+def agent_name(j: int, generation: int = 1) -> str:
+    """Agent j's common name in its `generation` (1: ``agent-j``; G >= 2: ``agent-j.gG``)."""
+    return f"agent-{j}" if generation == 1 else f"agent-{j}.g{generation}"
 
 
 def agent_id_of(name: str) -> int | None:
-    """j for a common name ``agent-j``, else None."""
+    """j for a common name ``agent-j`` or ``agent-j.gG``, else None."""
     m = _AGENT_RE.fullmatch(name)
     return int(m.group(1)) if m else None
+
+
+def generation_of(name: str) -> int:
+    """G of ``agent-j.gG`` (1 for ``agent-j`` and anything else)."""
+    m = _AGENT_RE.fullmatch(name)
+    return int(m.group(2)) if m and m.group(2) else 1
+
+
+def format_generations(generations: dict[int, int]) -> str:
+    """The hub certificate's organizational unit for `generations` (id -> G, those >= 2)."""
+    items = sorted((j, g) for j, g in generations.items() if g >= 2)
+    return "generations=" + ";".join(f"{j}:{g}" for j, g in items)
+
+
+def _generations(cert: Any) -> dict[int, int]:
+    from cryptography.x509.oid import NameOID
+
+    out: dict[int, int] = {}
+    for attr in cert.subject.get_attributes_for_oid(NameOID.ORGANIZATIONAL_UNIT_NAME):
+        m = GENERATIONS_RE.match(str(attr.value))
+        if m and m.group(1):
+            for item in m.group(1).split(";"):
+                j, g = item.split(":")
+                out[int(j)] = int(g)
+    return out
+
+
+def _check_dates(cert: Any, flag: str, path: Path, now: Any) -> None:
+    """A certificate outside its validity period, in one line naming the file and dates."""
+    start, end = cert.not_valid_before_utc, cert.not_valid_after_utc
+    period = f"valid from {start:%Y-%m-%d %H:%M} to {end:%Y-%m-%d %H:%M} UTC"
+    if now < start:
+        raise CredentialError(
+            flag, str(path), f"not yet valid ({period}; now {now:%Y-%m-%d %H:%M})"
+        )
+    if now > end:
+        raise CredentialError(
+            flag,
+            str(path),
+            f"expired ({period}; now {now:%Y-%m-%d %H:%M}): make new ones with `skycell "
+            "credentials init DIR --force` (or `credentials revoke DIR agent-J` for one member)",
+        )
 
 
 def security_bytes(sender: int, secure: bool) -> int:
@@ -97,9 +149,17 @@ class Credentials:
     key: Path
     name: str
     agents: int
+    # the hub's certificate only: agent id -> the generation of its identity in force (those
+    # >= 2, written by `credentials revoke`); the hub's access control names only that one
+    generations: dict[int, int] = field(default_factory=dict)
 
     @classmethod
     def load(cls, ca: str | Path, cert: str | Path, key: str | Path) -> Credentials:
+        """Reads and checks one member's files: each a PEM of its kind, the key the
+        certificate's, the certificate issued by the CA, both within their validity dates,
+        a common name of the swarm's. Every refusal is one line naming the flag and file."""
+        import datetime
+
         from cryptography import x509
         from cryptography.exceptions import InvalidSignature
         from cryptography.hazmat.primitives.serialization import load_pem_private_key
@@ -126,6 +186,9 @@ class Credentials:
             own.verify_directly_issued_by(ca_cert)
         except (ValueError, TypeError, InvalidSignature):
             raise CredentialError("--cert", str(paths["--cert"]), "not issued by --ca") from None
+        now = datetime.datetime.now(datetime.UTC)
+        _check_dates(ca_cert, "--ca", paths["--ca"], now)
+        _check_dates(own, "--cert", paths["--cert"], now)
         name = _common_name(own)
         m = SWARM_SIZE_RE.search(ca_cert.subject.rfc4514_string())
         if m is None:
@@ -137,9 +200,12 @@ class Credentials:
             )
         if name != HUB_NAME and agent_id_of(name) is None:
             raise CredentialError(
-                "--cert", str(paths["--cert"]), f"common name {name!r}; allowed: hub or agent-J"
+                "--cert",
+                str(paths["--cert"]),
+                f"common name {name!r}; allowed: hub, agent-J or agent-J.gG",
             )
-        return cls(paths["--ca"], paths["--cert"], paths["--key"], name, int(m.group(1)))
+        gens = _generations(own) if name == HUB_NAME else {}
+        return cls(paths["--ca"], paths["--cert"], paths["--key"], name, int(m.group(1)), gens)
 
     @classmethod
     def from_dir(cls, folder: str | Path, name: str) -> Credentials:
@@ -222,13 +288,18 @@ def _egress(acl: _Acl, members: list[str], keys: Keys) -> None:
     acl.allow(members, ALL_MESSAGES, ["egress"], [f"{keys.prefix}/**"])
 
 
-def hub_acl(keys: Keys, n_agents: int, router: bool) -> dict[str, Any]:
+def hub_acl(
+    keys: Keys, n_agents: int, router: bool, generations: dict[int, int] | None = None
+) -> dict[str, Any]:
     """The hub's access control: what each agent-j may send it (and, as a router, what it
     forwards): its own join/leave, action, reports, telemetry and token; what it may read:
-    its observation, the Welcomes, End, telemetry addressed to it, the tokens."""
+    its observation, the Welcomes, End, telemetry addressed to it, the tokens. Agent j is
+    known by the common name of its generation in force (`generations`, id -> G; 1 where
+    absent): a revoked generation's certificate matches no rule, so nothing of it enters."""
     p = keys.prefix
     acl = _Acl()
-    agents = [agent_name(j) for j in range(n_agents)]
+    gens = generations or {}
+    agents = [agent_name(j, gens.get(j, 1)) for j in range(n_agents)]
     _egress(acl, agents, keys)
     for j, name in enumerate(agents):
         acl.allow(
@@ -293,7 +364,7 @@ def session_security(creds: Credentials, keys: Keys, n_agents: int, router: bool
             f"(`skycell credentials init DIR --agents {n_agents}`)",
         )
     if j is None:
-        acl = hub_acl(keys, n_agents, router)
+        acl = hub_acl(keys, n_agents, router, creds.generations)
     else:
         if j >= n_agents:
             raise CredentialError("--cert", str(creds.cert), f"agent-{j}: the swarm has {n_agents}")

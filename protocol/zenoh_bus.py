@@ -36,6 +36,9 @@ from typing import Any
 
 import zenoh
 
+from skycell.protocol.codec import max_size
+from skycell.protocol.messages import Welcome
+
 log = logging.getLogger("skycell.protocol.zenoh")
 
 Callback = Callable[[str, bytes], None]
@@ -66,6 +69,29 @@ DROP_WAIT_US = 100_000
 # (docs/ZENOH.md, "Security"; docs/BENCHMARKS.md, "Connection churn").
 TLS_OPEN_TIMEOUT_MS = 60_000
 
+# What a session's links reassemble at most (`transport/link/rx/max_message_size`, Zenoh's
+# default 1 GiB). Zenoh splits a message longer than a batch (64 KiB) into fragments and
+# reassembles all of it before any callback, so the codec's size check (protocol/codec.py)
+# comes only after the whole message is in memory: 10 MB puts left about 40 MB resident. A
+# message whose fragments pass this bound is dropped by Zenoh as they arrive
+# (zenoh-transport's `DefragBuffer::push`: "buffer full", the link stays up), so no more than
+# the bound is ever held for one. The bound is the largest legal payload the session can be
+# sent plus `RX_MARGIN_BYTES` for the key, the attachment and Zenoh's own headers: an agent's
+# is the largest Welcome (`codec.max_size`, about 1 MiB, its scenario), the hub's the largest
+# report of its run (`reports.report_max_bytes`), whichever is larger. Shared memory is off
+# (`transport/shared_memory/enabled`, on by default in the wheel): between two sessions of
+# one host Zenoh otherwise hands over any put of more than 3 KB as a segment of the sender's
+# shared-memory pool, which is never fragmented, so the bound did not apply there (measured:
+# 10 MB puts reached the hub's callbacks whole with the bound at 100 kB, over TCP and TLS).
+RX_MARGIN_BYTES = 4096
+
+
+def rx_max_message_size(largest_payload: int | None = None) -> int:
+    """`transport/link/rx/max_message_size` for a session whose largest legal payload is
+    `largest_payload` bytes (None: the largest Welcome, what an agent is sent)."""
+    welcome = max_size(Welcome)
+    return max(welcome, int(largest_payload or 0)) + RX_MARGIN_BYTES
+
 
 def zenoh_config(
     mode: str = "peer",
@@ -76,13 +102,18 @@ def zenoh_config(
     connect_timeout_ms: int | None = None,
     gossip: bool = True,
     security: dict[str, Any] | None = None,
+    max_message_bytes: int | None = None,
 ) -> zenoh.Config:
     """An explicit session configuration: no multicast scouting, the endpoints given, the
     transport lease from the swarm's `lease_s` (Zenoh's keep-alive is a quarter of it).
 
     `security` (protocol/security.session_security) adds mutual TLS
     (`transport/link/tls`), the access control rules (`access_control`) and a patient
-    `open_timeout` (`TLS_OPEN_TIMEOUT_MS`); the endpoints are then tls/ ones."""
+    `open_timeout` (`TLS_OPEN_TIMEOUT_MS`); the endpoints are then tls/ ones.
+
+    Every session reassembles at most `rx_max_message_size(max_message_bytes)` bytes of one
+    message (`RX_MARGIN_BYTES` above the largest legal payload; None: a Welcome's): Zenoh
+    drops a longer one before it is whole. Shared memory is off, which would bypass it."""
     if mode not in ("peer", "client", "router"):
         raise ValueError(f"zenoh mode must be peer, client or router, got {mode!r}")
     cfg = zenoh.Config()
@@ -99,6 +130,10 @@ def zenoh_config(
     cfg.insert_json5(
         "transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(DROP_WAIT_US)
     )
+    cfg.insert_json5(
+        "transport/link/rx/max_message_size", str(rx_max_message_size(max_message_bytes))
+    )
+    cfg.insert_json5("transport/shared_memory/enabled", "false")
     if security is not None:
         cfg.insert_json5("transport/link/tls", json.dumps(security["tls"]))
         cfg.insert_json5("transport/unicast/open_timeout", str(TLS_OPEN_TIMEOUT_MS))

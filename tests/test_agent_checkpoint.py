@@ -130,9 +130,11 @@ def test_missing_and_inconsistent_files(tmp_path):
     agent_file(tmp_path, 0).write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="agent-000.pt: checksum mismatch"):
         load_checkpoint(tmp_path)
-    (tmp_path / MANIFEST).unlink()  # an older save, without checksums: read, and refused
-    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+    (tmp_path / MANIFEST).unlink()  # without checksums: refused, or read and refused
+    with pytest.raises(CheckpointError, match="no manifest.json.*--allow-unverified"):
         load_checkpoint(tmp_path)
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_checkpoint(tmp_path, allow_unverified=True)
     with pytest.raises(CheckpointError, match="no such checkpoint directory"):
         load_checkpoint(tmp_path / "nope")
 
@@ -171,11 +173,15 @@ def test_non_finite_weights_are_refused_naming_the_tensor(tmp_path, value):
     assert load_checkpoint(tmp_path, agents=[0]).policy(0).agent_id == 0
 
 
-def test_a_checkpoint_without_manifest_loads_with_a_warning(tmp_path, caplog):
+def test_a_checkpoint_without_manifest_is_refused_unless_allowed(tmp_path, caplog):
+    """Issue 23, item 8: deleting manifest.json turned the check into a warning. Now it is
+    refused, naming the flag; with it, it loads with a warning."""
     pols = trained("mad", 2)
     save_checkpoint(tmp_path, pols, {}, "cmd")
     (tmp_path / MANIFEST).unlink()
+    with pytest.raises(CheckpointError, match="no manifest.json.*--allow-unverified"):
+        load_checkpoint(tmp_path)
     with caplog.at_level("WARNING", logger="skycell.agent.checkpoint"):
-        ck = load_checkpoint(tmp_path)
-    assert "cannot be checked" in caplog.text
+        ck = load_checkpoint(tmp_path, allow_unverified=True)
+    assert "not checked" in caplog.text
     _assert_same(_states(ck.policy(1)), _states(pols[1]))

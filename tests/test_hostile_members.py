@@ -134,6 +134,22 @@ class Member:
         self.bus.close()
 
 
+def until_hub_ends(sw: Swarm, members, reporting=None, timeout: float = 90.0) -> None:
+    """Pump every member until the hub exits; each of `reporting` (default: every member)
+    sends its honest final report once the run has ended."""
+    reporting = list(members) if reporting is None else list(reporting)
+    t_end = time.monotonic() + timeout
+    while sw.hub.poll() is None:
+        assert time.monotonic() < t_end, sw.logs()
+        for m in members:
+            m.bus.pump(0.0)
+        for m in reporting:
+            if m.ended and m.final is None:
+                m.final, m.ledger = m.honest()
+                m.put_report(m.final)
+        time.sleep(0.002)
+
+
 def fly(sw: Swarm, finals: dict[int, object], early: dict[int, dict] | None = None):
     """The hub of `sw` with one Member per agent; at End member j sends its honest final
     report with finals[j]'s fields in place of the true ones ("honest": none; _DROP: the field

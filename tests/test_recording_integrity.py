@@ -194,11 +194,14 @@ def test_bad_magic_empty_files_and_garbage_are_refused_in_one_line(recorded, tmp
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(recorded.read_bytes()[:8] + bytes([0xAB]) + rng.randbytes(4095))
     refused(junk, capsys, "no header record after the magic")
-    # the middle of a finished file taken out: a record runs into the next, not a cut
+    # 100 bytes taken out of a finished file: a record runs into the next, not a cut; the
+    # hole falls in one record kind or another (chunk, message index, summary), each damaged
     data = recorded.read_bytes()
-    holed = tmp_path / "holed.mcap"
-    holed.write_bytes(data[: len(data) // 2] + data[len(data) // 2 + 100 :])
-    refused(holed, capsys, "damaged")
+    for k in range(1, 20):
+        at = len(data) * k // 20
+        holed = tmp_path / f"holed-{k}.mcap"
+        holed.write_bytes(data[:at] + data[at + 100 :])
+        refused(holed, capsys, "damaged")
 
 
 @pytest.mark.parametrize("keep", [8, 12, 40, 0.5, 0.9, -9])

@@ -262,8 +262,11 @@ def test_a_checkpoint_without_a_world_model_is_world_v1(tmp_path, capsys):
         torch.save(st, f)
     (out / "checkpoint" / "manifest.json").unlink()  # nor had they checksums
     with pytest.raises(CheckpointError, match="world_model: checkpoint 1, this run 2"):
-        load_checkpoint(out, world_model=s.world.model_fingerprint())
-    assert main(["eval", "--checkpoint", str(out), "--runs", "2", "--quiet"]) == 2
+        load_checkpoint(out, world_model=s.world.model_fingerprint(), allow_unverified=True)
+    cmd = ["eval", "--checkpoint", str(out), "--runs", "2", "--quiet"]
+    assert main(cmd) == 2
+    assert "--allow-unverified" in capsys.readouterr().err
+    assert main([*cmd, "--allow-unverified"]) == 2
     assert "world_model: checkpoint 1" in capsys.readouterr().err
 
 

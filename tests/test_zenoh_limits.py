@@ -72,15 +72,19 @@ def test_a_hostile_peer_changes_nothing(tmp_path):
         ],
     )  # fmt: skip
     traj_path = tmp_path / "traj.npy"
-    big = msgpack.packb({str(i): i for i in range(1_000_000)})  # 12 MB
+    huge = msgpack.packb({str(i): i for i in range(1_000_000)})  # 12 MB
+    big = msgpack.packb({str(i): i for i in range(40_000)})  # 400 kB
     hub_args = ["--pace", "0.05", "--trajectory", str(traj_path)]
     with Swarm(s, workdir=tmp_path, hub_args=hub_args, **PLAIN) as sw:
         sw.start()
         bad = Hostile(sw.endpoint)
         try:
             bad.wait_step(5)
-            # 1. 12 MB maps on the keys hub and agents decode
+            # 1. maps on the keys hub and agents decode: of 12 MB, which Zenoh drops before
+            # they are whole (transport/link/rx/max_message_size, about 1 MiB here), and of
+            # 400 kB, which pass Zenoh's bound and reach the codec's
             for key in (K.join(), K.obs(1), K.telemetry(2), K.Keys().report(1)):
+                bad.put(key, huge)
                 bad.put(key, big)
             # 2. agent 0's observations again, many times over
             for data in bad.seen[-3:]:

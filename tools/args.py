@@ -137,6 +137,21 @@ def positive_int(text: str) -> int:
     return n
 
 
+# Seeded runs of one vectorised batch at most (simulate, eval, compare, ship): each run of
+# paper-gmm holds about 0.25 MB of world state, so 10,000 take about 2.7 GB; `--runs
+# 1000000000` died of MemoryError after 4.6 GB.
+MAX_RUNS = 10_000
+
+
+def runs_int(text: str) -> int:
+    """argparse type of --runs: an int in 1..MAX_RUNS (argparse prints one line naming the
+    flag and the range, exit status 2)."""
+    n = positive_int(text)
+    if n > MAX_RUNS:
+        raise argparse.ArgumentTypeError(f"must be an int in 1..{MAX_RUNS}, got {n}")
+    return n
+
+
 def typed_command() -> str:
     """This process's command line as a user types it: `skycell` and its arguments, whatever
     path or `python -m` started it (a recorded command must not hold the maker's paths)."""

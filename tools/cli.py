@@ -18,8 +18,8 @@ from skycell.tools.args import (
     add_model_mismatch_flag,
     add_reward_flag,
     load_scenario,
-    positive_int,
     reward_flag_overrides,
+    runs_int,
     scenario_args,
 )
 
@@ -207,7 +207,19 @@ def build_parser() -> argparse.ArgumentParser:
         listed = {name for name, m in COMMANDS.items() if m == module}
         if added != listed:
             raise RuntimeError(f"{module} adds {sorted(added)}; COMMANDS lists {sorted(listed)}")
+    for name in READS_CHECKPOINTS:
+        sub.choices[name].add_argument(
+            "--allow-unverified",
+            action="store_true",
+            help="load a checkpoint or resume a training folder that has no manifest.json "
+            "(its files cannot be checked for damage), with a warning",
+        )
     return parser
+
+
+# The commands that read checkpoints or training folders back: each takes --allow-unverified
+# (agent/checkpoint.py), which main() passes on to the processes they start.
+READS_CHECKPOINTS = ("up", "train", "eval", "ship", "compare", "agent", "experiment")
 
 
 def register(sub: Any) -> None:
@@ -217,7 +229,7 @@ def register(sub: Any) -> None:
 
     p = sub.add_parser("simulate", help="the world alone, R runs in one batch")
     scenario_args(p)
-    p.add_argument("--runs", type=positive_int, default=1)
+    p.add_argument("--runs", type=runs_int, default=1)
     p.add_argument("--policy", choices=["random", "hover", "spread"], default="random")
     p.set_defaults(func=cmd_simulate)
 
@@ -315,7 +327,7 @@ def register(sub: Any) -> None:
         default=None,
         help="evaluate a reference policy instead of a checkpoint",
     )
-    p.add_argument("--runs", type=positive_int, default=20)
+    p.add_argument("--runs", type=runs_int, default=20)
     p.add_argument(
         "--eval-seed",
         type=int,
@@ -329,6 +341,24 @@ def register(sub: Any) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if not getattr(args, "allow_unverified", False):
+        return _run(args)
+    import os
+
+    from skycell.agent.checkpoint import UNVERIFIED_ENV
+
+    before = os.environ.get(UNVERIFIED_ENV)
+    os.environ[UNVERIFIED_ENV] = "1"  # for this command and the processes it starts
+    try:
+        return _run(args)
+    finally:  # main() called in-process (tests) leaves the environment as it was
+        if before is None:
+            os.environ.pop(UNVERIFIED_ENV, None)
+        else:
+            os.environ[UNVERIFIED_ENV] = before
+
+
+def _run(args: argparse.Namespace) -> int:
     try:
         return int(args.func(args) or 0)
     except ConfigError as exc:

@@ -122,7 +122,7 @@ def cmd_compare(args: Any) -> int:
 
 
 def register(sub: Any) -> None:
-    from skycell.tools.args import add_reward_flag, positive_int, scenario_args
+    from skycell.tools.args import add_reward_flag, runs_int, scenario_args
 
     p = sub.add_parser(
         "compare",
@@ -130,7 +130,7 @@ def register(sub: Any) -> None:
     )
     scenario_args(p)
     add_reward_flag(p, "which shipped set to compare")
-    p.add_argument("--runs", type=positive_int, default=50, help="evaluation runs (default 50)")
+    p.add_argument("--runs", type=runs_int, default=50, help="evaluation runs (default 50)")
     p.add_argument(
         "--eval-seed",
         type=int,

@@ -16,6 +16,16 @@ host name.
 
 `skycell up` makes a fresh set in a temporary folder for every run (`make_temporary`), so its
 default swarm is secure with no step of the user's.
+
+`skycell credentials revoke DIR agent-J` revokes agent J's certificate (stolen, or re-issued
+and the old one still about): Zenoh 1.10.2 checks no revocation list (eclipse-zenoh/zenoh#2749)
+and its access control matches certificates by common name, so instead the member gets a new
+generation of its identity, a new key and a certificate named ``agent-J.gG`` (G one more than
+before), written over DIR/agent-J.pem and .key, and the hub a new certificate (same key) whose
+subject records the generations in force (``generations=J:G;...``). A hub started with it names
+only ``agent-J.gG`` in its access control, so the old certificate, though signed by the same CA
+and within its dates, opens a link but gets nothing in or out. The hub itself, or the CA's key,
+is revoked by rotating the CA: `credentials init DIR --force` (docs/ZENOH.md, "Revocation").
 """
 
 from __future__ import annotations
@@ -29,9 +39,19 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from skycell.protocol.security import HUB_NAME, agent_name
+from skycell.protocol.codec import MAX_AGENTS
+from skycell.protocol.security import (
+    HUB_NAME,
+    CredentialError,
+    Credentials,
+    agent_id_of,
+    agent_name,
+    format_generations,
+    generation_of,
+)
 
 CA_NAME = "skycell swarm CA"
+MAX_DAYS = 3650  # ten years; `--agents` stops at MAX_AGENTS, the most UAVs a scenario has
 
 
 def _write_key(key: Any, path: Path) -> None:
@@ -70,12 +90,12 @@ def init(
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes
     from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+    from cryptography.x509.oid import NameOID
 
-    if type(agents) is not int or agents < 1:
-        raise ValueError(f"--agents must be an int >= 1, got {agents!r}")
-    if type(days) is not int or days < 1:
-        raise ValueError(f"--days must be an int >= 1, got {days!r}")
+    if type(agents) is not int or not 1 <= agents <= MAX_AGENTS:  # a scenario's UAVs at most
+        raise ValueError(f"--agents must be an int in 1..{MAX_AGENTS}, got {agents!r}")
+    if type(days) is not int or not 1 <= days <= MAX_DAYS:
+        raise ValueError(f"--days must be an int in 1..{MAX_DAYS}, got {days!r}")
     d = Path(folder)
     d.mkdir(parents=True, exist_ok=True)
     if (d / "ca.pem").exists() and not overwrite:
@@ -120,29 +140,113 @@ def init(
     (d / "ca.pem").write_bytes(ca.public_bytes(Encoding.PEM))
     _write_key(ca_key, d / "ca.key")
     san = _san(hosts)
+    for name in [HUB_NAME, *(agent_name(j) for j in range(agents))]:
+        key = ec.generate_private_key(ec.SECP256R1())
+        cert = _issue(ca, ca_key, name, key.public_key(), start, end, san)
+        (d / f"{name}.pem").write_bytes(cert.public_bytes(Encoding.PEM))
+        _write_key(key, d / f"{name}.key")
+    return d
+
+
+def _issue(ca: Any, ca_key: Any, name: str, public_key: Any, start: Any, end: Any, san: Any,
+           unit: str | None = None) -> Any:  # fmt: skip
+    """A member's certificate: common name `name` (and an organizational unit `unit`, the
+    hub's record of generations), client and server use, signed by the CA."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    attrs = [x509.NameAttribute(NameOID.COMMON_NAME, name)]
+    if unit:
+        attrs.append(x509.NameAttribute(NameOID.ORGANIZATIONAL_UNIT_NAME, unit))
     usage = x509.ExtendedKeyUsage(
         [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
     )
     aki = x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key())
-    for name in [HUB_NAME, *(agent_name(j) for j in range(agents))]:
-        key = ec.generate_private_key(ec.SECP256R1())
-        cert = (
-            x509.CertificateBuilder()
-            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
-            .issuer_name(ca_subject)
-            .public_key(key.public_key())
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(start)
-            .not_valid_after(end)
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(san, critical=False)
-            .add_extension(usage, critical=False)
-            .add_extension(aki, critical=False)
-            .sign(ca_key, hashes.SHA256())
+    return (
+        x509.CertificateBuilder()
+        .subject_name(x509.Name(attrs))
+        .issuer_name(ca.subject)
+        .public_key(public_key)
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(start)
+        .not_valid_after(end)
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(san, critical=False)
+        .add_extension(usage, critical=False)
+        .add_extension(aki, critical=False)
+        .sign(ca_key, hashes.SHA256())
+    )
+
+
+def revoke(folder: str | Path, member: str, days: int = 365) -> tuple[str, Path]:
+    """Revokes `member`'s certificate (``agent-J``, by its id: whatever generation is in
+    force) in the credentials folder `folder`: a new key and a certificate of the next
+    generation ``agent-J.gG`` over DIR/agent-J.pem and .key, and a new hub certificate (same
+    key) recording the generations in force. Returns the new common name and the folder."""
+    import datetime
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.hazmat.primitives.serialization import Encoding, load_pem_private_key
+
+    d = Path(folder)
+    j = agent_id_of(member)
+    if member == HUB_NAME:
+        raise ValueError(
+            "the hub is revoked by rotating the CA: `skycell credentials init DIR --force`, "
+            "then every member's new files (docs/ZENOH.md, Revocation)"
         )
-        (d / f"{name}.pem").write_bytes(cert.public_bytes(Encoding.PEM))
-        _write_key(key, d / f"{name}.key")
-    return d
+    if j is None or member != agent_name(j):
+        raise ValueError(f"member {member!r}: give agent-J, J the agent's id")
+    if type(days) is not int or not 1 <= days <= MAX_DAYS:
+        raise ValueError(f"--days must be an int in 1..{MAX_DAYS}, got {days!r}")
+    for f in ("ca.pem", "ca.key", "hub.pem", "hub.key"):
+        if not (d / f).is_file():
+            raise FileNotFoundError(
+                f"{d / f}: missing (revoke needs the CA's key and the hub's files)"
+            )
+    hub = Credentials.from_dir(d, HUB_NAME)  # checks the CA, the hub's files and dates
+    if j >= hub.agents:
+        raise ValueError(f"member {member!r}: the swarm has agents 0..{hub.agents - 1}")
+    ca = x509.load_pem_x509_certificate((d / "ca.pem").read_bytes())
+    ca_key = load_pem_private_key((d / "ca.key").read_bytes(), password=None)
+    if ca_key.public_key().public_numbers() != ca.public_key().public_numbers():
+        raise ValueError(f"{d / 'ca.key'}: not the key of {d / 'ca.pem'}")
+    old = d / f"{member}.pem"
+    in_force = hub.generations.get(j, 1)
+    if old.is_file():  # never go back to a generation already issued
+        in_force = max(in_force, generation_of(_name_in(old)))
+    gen = in_force + 1
+    hub_cert = x509.load_pem_x509_certificate((d / "hub.pem").read_bytes())
+    san = hub_cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    now = datetime.datetime.now(datetime.UTC)
+    start, end = now - datetime.timedelta(hours=1), now + datetime.timedelta(days=days)
+    name = agent_name(j, gen)
+    key = ec.generate_private_key(ec.SECP256R1())
+    cert = _issue(ca, ca_key, name, key.public_key(), start, end, san)
+    generations = {**hub.generations, j: gen}
+    hub_key = load_pem_private_key((d / "hub.key").read_bytes(), password=None)
+    new_hub = _issue(ca, ca_key, HUB_NAME, hub_key.public_key(), start, end, san,
+                     format_generations(generations))  # fmt: skip
+    for path, data in (
+        (d / f"{member}.pem.tmp", cert.public_bytes(Encoding.PEM)),
+        (d / "hub.pem.tmp", new_hub.public_bytes(Encoding.PEM)),
+    ):
+        path.write_bytes(data)
+    _write_key(key, d / f"{member}.key.tmp")
+    for f in (f"{member}.key", f"{member}.pem", "hub.pem"):
+        (d / f"{f}.tmp").replace(d / f)
+    return name, d
+
+
+def _name_in(path: Path) -> str:
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    cert = x509.load_pem_x509_certificate(path.read_bytes())
+    attrs = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+    return str(attrs[0].value) if attrs else ""
 
 
 def make_temporary(agents: int, parent: str | Path | None = None) -> Path:
@@ -170,6 +274,24 @@ def cmd_credentials(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_revoke(args: argparse.Namespace) -> int:
+    from skycell.protocol.config import ConfigError
+
+    try:
+        name, d = revoke(args.dir, args.member, args.days)
+    except CredentialError:
+        raise
+    except (ValueError, OSError) as exc:
+        raise ConfigError("credentials revoke", args.dir, str(exc)) from None
+    print(
+        f"revoked every earlier certificate of {args.member}: its identity is now {name}\n"
+        f"  agent {args.member[6:]}'s host: {args.member}.pem {args.member}.key (new key)\n"
+        f"  the hub:   hub.pem (same key; it names {name} in its access control)\n"
+        f"  restart the hub, then the agent: the hub refuses the old certificate from its start"
+    )
+    return 0
+
+
 def register(sub: Any) -> None:
     p = sub.add_parser("credentials", help="make a secure swarm's CA, keys and certificates")
     csub = p.add_subparsers(dest="action", required=True)
@@ -186,3 +308,12 @@ def register(sub: Any) -> None:
     )
     q.add_argument("--force", action="store_true", help="replace credentials already there")
     q.set_defaults(func=cmd_credentials)
+    q = csub.add_parser(
+        "revoke",
+        help="revoke a member's certificate: a new generation of its identity (agent-J.gG) "
+        "and a hub certificate that names only that one",
+    )
+    q.add_argument("dir", metavar="DIR", help="the credentials folder (with ca.key)")
+    q.add_argument("member", metavar="agent-J", help="the member whose certificates to revoke")
+    q.add_argument("--days", type=int, default=365, help="validity in days (default 365)")
+    q.set_defaults(func=cmd_revoke)

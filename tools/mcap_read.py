@@ -291,7 +291,7 @@ class Recording:
                     part = "" if summary_crc is None else " the summary section is damaged:"
                     raise RecordingCorrupt(
                         f"{p}:{part} byte {offset}: the {name} record does not parse "
-                        f"({type(exc).__name__}: {str(exc)[:120]})"
+                        f"({type(exc).__name__}: {str(exc)[:120]}): damaged"
                     ) from None
                 raw = tap.take()
                 if tap.count != end:

@@ -119,13 +119,15 @@ def register(sub: Any) -> None:
 
 
 def _cmd(args: argparse.Namespace) -> int:
+    from skycell.hub.config import MAX_STEPS
     from skycell.protocol.config import ConfigError
     from skycell.tools import scenario as sc
+    from skycell.tools.args import MAX_RUNS
 
-    if args.runs < 1:
-        raise ConfigError("--runs", args.runs, "must be >= 1")
-    if args.steps < 1:
-        raise ConfigError("--steps", args.steps, "must be >= 1")
+    if not 1 <= args.runs <= MAX_RUNS:
+        raise ConfigError("--runs", args.runs, f"must be 1..{MAX_RUNS}")
+    if not 1 <= args.steps <= MAX_STEPS:
+        raise ConfigError("--steps", args.steps, f"must be 1..{MAX_STEPS}")
     s = sc.load(args.scenario, args.overrides)
     try:
         print(report(s.world, args.runs, args.steps))

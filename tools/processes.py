@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -101,7 +102,25 @@ def cmd_hub(args: argparse.Namespace) -> int:
         summarise=functools.partial(summarise_run, scenario),
         open_recorder=recorder if args.log else None,
         write_summary=lambda out: write_json(args.summary_json, out),
+        format_summary=functools.partial(_summary_table, scenario, args.log),
     )
+
+
+def _summary_table(scenario: Any, log: str | None, out: dict[str, Any]) -> str:
+    """The table `skycell up` prints (tools/cli.cmd_up), and the command that replays the
+    recording, for the end of the hub's log (a container's, above all)."""
+    from skycell.agent.shipped import reward_of
+    from skycell.tools.summary import format_table
+    from skycell.tools.up import replay_hint
+
+    title = f"hub {scenario.name}: {out.get('agents')} agents, {scenario.method}"
+    reward = reward_of(scenario.method, scenario.to_dict())
+    if reward:
+        title += f", reward {reward!r}"
+    text = format_table(out, title)
+    if log:
+        text += "\n" + replay_hint(log)
+    return text
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
@@ -195,9 +214,10 @@ def _register_agent(sub: Any) -> None:
     p.add_argument(
         "--want-id",
         type=int,
-        default=-1,
+        default=os.environ.get("SKYCELL_AGENT_ID") or "-1",  # argparse applies type=int
         metavar="J",
-        help="ask for this id (a restarted agent asks for its old one)",
+        help="ask for this id (a restarted agent asks for its old one); with credentials, the "
+        "id the certificate must name (default: $SKYCELL_AGENT_ID, compose.yaml's per agent)",
     )
     p.add_argument(
         "--id-file",

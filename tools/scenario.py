@@ -35,6 +35,7 @@ from skycell.protocol.config import (
     apply_override,
     check,
     from_mapping,
+    loads_toml,
     parse_override,
     to_mapping,
 )
@@ -42,6 +43,8 @@ from skycell.protocol.swarm import SwarmConfig
 
 # scenarios/ is installed as the package skycell.scenarios (package data), so a name
 # resolves the same in a clone and in an installed copy such as the Docker image
+# Episodes of a run at most (the paper trains 250).
+MAX_EPISODES = 100_000
 SCENARIO_DIR = Path(skycell.scenarios.__file__).resolve().parent
 Method = Literal["cmad", "mad", "maddpg", "random", "hover", "spread"]
 _WORLD_KEYS = {f.name for f in dataclasses.fields(WorldConfig)}
@@ -90,7 +93,12 @@ class Scenario:
     def validate(self) -> None:
         # the seed travels in every Welcome as a msgpack uint64
         check(0 <= self.seed < 2**64, "seed", self.seed, "must be an int in 0..2**64-1")
-        check(self.episodes >= 1, "episodes", self.episodes, "must be >= 1")
+        check(
+            1 <= self.episodes <= MAX_EPISODES,
+            "episodes",
+            self.episodes,
+            f"must be 1..{MAX_EPISODES}",
+        )
 
     def to_dict(self) -> dict[str, Any]:
         """The scenario as a plain mapping that `load(data=...)` reads back to an equal
@@ -144,7 +152,7 @@ def load(
             source = str(path)
             base_dir = path.parent
             try:
-                data = tomllib.loads(path.read_text(encoding="utf-8"))
+                data = loads_toml(path.read_text(encoding="utf-8"), "--scenario", source)
             except tomllib.TOMLDecodeError as exc:
                 raise ConfigError("<file>", source, f"is not valid TOML: {exc}") from None
             except UnicodeDecodeError as exc:

@@ -127,12 +127,12 @@ def cmd_ship(args: Any) -> int:
 
 
 def register(sub: Any) -> None:
-    from skycell.tools.args import positive_int
+    from skycell.tools.args import positive_int, runs_int
 
     p = sub.add_parser("ship", help="evaluate a trained run and make it one of the shipped agents")
     p.add_argument("train_out", help="the folder `skycell train --out` wrote")
     p.add_argument("--dest", default=None, help="default: the package's checkpoints/ folder")
-    p.add_argument("--runs", type=positive_int, default=100, help="evaluation runs (default 100)")
+    p.add_argument("--runs", type=runs_int, default=100, help="evaluation runs (default 100)")
     p.add_argument(
         "--eval-seed",
         type=int,

@@ -9,6 +9,12 @@ learning curves of the paper's Fig. 4 are appended to `OUT/curves.csv` (and redr
 resumes after the last saved episode; the
 world's random streams are keyed by episode number, so the episodes seen are the same as in
 an uninterrupted run.
+
+Every file a resume reads back is checked first: `OUT/manifest.json` holds the SHA-256 of
+`progress.json`, `curves.csv` and `replay/agent-NNN.npz` (agent/checkpoint.py's format;
+`OUT/checkpoint/manifest.json` covers the agents' files), written after each episode's save.
+A damaged, changed or unlisted file is refused by name in one line, and so is a folder without
+a manifest unless --allow-unverified is given; `episodes_done` must be an int in 0..episodes.
 """
 
 from __future__ import annotations
@@ -24,7 +30,17 @@ from typing import Any
 
 import numpy as np
 
-from skycell.agent.checkpoint import load_checkpoint, save_checkpoint
+from skycell.agent.checkpoint import (
+    MANIFEST,
+    CheckpointError,
+    load_checkpoint,
+    one_line,
+    read_manifest,
+    save_checkpoint,
+    unverified,
+    verify_folder,
+    write_manifest,
+)
 from skycell.agent.grouped import DdqnGroup
 from skycell.agent.maddpg_group import MaddpgGroup
 from skycell.agent.policy import Policy
@@ -127,8 +143,8 @@ def train(
     commit = git_commit()  # the code that trains (a resumed run records the last one)
     first = 0
     if state_path.is_file() and ckpt_dir.is_dir():
-        done = json.loads(state_path.read_text())
-        first = int(done["episodes_done"])
+        check_training_folder(out)
+        first = episodes_done(state_path, scenario.episodes)
         ckpt = load_checkpoint(
             ckpt_dir,
             expect_method=scenario.method,
@@ -195,6 +211,7 @@ def train(
         _write_rows(out / "curves.csv", rows)
         done = {"episodes_done": episode + 1, "updated": dt.datetime.now().isoformat()}
         state_path.write_text(json.dumps({**done, "commit": commit}) + "\n")
+        write_manifest(out, training_files(out))
         if (episode + 1) % PLOT_EVERY == 0 or episode + 1 == scenario.episodes:
             plot_curves(rows, n, out / "curves.png", title=f"{scenario.method} on {scenario.name}")
         bar.set_postfix(
@@ -205,6 +222,42 @@ def train(
         last = row
     bar.close()
     return last
+
+
+def training_files(out: Path) -> list[str]:
+    """The files of a training folder that a resume reads back (relative to it), beside the
+    checkpoint folder, which has its own manifest."""
+    names = [n for n in ("progress.json", "curves.csv") if (out / n).is_file()]
+    replay = out / "replay"
+    if replay.is_dir():
+        names += [f"replay/{p.name}" for p in sorted(replay.glob("agent-*.npz"))]
+    return names
+
+
+def check_training_folder(out: Path) -> None:
+    """Every file a resume of `out` reads is as its manifest says (or the folder has none and
+    --allow-unverified was given): a CheckpointError naming the file otherwise."""
+    sums = read_manifest(out)
+    if sums is None:
+        unverified(out, "progress.json, curves.csv and replay/*.npz")
+        return
+    if "progress.json" not in sums:
+        raise CheckpointError(f"{out / MANIFEST}: does not list progress.json")
+    verify_folder(out, training_files(out), sums)
+
+
+def episodes_done(path: Path, episodes: int) -> int:
+    """progress.json's `episodes_done`: an int in 0..episodes, or a one-line refusal."""
+    try:
+        done = json.loads(path.read_text(encoding="utf-8"))["episodes_done"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise CheckpointError(f"{path}: not a training progress file ({one_line(exc)})") from None
+    if type(done) is not int or not 0 <= done <= episodes:
+        raise CheckpointError(
+            f"{path}: episodes_done = {done!r:.40}: must be an int in 0..{episodes} (the "
+            "scenario's episodes)"
+        )
+    return done
 
 
 def save_replays(directory: Path, policies: list[Policy]) -> None:
@@ -224,8 +277,13 @@ def load_replays(directory: Path, policies: list[Policy]) -> None:
         path = directory / f"agent-{p.agent_id:03d}.npz"
         replay = getattr(getattr(p, "learner", None), "replay", None)
         if replay is not None and path.is_file():
-            with np.load(path) as z:
-                replay.load_arrays(dict(z))
+            try:
+                with np.load(path, allow_pickle=False) as z:
+                    replay.load_arrays(dict(z))
+            except Exception as exc:  # noqa: BLE001 - any failure to read is the same to the user
+                raise CheckpointError(
+                    f"{path}: not a readable replay buffer ({one_line(exc)})"
+                ) from None
 
 
 def _write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
@@ -243,11 +301,14 @@ def _write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
 def _read_rows(path: Path) -> list[dict[str, Any]]:
     if not path.is_file():
         return []
-    with path.open() as f:  # the episode stays an int, so a resumed curves.csv reads as one run's
-        return [
-            {k: int(v) if k == "episode" else float(v) for k, v in r.items()}
-            for r in csv.DictReader(f)
-        ]
+    try:
+        with path.open() as f:  # the episode stays an int: a resumed curves.csv reads as one run's
+            return [
+                {k: int(v) if k == "episode" else float(v) for k, v in r.items()}
+                for r in csv.DictReader(f)
+            ]
+    except (OSError, ValueError, TypeError) as exc:
+        raise CheckpointError(f"{path}: not a learning-curve file ({one_line(exc)})") from None
 
 
 def plot_curves(rows: list[dict[str, Any]], n: int, path: Path, title: str = "") -> None:
