@@ -354,6 +354,9 @@ def test_an_experiment_file_with_an_unknown_method_or_key_is_refused_by_name(tmp
     path.write_text(base + "[schedules.smoke]\nseeds = 1\n")
     with pytest.raises(ConfigError, match="seeds = 1.*>= 2: an interval"):
         spec.load_experiment(str(path)).schedule("smoke")
+    path.write_text(base + "deep = " + "[" * 100_000 + "]" * 100_000 + "\n")
+    with pytest.raises(ConfigError, match="nest more than"):  # one line, no RecursionError
+        spec.load_experiment(str(path))
     rewards = 'name = "mine"\n[[axes]]\nname = "r"\nreward = true\nvalues = ["ee", "joy"]\n'
     path.write_text(rewards)
     with pytest.raises(ConfigError, match=r"values.*'joy'.*reward sets are ee, paper"):
@@ -402,3 +405,38 @@ def test_overhead_from_recordings_cmad_within_its_bound_maddpg_grows(tmp_path):
     m = [got["maddpg", n]["overhead_bits_per_uav_step"] for n in (2, 4, 8)]
     assert m[0] < m[1] < m[2]
     assert got["cmad", 8]["overhead_bits_per_uav_step"] < m[2]
+
+
+def test_a_damaged_campaign_file_is_named_in_one_line_not_a_traceback(smoke, tmp_path, capsys):
+    """A cell's eval.json cut short, a greedy.csv with garbage, a progress.json whose
+    episodes_done is negative: each refused naming the file, the folder left as it was."""
+    import shutil
+
+    out, _ = smoke
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    cell = next(copy.glob("cells/8-ee/cmad/seed-0"))
+    damage = [
+        (cell / "eval.json", lambda p: p.write_text(p.read_text()[:40]), "is damaged"),
+        (cell / "greedy.csv", lambda p: p.write_text(p.read_text() + "x,y\n"), "is damaged"),
+    ]
+    for path, spoil, words in damage:
+        keep = path.read_bytes()
+        spoil(path)
+        before = _snapshot(copy)
+        argv = ["experiment", "uav-count", "--out", str(copy), "--methods", "cmad", "--quiet"]
+        if path.name == "greedy.csv":  # read on resume: the cell must be unfinished
+            (cell / "eval.json").rename(cell / "eval.json.keep")
+            before = _snapshot(copy)
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert str(path) in err and words in err and err.count("\n") == 1, err
+        assert "Traceback" not in err and _snapshot(copy) == before
+        path.write_bytes(keep)
+        if (cell / "eval.json.keep").exists():
+            (cell / "eval.json.keep").rename(cell / "eval.json")
+    from skycell.tools.experiment import _episodes_done
+
+    (tmp_path / "progress.json").write_text('{"episodes_done": -5}')
+    with pytest.raises(ConfigError, match=r"episodes_done = -5: must be an int >= 0"):
+        _episodes_done(tmp_path)

@@ -88,7 +88,7 @@ def prepare_out(out: Path, exp: spec.Experiment, schedule: str, commit: str) -> 
     nothing is written unless the folder is new, empty or already this run's."""
     manifest = out / MANIFEST
     if manifest.is_file():
-        held = json.loads(manifest.read_text())
+        held = read_json(manifest)
         if held.get("schema", 1) != spec.SCHEMA:
             raise ConfigError(
                 "--out",
@@ -130,7 +130,7 @@ def check_cell_folder(out: Path, cell: spec.Cell) -> None:
     refused by name rather than resumed or overwritten."""
     path = out / cell.folder / "cell.json"
     if path.is_file():
-        held = json.loads(path.read_text())
+        held = read_json(path)
         if held != cell.recipe():
             diff = sorted(k for k in cell.recipe() if held.get(k) != cell.recipe()[k])
             raise ConfigError(
@@ -138,6 +138,20 @@ def check_cell_folder(out: Path, cell: spec.Cell) -> None:
                 str(out / cell.folder),
                 "holds a cell made with other " + ", ".join(diff) + "; give a new folder",
             )
+
+
+def read_json(path: Path) -> Any:
+    """A campaign file's JSON, or one line naming the file when it is damaged (a cell's
+    eval.json is what marks it done: delete the cell's folder to compute it again)."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ConfigError(
+            "--out",
+            str(path),
+            f"is damaged ({type(exc).__name__}: {str(exc).splitlines()[0][:120]}); delete "
+            "its cell folder to compute the cell again",
+        ) from None
 
 
 def _write_json(path: Path, data: Any) -> None:
@@ -148,7 +162,13 @@ def _write_json(path: Path, data: Any) -> None:
 
 def _episodes_done(folder: Path) -> int:
     path = folder / "progress.json"
-    return int(json.loads(path.read_text())["episodes_done"]) if path.is_file() else 0
+    if not path.is_file():
+        return 0
+    held = read_json(path)
+    done = held.get("episodes_done") if isinstance(held, dict) else None
+    if not isinstance(done, int) or isinstance(done, bool) or done < 0:
+        raise ConfigError("--out", str(path), f"episodes_done = {done!r}: must be an int >= 0")
+    return done
 
 
 def _read_greedy(path: Path) -> list[dict[str, float]]:
@@ -157,7 +177,12 @@ def _read_greedy(path: Path) -> list[dict[str, float]]:
     if not path.is_file():
         return []
     with path.open() as f:
-        return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+        try:
+            return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+        except (TypeError, ValueError, csv.Error) as exc:
+            raise ConfigError(
+                "--out", str(path), f"is damaged ({exc}); delete its cell folder to redo it"
+            ) from None
 
 
 def _write_greedy(path: Path, rows: list[dict[str, float]]) -> None:
@@ -194,6 +219,8 @@ def run_cell(recipe: dict[str, Any], out: str, commit: str) -> dict[str, Any]:
 
     cell = spec.Cell(**recipe)
     folder = Path(out) / cell.folder
+    greedy_path = folder / "greedy.csv"
+    greedy = _read_greedy(greedy_path)  # damage refused before anything is written
     folder.mkdir(parents=True, exist_ok=True)
     _write_json(folder / "cell.json", cell.recipe())
     scenario = cell.load()
@@ -205,8 +232,6 @@ def run_cell(recipe: dict[str, Any], out: str, commit: str) -> dict[str, Any]:
             f"skycell experiment {cell.experiment} --schedule {cell.schedule} --out {out} "
             f"(cell {cell.point}/{cell.method}/seed-{cell.seed})"
         )
-        greedy_path = folder / "greedy.csv"
-        greedy = _read_greedy(greedy_path)
         marks = sorted({*range(0, cell.episodes, cell.greedy_every), cell.episodes})
         for mark in marks:
             if _episodes_done(folder) < mark:
@@ -328,7 +353,7 @@ def run_experiment(
         done_cells = [c for c in all_cells if c not in todo]
         if not done_cells:
             raise ConfigError("--out", str(out), "holds no finished cell (eval.json) to report")
-        results = [json.loads((out / c.folder / "eval.json").read_text()) for c in done_cells]
+        results = [read_json(out / c.folder / "eval.json") for c in done_cells]
         paths = write_outputs(exp, exp.schedule(schedule), out, done_cells, results)
         return {"cells": len(all_cells), "computed": 0, "missing": len(todo), "out": str(out),
                 **paths}  # fmt: skip
@@ -366,7 +391,7 @@ def run_experiment(
                 pool.join()
     finally:
         bar.close()
-    results = [json.loads((out / c.folder / "eval.json").read_text()) for c in all_cells]
+    results = [read_json(out / c.folder / "eval.json") for c in all_cells]
     paths = write_outputs(exp, exp.schedule(schedule), out, all_cells, results)
     return {"cells": len(all_cells), "computed": len(todo), "out": str(out), **paths}
 
@@ -439,9 +464,9 @@ def export_cells(out: Path, dest: Path) -> int:
     tables) from `out` to `dest`; returns the cells copied. `dest` must be new or hold the
     same experiment and schedule; nothing else in it is touched."""
     out, dest = Path(out), Path(dest)
-    held = json.loads((out / MANIFEST).read_text())
+    held = read_json(out / MANIFEST)
     if (dest / MANIFEST).is_file():
-        mine = json.loads((dest / MANIFEST).read_text())
+        mine = read_json(dest / MANIFEST)
         key = ("experiment", "schedule", "schema")
         if [mine.get(k) for k in key] != [held.get(k) for k in key]:
             raise ConfigError(

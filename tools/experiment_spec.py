@@ -30,7 +30,7 @@ from typing import Any, Literal
 import skycell.experiments
 from skycell.agent.methods import LEARNERS
 from skycell.agent.shipped import REWARD_SETS, reward_overrides
-from skycell.protocol.config import ConfigError, check, from_mapping
+from skycell.protocol.config import ConfigError, check, from_mapping, loads_toml
 from skycell.tools import scenario as sc
 from skycell.tools.evaluate import EVAL_SEED_OFFSET
 
@@ -287,7 +287,7 @@ def load_experiment(name_or_path: str) -> Experiment:
     elif not path.is_file():
         raise ConfigError("experiment", name_or_path, "no such file")
     try:
-        data = tomllib.loads(path.read_text())
+        data = loads_toml(path.read_text(), "<file>", str(path))  # nesting bounded
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError("<file>", str(path), f"is not valid TOML: {exc}") from None
     exp = from_mapping(Experiment, data, source=str(path))
