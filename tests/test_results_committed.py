@@ -30,16 +30,24 @@ def test_the_committed_report_rebuilds_from_the_committed_cells(tmp_path):
 
 
 def test_results_md_quotes_the_committed_cells():
-    rows = {(r["point"], r["method"]): r for r in csv.DictReader((STUDY / "cells.csv").open())}
+    rows = {
+        (r["point"], r["method"], r["seed"]): r
+        for r in csv.DictReader((STUDY / "cells.csv").open())
+    }
     text = (ROOT / "docs" / "RESULTS.md").read_text()
     section = text[: text.index("# World v2")]
-    quoted = re.findall(r"^\| (ee|paper|\(both\)) \| ([^|]+) \| ([\d,]+) ± ([\d,]+) \| ([\d.]+) \|",
-                        section, flags=re.M)  # fmt: skip
+    quoted = re.findall(
+        r"^\| (ee|paper|\(both\)) \| ([^|]+) \| (\d+) \| ([\d,]+) ± ([\d,]+) \| ([\d.]+) \|",
+        section,
+        flags=re.M,
+    )
     names = {"CMAD-DDQN": "cmad", "MAD-DDQN": "mad", "MADDPG": "maddpg"}
-    assert len(quoted) == 9
-    for point, method, ee, ci, cov in quoted:
-        r = rows["ee" if point == "(both)" else point, names.get(method.strip(), method.strip())]
-        assert r["seed"] == "0"
+    refs = {k for k in rows if k[1] in ("random", "hover", "spread") and k[0] == "ee"}
+    assert len(quoted) == len(rows) - len(refs)  # every cell, the references once
+    for point, method, seed, ee, ci, cov in quoted:
+        r = rows[
+            "ee" if point == "(both)" else point, names.get(method.strip(), method.strip()), seed
+        ]
         assert int(ee.replace(",", "")) == round(float(r["energy_efficiency_bits_per_joule"]))
         ci95 = float(r["energy_efficiency_bits_per_joule_ci95"])
         assert int(ci.replace(",", "")) == round(ci95)
