@@ -438,5 +438,7 @@ def test_a_damaged_campaign_file_is_named_in_one_line_not_a_traceback(smoke, tmp
     from skycell.tools.experiment import _episodes_done
 
     (tmp_path / "progress.json").write_text('{"episodes_done": -5}')
-    with pytest.raises(ConfigError, match=r"episodes_done = -5: must be an int >= 0"):
-        _episodes_done(tmp_path)
+    from skycell.agent.checkpoint import CheckpointError
+
+    with pytest.raises(CheckpointError, match=r"episodes_done = -5: must be an int in 0..3"):
+        _episodes_done(tmp_path, 3)

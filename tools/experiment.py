@@ -160,15 +160,12 @@ def _write_json(path: Path, data: Any) -> None:
     tmp.replace(path)  # a killed run never leaves a half-written file
 
 
-def _episodes_done(folder: Path) -> int:
+def _episodes_done(folder: Path, episodes: int) -> int:
+    """How far the cell's training got (tools/train.py's own check of progress.json)."""
+    from skycell.tools.train import episodes_done
+
     path = folder / "progress.json"
-    if not path.is_file():
-        return 0
-    held = read_json(path)
-    done = held.get("episodes_done") if isinstance(held, dict) else None
-    if not isinstance(done, int) or isinstance(done, bool) or done < 0:
-        raise ConfigError("--out", str(path), f"episodes_done = {done!r}: must be an int >= 0")
-    return done
+    return episodes_done(path, episodes) if path.is_file() else 0
 
 
 def _read_greedy(path: Path) -> list[dict[str, float]]:
@@ -234,7 +231,7 @@ def run_cell(recipe: dict[str, Any], out: str, commit: str) -> dict[str, Any]:
         )
         marks = sorted({*range(0, cell.episodes, cell.greedy_every), cell.episodes})
         for mark in marks:
-            if _episodes_done(folder) < mark:
+            if _episodes_done(folder, cell.episodes) < mark:
                 train(scenario, folder, progress=False, command=command, stop_after=mark)
             if any(int(r["episode"]) == mark for r in greedy):
                 continue
