@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 ARGS   ?=
 
-.PHONY: install run test bench lint format clean viewer-deps compose-test
+.PHONY: install run test bench lint format clean viewer-deps compose-test hosts-test
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -23,6 +23,13 @@ run: $(STAMP)
 
 test: $(STAMP) viewer-deps
 	$(PY) -m pytest -n 2 -q $(ARGS)
+
+# The hosts tests (tests/test_netns.py, tests/test_experiment_ray.py): the swarm across hosts
+# and a two-node Ray cluster, each host a network namespace of its own (root and iproute2;
+# they skip saying why elsewhere). A step of their own, as the compose test is, so that
+# `make test` stays short: 5 min 20 s on 2 cores (fresh clone, 2026-12-22), one test at a time.
+hosts-test: $(STAMP)
+	SKYCELL_HOSTS_TEST=1 $(PY) -m pytest -n 0 -q -rs tests/test_netns.py tests/test_experiment_ray.py $(ARGS)
 
 # The end-to-end compose test (tests/test_compose_e2e.py): builds the image with no registry
 # (a Debian base from .ci/docker-base.sh, wheels from the host), runs `compose up` of the hub

@@ -169,7 +169,7 @@ services:
 volumes:
   runs:
 
-# the files `skycell credentials init` writes (tools/credentials.py)
+# the files `skycell credentials init` writes (tools/swarm/credentials.py)
 secrets:
   ca: {file: "${SKYCELL_CREDENTIALS:-./credentials}/ca.pem"}
   hub-cert: {file: "${SKYCELL_CREDENTIALS:-./credentials}/hub.pem"}

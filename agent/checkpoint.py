@@ -18,7 +18,7 @@ state must be finite (a NaN weight is refused naming the tensor). A folder witho
 `--allow-unverified` (`UNVERIFIED_FLAG`; the command line carries it to the processes it starts
 in `UNVERIFIED_ENV`): then it loads with a warning that it cannot be checked. The same manifest
 format covers a training folder's own files (`skycell train --out`: progress.json, curves.csv,
-replay/*.npz; tools/train.py), so every file read back is checked before it is read. Every
+replay/*.npz; tools/learn/train.py), so every file read back is checked before it is read. Every
 refusal is one line naming the file.
 """
 
@@ -38,10 +38,11 @@ from typing import Any
 
 import torch
 
-from skycell.agent.config import REWARD_FIELD, AgentConfig, reward_of
+from skycell.agent.config import OLD_NEIGHBOURS, REWARD_FIELD, AgentConfig, reward_of
 from skycell.agent.maddpg import state_form
 from skycell.agent.methods import ALIASES, make_policy
 from skycell.agent.policy import Policy
+from skycell.protocol import atomic
 from skycell.protocol.config import from_mapping, to_mapping
 
 FORMAT = "skycell-agent-checkpoint"
@@ -51,6 +52,7 @@ MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "skycell-checkpoint-manifest"
 UNVERIFIED_FLAG = "--allow-unverified"
 UNVERIFIED_ENV = "SKYCELL_ALLOW_UNVERIFIED"  # "1": the flag was given (tools/cli.py sets it)
+STAGED = ".next"  # a file written but not yet committed (save_checkpoint(staged=True))
 
 log = logging.getLogger("skycell.agent.checkpoint")
 
@@ -100,26 +102,41 @@ def save_checkpoint(
     command: str,
     world_model: dict | None = None,
     flight: bool = False,
+    staged: bool = False,
 ) -> list[Path]:
     """Write one file per policy (written to a temporary name, then renamed, so a crash never
     leaves a half-written checkpoint that loads). `flight`: only what flies (the learners'
     `flight_state`: the acting network, no targets, critics or optimiser state), as the
-    shipped agents are kept; such a checkpoint cannot be trained on."""
+    shipped agents are kept; such a checkpoint cannot be trained on.
+
+    `staged`: every file, the manifest included, is left at its name + `STAGED` for the
+    caller to rename into place once everything else it saves is written too (tools/learn/train.py
+    commits a training folder's files together, so a crash leaves the old set or the new
+    one, never a mix); the paths returned are still the final ones."""
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     sums = read_manifest(d) or {}
     paths = []
     for p in policies:
         path = agent_file(d, p.agent_id)
-        tmp = path.with_suffix(".pt.tmp")
-        torch.save(policy_state(p, scenario, command, world_model, flight), tmp)
-        sums[path.name] = _sha256(tmp)
-        tmp.replace(path)
+        state = policy_state(p, scenario, command, world_model, flight)
+        if staged:  # renamed in by the save's commit (tools/learn/train.py)
+            tmp = path.with_suffix(".pt.next")
+            torch.save(state, tmp)
+            sums[path.name] = sha256_file(tmp)
+        else:
+            with atomic.atomic_path(path) as tmp:
+                torch.save(state, tmp)
+                sums[path.name] = sha256_file(tmp)
         paths.append(path)
-    tmp = d / (MANIFEST + ".tmp")
-    tmp.write_text(json.dumps({"format": MANIFEST_FORMAT, "sha256": sums}, indent=1) + "\n")
-    tmp.replace(d / MANIFEST)
+    write_sums(d / (MANIFEST + (STAGED if staged else "")), sums)
     return paths
+
+
+def write_sums(path: Path, sums: dict[str, str], fmt: str = MANIFEST_FORMAT) -> None:
+    """A manifest at `path` ({"format": fmt, "sha256": sums}), written under a temporary name
+    and renamed (tools/experiment/files.py writes a campaign's with its own `fmt`)."""
+    atomic.write_text(path, json.dumps({"format": fmt, "sha256": sums}, indent=1) + "\n")
 
 
 def allow_unverified() -> bool:
@@ -128,15 +145,15 @@ def allow_unverified() -> bool:
     return os.environ.get(UNVERIFIED_ENV) == "1"
 
 
-def write_manifest(directory: str | Path, names: Sequence[str]) -> Path:
+def write_manifest(directory: str | Path, names: Sequence[str], staged: bool = False) -> Path:
     """`directory`'s manifest.json with the SHA-256 of each of `names` (paths relative to
-    it, forward slashes), written under a temporary name and renamed."""
+    it, forward slashes), written under a temporary name and renamed. `staged`: the files are
+    still at their name + `STAGED`, and so is the manifest written (save_checkpoint's)."""
     d = Path(directory)
-    sums = {n: _sha256(d / n) for n in names}
-    tmp = d / (MANIFEST + ".tmp")
-    tmp.write_text(json.dumps({"format": MANIFEST_FORMAT, "sha256": sums}, indent=1) + "\n")
-    tmp.replace(d / MANIFEST)
-    return d / MANIFEST
+    suffix = STAGED if staged else ""
+    sums = {n: sha256_file(d / (n + suffix)) for n in names}
+    write_sums(d / (MANIFEST + suffix), sums)
+    return d / (MANIFEST + suffix)
 
 
 def unverified(d: Path, what: str, allow: bool | None = None) -> None:
@@ -177,7 +194,8 @@ def one_line(exc: BaseException, limit: int = 160) -> str:
     return f"{type(exc).__name__}: {first}" if first else type(exc).__name__
 
 
-def _sha256(path: Path) -> str:
+def sha256_file(path: Path) -> str:
+    """The file's SHA-256, hex."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -185,21 +203,22 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def read_manifest(d: Path) -> dict[str, str] | None:
-    """File name -> SHA-256 from `d`'s manifest; None where there is none (an older save)."""
-    path = d / MANIFEST
+def read_manifest(
+    d: Path, name: str = MANIFEST, fmt: str = MANIFEST_FORMAT, what: str = "checkpoint"
+) -> dict[str, str] | None:
+    """File name -> SHA-256 from `d`'s manifest (`name`, of format `fmt`: a `what`
+    manifest); None where there is none (an older save)."""
+    path = d / name
     if not path.is_file():
         return None
     try:
         m = json.loads(path.read_text())
         sums = m["sha256"]
-        ok = m.get("format") == MANIFEST_FORMAT and isinstance(sums, dict)
+        ok = m.get("format") == fmt and isinstance(sums, dict)
     except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
-        raise CheckpointError(
-            f"{path}: not a readable checkpoint manifest ({one_line(exc)})"
-        ) from None
+        raise CheckpointError(f"{path}: not a readable {what} manifest ({one_line(exc)})") from None
     if not ok or not all(isinstance(v, str) for v in sums.values()):
-        raise CheckpointError(f"{path}: not a skycell checkpoint manifest")
+        raise CheckpointError(f"{path}: not a skycell {what} manifest")
     return sums
 
 
@@ -214,7 +233,7 @@ def _verify(path: Path, sums: dict[str, str] | None, name: str | None = None) ->
             f"{path}: not in {MANIFEST} (saved apart from the others, or added by hand)"
         )
     try:
-        have = _sha256(path)
+        have = sha256_file(path)
     except OSError as exc:
         raise CheckpointError(f"{path}: cannot read it ({exc.strerror})") from None
     if have != want:
@@ -305,9 +324,23 @@ class Checkpoint:
         learnt the paper's ("paper"; MADDPG: "interference-free")."""
         return reward_of(self.method, next(iter(self.agents.values()))["hyperparameters"] or {})
 
+    @property
+    def neighbours(self) -> str:
+        """CMAD-DDQN's view of a neighbour it learnt with (`agent.state.neighbours`); the
+        paper's distance form for a checkpoint saved before that was a choice."""
+        hyper = next(iter(self.agents.values()))["hyperparameters"] or {}
+        return str((hyper.get("state") or {}).get("neighbours", OLD_NEIGHBOURS))
+
     def refuse_other_reward(self, cfg: AgentConfig) -> None:
         """A CheckpointError when this run would go on learning with another reward than the
-        one the networks learnt (their values estimate that reward's return, not this one's)."""
+        one the networks learnt (their values estimate that reward's return, not this one's),
+        or, for CMAD-DDQN, with another state form (its first layer reads the other one)."""
+        if self.method == "cmad" and cfg.state.neighbours != self.neighbours:
+            raise CheckpointError(
+                f"{self.directory}: learnt with agent.state.neighbours = {self.neighbours!r}, "
+                f"this run sets {cfg.state.neighbours!r}: a learner goes on only with the state "
+                f"it learnt (set agent.state.neighbours = {self.neighbours!r}, or train anew)"
+            )
         wanted = reward_of(self.method, to_mapping(cfg))
         if wanted != self.reward:
             name = "agent." + ".".join(REWARD_FIELD[self.method][0])
@@ -319,7 +352,9 @@ class Checkpoint:
 
     def config(self) -> AgentConfig:
         hyper = next(iter(self.agents.values()))["hyperparameters"]
-        return from_mapping(AgentConfig, hyper) if hyper else AgentConfig()
+        cfg = from_mapping(AgentConfig, hyper) if hyper else AgentConfig()
+        cfg.state.neighbours = self.neighbours  # the default changed; the checkpoint's holds
+        return cfg
 
     def policy(self, agent_id: int, cfg: AgentConfig | None = None) -> Policy:
         """Agent `agent_id`'s policy with its learner state restored (learning off). `cfg`
@@ -333,6 +368,9 @@ class Checkpoint:
         if self.method == "maddpg":  # the networks' own form, whatever the run sets
             form = state_form(st["learner"])
             cfg = dataclasses.replace(cfg, maddpg=dataclasses.replace(cfg.maddpg, action_form=form))
+        if self.method == "cmad":  # the same for CMAD-DDQN's view of its neighbours
+            view = dataclasses.replace(cfg.state, neighbours=self.neighbours)
+            cfg = dataclasses.replace(cfg, state=view)
         pol = make_policy(self.method, agent_id, self.n_agents, st["seed"], cfg)
         if getattr(pol, "state_size", 0) != self.state_size:
             raise CheckpointError(

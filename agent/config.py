@@ -17,6 +17,11 @@ from typing import Any
 from skycell.protocol.config import ConfigError, check
 
 DDQN_REWARDS = ("ee", "paper")  # agent.reward (agent/reward.py)
+# agent.state.neighbours, CMAD-DDQN's view of a neighbour (agent/state.py): "bearing" adds
+# where it is (x and y offsets) to the paper's distance, score and energy; "distance" is the
+# paper's. A mapping or checkpoint saved before the choice existed had the paper's.
+NEIGHBOUR_FORMS = ("bearing", "distance")
+OLD_NEIGHBOURS = "distance"
 # where each learner's reward is named in the agent config, and what a mapping or checkpoint
 # saved before rewards were a choice learnt (the paper's)
 REWARD_FIELD: dict[str, tuple[tuple[str, ...], str]] = {
@@ -43,9 +48,10 @@ def reward_of(method: str, agent: dict[str, Any]) -> str:
 class StateConfig:
     """What the state builders scale by (docs/MODEL.md, State and reward). `e_ref`, the largest
     energy one move can cost in a step: 1738.08 J, a 10 m climb under zeng2019 with dt = 1 s
-    (dt P(0) + m g zs). Every field is derived from the world by the scenario loader; the
-    defaults here are what it derives for the paper's world, for code that builds a config
-    without a scenario."""
+    (dt P(0) + m g zs). Every field but `neighbours` is derived from the world by the scenario
+    loader; the defaults here are what it derives for the paper's world, for code that builds
+    a config without a scenario. `neighbours` is CMAD-DDQN's view of a neighbour
+    (NEIGHBOUR_FORMS, agent/state.py)."""
 
     width: float = 1000.0
     height: float = 1000.0
@@ -56,8 +62,17 @@ class StateConfig:
     e_ref: float = 1738.08
     e_hover: float = 168.48  # dt P(0): the EE reward's unit of energy (agent/reward.py)
     z_step: float = 10.0  # world.uavs.z_step: the spread policy's largest climb
+    neighbours: str = "bearing"  # NEIGHBOUR_FORMS: the one field a scenario sets
+
+    @property
+    def bearing(self) -> bool:
+        return self.neighbours == "bearing"
 
     def validate(self) -> None:
+        allowed = ", ".join(repr(f) for f in NEIGHBOUR_FORMS)
+        check(
+            self.neighbours in NEIGHBOUR_FORMS, "neighbours", self.neighbours, f"one of {allowed}"
+        )
         check(self.width > 0, "width", self.width, "must be > 0 (metres)")
         check(self.height > 0, "height", self.height, "must be > 0 (metres)")
         check(self.h_max > self.h_min, "h_max", self.h_max, f"must be > h_min = {self.h_min}")

@@ -33,7 +33,7 @@ import torch
 from torch import nn
 
 from skycell.agent.config import DDQNConfig
-from skycell.agent.replay import ReplayBuffer
+from skycell.agent.replay_buffer import ReplayBuffer
 from skycell.protocol.config import ConfigError
 
 

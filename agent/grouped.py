@@ -30,7 +30,7 @@ Updates are lazy. `due` queues agent u's minibatch; `flush` runs one stacked ste
 queued agent. Everything that reads the weights (a greedy action, a checkpoint, a second `due`
 of the same agent) flushes first, so the result never depends on when the caller flushes. The
 in-process swarm flushes once per step, after every agent has stored its transition and before
-any acts (tools/local_swarm.py); that is what makes the step one batched update.
+any acts (tools/swarm/local_swarm.py); that is what makes the step one batched update.
 """
 
 from __future__ import annotations

@@ -48,7 +48,7 @@ from torch import nn
 from skycell.agent.config import MADDPGConfig
 from skycell.agent.ddqn import linear_schedule, mlp, seed_streams, torch_device
 from skycell.agent.policy import MOVE_SLACK
-from skycell.agent.replay import ReplayBuffer
+from skycell.agent.replay_buffer import ReplayBuffer
 
 ACTION_FEATURES = 3  # cartesian: dx, dy, distance over max_distance; polar: cos, sin, distance
 ACTION_FORM = "cartesian"  # the default form (agent/config.py MADDPG_ACTION_FORMS)

@@ -150,13 +150,14 @@ class DdqnPolicy(Policy):
 
 
 class CmadPolicy(DdqnPolicy):
-    """CMAD-DDQN: 23-number state from own sensing and the neighbours' telemetry."""
+    """CMAD-DDQN: a state from own sensing and the neighbours' telemetry (23 numbers in the
+    paper's distance form, 35 with bearings: agent/state.py)."""
 
     method: ClassVar[str] = "cmad"
     sends = SENDS["cmad"]
 
     def _state_size(self) -> int:
-        return cmad_state_size(self.cfg.state.max_neighbours)
+        return cmad_state_size(self.cfg.state.max_neighbours, self.cfg.state.bearing)
 
     def build_state(self, obs, inbox):
         return cmad_state(obs, inbox, self.cfg.state)

@@ -69,7 +69,7 @@ class Policy(ABC):
 
     def prepare(self, obs: Observation, inbox: Mapping[int, Telemetry]) -> None:
         """The first half of `act`, for a runtime that acts in two phases (in-process grouped
-        training, tools/local_swarm.py): every agent prepares, the learners' stacked update
+        training, tools/swarm/local_swarm.py): every agent prepares, the learners' stacked update
         runs, then every agent calls `act_prepared(obs)`. The pair must mean exactly `act`.
         Default: remember the arguments; a learner overrides it to store its transition."""
         self._prepared = (obs, inbox)

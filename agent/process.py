@@ -19,7 +19,7 @@ SIGTERM/SIGINT (ledger and Leave first), or when the hub's liveliness token has 
 `HUB_GRACE_S` (the hub died: nothing left to do).
 
 This module knows the agent and the protocol only: it never imports hub/ (the world) or
-tools/ (the CLI). The `skycell agent` front (tools/processes.py) parses the flags and calls
+tools/ (the CLI). The `skycell agent` front (tools/swarm/processes.py) parses the flags and calls
 `run_agent`; the fork server that starts agents quickly is tools/forkserver.py.
 """
 
@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import time
 from dataclasses import asdict
@@ -38,19 +37,25 @@ from skycell.protocol import keys as K
 from skycell.protocol.bounds import Bounds
 from skycell.protocol.codec import encode
 from skycell.protocol.config import ConfigError, from_mapping
-from skycell.protocol.errors import ProtocolError, RejectLog
+from skycell.protocol.errors import ProtocolError
 from skycell.protocol.messages import End, Join, Leave, Welcome
-from skycell.protocol.process import fast_exit, open_failure, set_title
+from skycell.protocol.process import (
+    Stop,
+    StopReason,
+    fast_exit,
+    on_stop_signals,
+    open_member,
+    set_title,
+)
+from skycell.protocol.rejects import RejectLog
 from skycell.protocol.reports import REPORT_EVERY_S, REPORT_EVERY_STEPS, encode_report
 from skycell.protocol.security import (
     CredentialError,
-    check_endpoints,
     default_endpoint,
     from_args,
-    session_security,
 )
 from skycell.protocol.swarm import SwarmConfig
-from skycell.protocol.zenoh_bus import ZenohBus, zenoh_config
+from skycell.protocol.zenoh_bus import ZenohBus
 
 log = logging.getLogger("skycell.agent")
 
@@ -61,7 +66,7 @@ MESH_WAIT_S = 2.0  # after this, wait only for the telemetry peers that are aliv
 
 class AgentProcess:
     """One agent's membership and steps on an open `ZenohBus`; `args` carries the
-    `skycell agent` flags (tools/processes.py)."""
+    `skycell agent` flags (tools/swarm/processes.py)."""
 
     def __init__(self, bus: ZenohBus, args: argparse.Namespace, secure_id: int | None = None):
         self.bus = bus
@@ -78,7 +83,7 @@ class AgentProcess:
         self.rejects = RejectLog()
         self.welcome: Welcome | None = None
         self.machine: Any = None
-        self.stop_reason: str | None = None
+        self.stop_reason: StopReason | None = None
         self.hub_seen = False
         self.hub_gone_at: float | None = None
         self.live_peers: set[int] = set()
@@ -361,9 +366,9 @@ class AgentProcess:
 
     def _check_stop(self) -> None:
         if self.stop_reason is not None:
-            raise _Stop(self.stop_reason)
+            raise Stop(self.stop_reason)
         if self.hub_gone_at is not None and time.monotonic() - self.hub_gone_at > HUB_GRACE_S:
-            raise _Stop("hub gone")
+            raise Stop(StopReason.HUB_GONE)
 
     def loop(self) -> None:
         b, m = self.bus, self.machine
@@ -391,12 +396,8 @@ class AgentProcess:
             b.pump(0.05)
 
 
-class _Stop(Exception):
-    pass
-
-
 def _welcome_part(w: Welcome, key: str) -> Any:
-    """One part of the Welcome's scenario mapping (tools/processes.welcome_mapping)."""
+    """One part of the Welcome's scenario mapping (tools/swarm/processes.welcome_mapping)."""
     if key not in w.scenario:
         raise ConfigError(key, None, "missing from the hub's Welcome; is the hub older?", "Welcome")
     return w.scenario[key]
@@ -419,9 +420,7 @@ def run_agent(args: argparse.Namespace) -> int:
         listen = [default_endpoint("tcp/127.0.0.1:0", secure)] if args.mode == "peer" else []
     listen = [e for e in listen if e != "none"]
     connect = args.connect or [default_endpoint("tcp/127.0.0.1:7447", secure)]
-    check_endpoints(listen, secure, "--listen")
-    check_endpoints(connect, secure, "--connect")
-    sec, secure_id = None, None
+    secure_id = None
     if creds is not None:
         secure_id = creds.agent_id
         if secure_id is None:
@@ -430,30 +429,23 @@ def run_agent(args: argparse.Namespace) -> int:
             raise CredentialError(
                 "--cert", str(creds.cert), f"agent-{secure_id}'s; this is agent {args.want_id}"
             )
-        sec = session_security(creds, K.Keys(args.prefix), creds.agents, args.mode == "client")
-    cfg = zenoh_config(
-        args.mode,
-        listen=listen,
-        connect=connect,
-        lease_s=args.lease_s,
+    client = args.mode == "client"
+    bus = open_member(
+        "agent", creds, args.mode, listen, connect,
+        n_agents=creds.agents if creds is not None else 0, prefix=args.prefix,
+        lease_s=args.lease_s, router=client,
         # a client gives up on the router after --join-timeout (-1, for ever, would hang a
         # container whose hub is unreachable)
-        connect_timeout_ms=int(args.join_timeout * 1000) if args.mode == "client" else None,
-        security=sec,
-    )
-    try:
-        bus = ZenohBus.open(cfg, retry_s=args.join_timeout if args.mode == "client" else 0.0)
-    except Exception as exc:  # noqa: BLE001 - zenoh.ZError: a port in use, a bad endpoint
-        print(open_failure("agent", exc, listen), file=sys.stderr)
-        fast_exit(2)
+        connect_timeout_ms=int(args.join_timeout * 1000) if client else None,
+        retry_s=args.join_timeout if client else 0.0,
+    )  # fmt: skip
     agent = AgentProcess(bus, args, secure_id)
 
-    def on_signal(signum: int, _frame: Any) -> None:
-        agent.stop_reason = signal.Signals(signum).name
+    def on_stop(reason: StopReason) -> None:
+        agent.stop_reason = reason
         bus.wake()
 
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    on_stop_signals(on_stop)
     rc = 0
     try:
         w = agent.join()
@@ -461,10 +453,10 @@ def run_agent(args: argparse.Namespace) -> int:
         if args.health_file:
             Path(args.health_file).write_text(str(w.agent))
         agent.loop()
-    except _Stop as exc:
-        rc = 0 if str(exc) in ("SIGTERM", "SIGINT") else 4
+    except Stop as exc:
+        rc = 0 if exc.reason.signalled else 4
         log.warning("agent stopping: %s", exc)
-        if agent.machine is not None and str(exc) != "hub gone":
+        if agent.machine is not None and exc.reason is not StopReason.HUB_GONE:
             agent.report()
             bus.publish(
                 agent.join_key,
@@ -472,7 +464,7 @@ def run_agent(args: argparse.Namespace) -> int:
                 attachment=agent.att,
             )
             time.sleep(0.05)  # let the last puts leave before the session closes
-        if str(exc) == "hub gone":
+        if exc.reason is StopReason.HUB_GONE:
             print("skycell agent: the hub is gone; leaving", file=sys.stderr)
     except TimeoutError as exc:
         print(f"skycell agent: {exc}", file=sys.stderr)

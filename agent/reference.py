@@ -6,7 +6,7 @@ there for the rest of the episode. No messages, no learning, no randomness: what
 learner's energy efficiency above it is what learning bought beyond "spread out and stay".
 
 The pure functions here serve both the agent (SpreadPolicy, one UAV) and the evaluator
-(tools/evaluate.py, R runs x U UAVs at once); `spread_moves` uses only operations that numpy
+(tools/learn/evaluate.py, R runs x U UAVs at once); `spread_moves` uses only operations that numpy
 rounds correctly elementwise (+, -, *, /, sqrt, comparisons), so one UAV's move is the same
 float whether it is computed alone or in a batch, and the batch reproduces the swarm bit for bit.
 """

@@ -25,8 +25,9 @@ from skycell.protocol import keys
 from skycell.protocol.accounting import Ledger
 from skycell.protocol.bounds import Bounds
 from skycell.protocol.codec import encode
-from skycell.protocol.errors import ProtocolError, RejectLog
+from skycell.protocol.errors import ProtocolError
 from skycell.protocol.messages import Action, Observation, Telemetry
+from skycell.protocol.rejects import RejectLog
 
 Send = Callable[[str, bytes], None]
 Step = tuple[int, int]  # (episode, step)
@@ -82,7 +83,7 @@ class AgentMachine:
         self._tel_keys: dict[int, str] = {}  # receiver -> its telemetry key
         # two-phase acting (in-process grouped training): when the step's telemetry is in, the
         # policy only prepares; the transport calls `complete()` once every agent has, after
-        # the learners' stacked update (tools/local_swarm.py)
+        # the learners' stacked update (tools/swarm/local_swarm.py)
         self.two_phase = False
         self.prepared: Observation | None = None
 

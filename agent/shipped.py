@@ -9,7 +9,7 @@ files as `skycell train` saved them (agent/checkpoint.py, with its manifest of c
 `shipped.json`, which says how they were made: the reward, the exact `skycell train` and
 `skycell ship` commands and their commits, the scenario and world-model fingerprint, the
 episodes, and the final evaluation with its 95 % CI beside the random, hover and spread
-policies' on the same seeded runs (`skycell ship` writes it, tools/ship.py).
+policies' on the same seeded runs (`skycell ship` writes it, tools/learn/ship.py).
 
 A run "fits" a shipped checkpoint when it flies the same method with the same reward and the
 same number of UAVs in the same world: the world model fingerprint and the world section of

@@ -2,9 +2,15 @@
 
 Three states (docs/MODEL.md: State and reward, MAD-DDQN, MADDPG):
 
-- CMAD-DDQN, 5 + 3K numbers (23 with K = 6): own x/X, y/Y, (h - h_min)/(h_max - h_min),
-  C/|users|, e/e_ref, then the K nearest *received* neighbours, nearest first, as K distances
-  / R_c, K scores / |users|, K energies / e_ref; missing ones padded with 1, 0, 0.
+- CMAD-DDQN, 5 + 3K numbers (23 with K = 6; `agent.state.neighbours = "distance"`, the
+  paper's): own x/X, y/Y, (h - h_min)/(h_max - h_min), C/|users|, e/e_ref, then the K nearest
+  *received* neighbours, nearest first, as K distances / R_c, K scores / |users|, K energies /
+  e_ref; missing ones padded with 1, 0, 0. With `"bearing"` (the default), 5 + 5K numbers (35):
+  the same, then K x offsets (x_j - x) / R_c and K y offsets (y_j - y) / R_c, padded with 0.
+  A distance says how near a neighbour is, not which way: an agent that sees only distances
+  cannot tell which of its moves takes it away from a crowd, and so cannot learn to spread
+  (docs/MODEL.md, State and reward). The offsets are computed from the positions the
+  telemetry already carries, so the messages and their overhead do not change.
 - MAD-DDQN, the own 5 numbers only: no messages, so no neighbour information at all.
 - MADDPG actor observation, 4 + 5 (U - 1) numbers: own x/X, y/Y, e/e_ref, C/|users|, then for
   every other UAV in id order x/X, y/Y, e/e_ref, C/|users|, present. `present` (1 or 0) is our
@@ -41,8 +47,9 @@ from skycell.protocol.messages import Observation, Telemetry
 OWN_SIZE = 5
 
 
-def cmad_state_size(max_neighbours: int = 6) -> int:
-    return OWN_SIZE + 3 * max_neighbours
+def cmad_state_size(max_neighbours: int = 6, bearing: bool = False) -> int:
+    """CMAD-DDQN's state length: 23 for the paper's K = 6 distance form, 35 with bearings."""
+    return OWN_SIZE + (5 if bearing else 3) * max_neighbours
 
 
 MAD_STATE_SIZE = OWN_SIZE
@@ -83,8 +90,9 @@ def _own_core(pos, score, energy, n_users, cfg: StateConfig) -> np.ndarray:
 
 
 def _neighbour_core(own_pos, nb_pos, nb_score, nb_energy, nb_mask, n_users, cfg: StateConfig):
-    """Candidates (..., M) -> (..., 3K) float64: the K nearest valid candidates by 3D
-    distance (stable sort, so equal distances keep the candidates' order), padded."""
+    """Candidates (..., M) -> (..., 3K) float64 (5K with bearings): the K nearest valid
+    candidates by 3D distance (stable sort, so equal distances keep the candidates' order),
+    padded."""
     k = cfg.max_neighbours
     own_pos = _f32(own_pos)
     nb_pos = _f32(nb_pos)
@@ -107,14 +115,16 @@ def _neighbour_core(own_pos, nb_pos, nb_score, nb_energy, nb_mask, n_users, cfg:
     dist_k = np.take_along_axis(dist, order, axis=-1)
     score_k = np.take_along_axis(nb_score, order, axis=-1)
     energy_k = np.take_along_axis(nb_energy, order, axis=-1)
-    return np.concatenate(
-        [
-            np.where(valid, dist_k / cfg.range_m, 1.0),
-            np.where(valid, score_k / n_users, 0.0),
-            np.where(valid, energy_k / cfg.e_ref, 0.0),
-        ],
-        axis=-1,
-    )
+    blocks = [
+        np.where(valid, dist_k / cfg.range_m, 1.0),
+        np.where(valid, score_k / n_users, 0.0),
+        np.where(valid, energy_k / cfg.e_ref, 0.0),
+    ]
+    if cfg.bearing:  # where each neighbour is: its offset from this UAV, x then y
+        for axis in (0, 1):
+            off = np.take_along_axis(nb_pos[..., axis] - own_pos[..., None, axis], order, axis=-1)
+            blocks.append(np.where(valid, off / cfg.range_m, 0.0))
+    return np.concatenate(blocks, axis=-1)
 
 
 def _maddpg_core(pos, score, energy, present, n_users, cfg: StateConfig) -> np.ndarray:
@@ -162,7 +172,7 @@ mad_state = own_state
 
 
 def cmad_state(obs: Observation, inbox: Mapping[int, Telemetry], cfg: StateConfig) -> np.ndarray:
-    """CMAD-DDQN's state, 5 + 3K numbers (float32)."""
+    """CMAD-DDQN's state, 5 + 3K numbers, or 5 + 5K with bearings (float32)."""
     tels = fresh_neighbours(obs, inbox)
     out = _cmad_state_scalar(obs, tels, cfg)
     return out if out is not None else _cmad_state_numpy(obs, tels, cfg)
@@ -218,6 +228,11 @@ def _cmad_state_scalar(obs: Observation, tels: list[Telemetry], cfg: StateConfig
         vals.extend([0.0] * pad)
         vals.extend([r[7 + 4 * i] / e_ref for i in order])
         vals.extend([0.0] * pad)
+        if cfg.bearing:
+            vals.extend([(r[4 + 4 * i] - x) / range_m for i in order])
+            vals.extend([0.0] * pad)
+            vals.extend([(r[5 + 4 * i] - y) / range_m for i in order])
+            vals.extend([0.0] * pad)
     except (ArithmeticError, TypeError, ValueError):
         return None
     return np.array(vals, dtype=np.float32)
@@ -290,8 +305,8 @@ def cmad_state_batch(
 ) -> np.ndarray:
     """All agents of R runs at once: pos (R, U, 3), score/energy (R, U), `neighbours`
     (R, U, K') ids in the hub's order with -1 padding, optional `received` (R, U, K') bool
-    (False: that telemetry missed the deadline) -> (R, U, 5 + 3K) float32, bit-identical to
-    :func:`cmad_state` on the same (float32-rounded) values."""
+    (False: that telemetry missed the deadline) -> (R, U, 5 + 3K or 5 + 5K) float32,
+    bit-identical to :func:`cmad_state` on the same (float32-rounded) values."""
     pos = np.asarray(pos)
     nbr = np.asarray(neighbours)
     r, u = nbr.shape[:2]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from time import perf_counter
 from typing import Literal
 
 import numpy as np
@@ -19,8 +20,9 @@ from skycell.hub.world import StepInfo, World
 from skycell.protocol import keys
 from skycell.protocol.bounds import Bounds
 from skycell.protocol.codec import encode
-from skycell.protocol.errors import ProtocolError, RejectLog
+from skycell.protocol.errors import ProtocolError
 from skycell.protocol.messages import Action, End, Observation
+from skycell.protocol.rejects import RejectLog
 
 Send = Callable[[str, bytes], None]
 Topology = Literal["anr", "global"]
@@ -85,6 +87,11 @@ class Coordinator:
         # a list append per message instead of a call chain.
         self.log: list[tuple[str, bytes]] | None = None
         self._obs_cache: tuple | None = None  # (info, absent, observations) of this step
+        # Seconds in `_publish` (observations built, encoded, sent, and the step callback) and
+        # in its sends alone, summed over every publish: the hub's benchmark splits a step's
+        # time with them (hub/process.py), as `World.profile` splits the world's.
+        self.publish_s = 0.0
+        self.send_s = 0.0
 
     # -- publishing -------------------------------------------------------------------------
     def start_episode(self) -> None:
@@ -169,18 +176,24 @@ class Coordinator:
         return out
 
     def _publish(self) -> None:
+        t0 = perf_counter()
         self.actions = {}
         self.pending = set(self.known) - self.absent
         self.counters.absent_actions += len(self.absent)
         send, prefix, log = self.send, self.prefix, self.log
         self._obs_cache = None  # always from the step's arrays as they are now
+        sent = 0.0
         for j, obs in zip(self.known, self.observations(), strict=True):
             key, data = keys.obs(j, prefix), encode(obs)
+            ts = perf_counter()
             send(key, data)
+            sent += perf_counter() - ts
             if log is not None:
                 log.append((key, data))
         if self.on_step is not None and self.info is not None:
             self.on_step(self, self.info)
+        self.send_s += sent
+        self.publish_s += perf_counter() - t0
 
     # -- collecting -------------------------------------------------------------------------
     def on_action(self, key: str, payload: bytes) -> None:

@@ -3,8 +3,8 @@
 It owns the clock and the world (the same `Coordinator` as the in-process swarm), waits for
 N agents to join, binds each id to the joining session's Zenoh id, runs the lockstep steps
 with the deadlines of `SwarmConfig`, and never relays telemetry. At the end it tells the agents
-(End), collects their end-of-run reports and writes the run's summary (through the `summarise`
-it is given: `tools/up.summarise_run`, the same keys as the in-process swarm). The telemetry it
+(End), collects their end-of-run reports and builds the run's summary itself
+(hub/run_summary.py: the same keys as the in-process swarm's, and its own). The telemetry it
 never sees reaches it as the rows each agent reports having put (protocol/reports.py: in
 batches during the run, the rest in the final report); the hub hands them to its recording's
 /telemetry and builds the summary's overhead from the very same rows, so the two agree by
@@ -15,7 +15,7 @@ Everything happens on the main thread: Zenoh callbacks only queue what arrived
 (`protocol/zenoh_bus.py`), `ZenohBus.pump` hands it to the handlers here.
 
 This module knows the world and the protocol only: no learner, no torch, no CLI. The
-`skycell hub` front (tools/processes.py) parses the flags, loads and checks the scenario and
+`skycell hub` front (tools/swarm/processes.py) parses the flags, loads and checks the scenario and
 calls `run_hub` with the world's config, the swarm's timing and the scenario as the mapping the
 agents are welcomed with, plus the hooks that need tools/ (summary, recording).
 """
@@ -25,7 +25,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import signal
 import sys
 import time
 from collections.abc import Callable
@@ -41,10 +40,18 @@ from skycell.hub.run_summary import run_summary
 from skycell.protocol import keys as K
 from skycell.protocol.bounds import WELCOME_KEY as BOUNDS_KEY
 from skycell.protocol.codec import encode
-from skycell.protocol.errors import ProtocolError, RejectLog
+from skycell.protocol.errors import ProtocolError
 from skycell.protocol.messages import End, Join, Leave, Welcome
 from skycell.protocol.methods import canonical, sends
-from skycell.protocol.process import fast_exit, open_failure, set_title
+from skycell.protocol.process import (
+    Stop,
+    StopReason,
+    fast_exit,
+    on_stop_signals,
+    open_member,
+    set_title,
+)
+from skycell.protocol.rejects import RejectLog
 from skycell.protocol.report_fence import ReportFence
 from skycell.protocol.reports import (
     TelemetryTally,
@@ -53,13 +60,11 @@ from skycell.protocol.reports import (
 )
 from skycell.protocol.security import (
     CredentialError,
-    check_endpoints,
     default_endpoint,
     from_args,
-    session_security,
 )
 from skycell.protocol.swarm import SwarmConfig
-from skycell.protocol.zenoh_bus import ZenohBus, zenoh_config
+from skycell.protocol.zenoh_bus import ZenohBus
 
 log = logging.getLogger("skycell.hub")
 
@@ -68,17 +73,14 @@ REPORT_TIMEOUT_S = 5.0
 STOP_REPORT_TIMEOUT_S = 1.0  # stopped early (a signal): what the agents still report
 PROGRESS_EVERY_S = 0.2
 MAX_FLAGS = 64  # report_invalid events kept (one per session and field); the rest are counted
-FORGED_END = "forged End"  # the stop reason of an End the hub did not send (--insecure)
+FORGED_END = StopReason.FORGED_END.value  # the summary's `interrupted` then (--insecure)
 FORGED_END_STATUS = 5  # the hub's exit status then
-
-
-# summarise(counters, ledger, wall_s, sends, missed_telemetry=, rejected=, transport=): the
-# run's summary with the in-process swarm's keys (tools/up.summarise_run bound to the scenario)
-Summarise = Callable[..., dict[str, Any]]
-
-
-class Stop(Exception):
-    """SIGTERM/SIGINT, or the parent that started this hub is gone."""
+# the hub's exit status by why it stopped early (1: any other)
+STOP_STATUS = {
+    StopReason.SIGTERM: 143,
+    StopReason.SIGINT: 130,
+    StopReason.FORGED_END: FORGED_END_STATUS,
+}
 
 
 class HubProcess:
@@ -97,7 +99,6 @@ class HubProcess:
         scenario: dict[str, Any],
         bus: ZenohBus,
         *,
-        summarise: Summarise,
         trajectory: bool = False,
         barrier: str | None = None,
         recorder: Any = None,
@@ -112,6 +113,7 @@ class HubProcess:
         self.world_cfg = world
         self.method = scenario["method"]
         self.seed = scenario["seed"]
+        self.scenario_name = scenario["name"]
         self.bus = bus
         self.n = world.uavs.count
         self.swarm = swarm
@@ -119,7 +121,6 @@ class HubProcess:
         self.keys = K.Keys(self.prefix)
         self._end_key = self.keys.end()
         self.sends = sends(self.method)
-        self.summarise = summarise
         self.rejects = RejectLog()
         self.barrier = Path(barrier) if barrier else None
         self.recorder = recorder
@@ -152,7 +153,7 @@ class HubProcess:
         self.rebinds = RebindLimit()  # binds of one id to new sessions, rate-limited
         self.event_budget = EventBudget()  # join / report_lost events kept per id
         self.impostors = 0
-        self.stop_reason: str | None = None
+        self.stop_reason: StopReason | None = None
         self.bounds = bounds_of(world, scenario["episodes"])
         self._scenario_dict = {
             **scenario,
@@ -184,7 +185,9 @@ class HubProcess:
             self.recorder.message(key, payload)
 
     def _event(self, kind: str, **fields: Any) -> None:
-        ev = {"t": time.time(), "event": kind, **fields}
+        # the step beside the wall clock: how long something lasted in steps is what a test or
+        # a reader of the summary can hold the hub's counters to (absent_actions)
+        ev = {"t": time.time(), "step": self._steps_done, "event": kind, **fields}
         self.events.append(ev)
         log.info("%s %s", kind, fields)
         if self.recorder is not None:
@@ -234,7 +237,7 @@ class HubProcess:
         if self.forged_ends == 1:
             self._event("forged_end", attachment=sender, bytes=len(payload))
             log.error("an End the hub did not send arrived (--insecure): stopping the run")
-        self.stop_reason = FORGED_END
+        self.stop_reason = StopReason.FORGED_END
 
     # ---- membership ---------------------------------------------------------------------
     def on_join(self, key: str, payload: bytes, attachment: bytes | None) -> None:
@@ -401,7 +404,7 @@ class HubProcess:
         if self.stop_reason is not None:
             raise Stop(self.stop_reason)
         if self.parent_pid is not None and os.getppid() != self.parent_pid:
-            raise Stop("parent gone")
+            raise Stop(StopReason.PARENT_GONE)
 
     def wait_for_agents(self) -> None:
         t_end = time.monotonic() + self.swarm.join_timeout_s
@@ -442,21 +445,8 @@ class HubProcess:
         coord.start_episode()
         tm["fanout_s"] += perf() - t
         t_next = mono() + self.pace_s
-        # advance = world step + fan-out (observations built, encoded, put); time the fan-out
-        # (and the puts within it) apart for the benchmark
-        send, publish = coord.send, coord._publish
-        fan = [0.0, 0.0]
-
-        def timed_send(key: str, payload: bytes) -> None:
-            t0 = perf()
-            send(key, payload)
-            fan[1] += perf() - t0
-
-        def timed_publish() -> None:
-            t0 = perf()
-            publish()
-            fan[0] += perf() - t0
-
+        # advance = world step + fan-out (observations built, encoded, put); the coordinator
+        # times the fan-out and the puts within it (Coordinator.publish_s, send_s)
         while not coord.finished:
             self._check_stop()
             if self.pace_s > 0:  # at most one step per pace_s (demos, fault tests)
@@ -478,14 +468,13 @@ class HubProcess:
                 coord.advance()  # end of episode: reset + publish (or End)
                 tm["fanout_s"] += perf() - t2
                 continue
-            fan[0] = fan[1] = 0.0
-            coord.send, coord._publish = timed_send, timed_publish
+            publish_s, send_s = coord.publish_s, coord.send_s
             coord.advance()
-            coord.send, coord._publish = send, publish
             dt = perf() - t2
-            tm["fanout_s"] += fan[0]
-            tm["put_s"] += fan[1]
-            tm["world_s"] += dt - fan[0]
+            fan = coord.publish_s - publish_s
+            tm["fanout_s"] += fan
+            tm["put_s"] += coord.send_s - send_s
+            tm["world_s"] += dt - fan
         self.wall_s = perf() - self.t_start
         tm["cpu_main_s"] = time.thread_time() - cpu_main
         tm["cpu_process_s"] = time.process_time() - cpu_all
@@ -531,14 +520,13 @@ def run_hub(
     scenario: dict[str, Any],
     args: Any,
     *,
-    summarise: Summarise,
     open_recorder: Callable[[], Any] | None = None,
     write_summary: Callable[[dict[str, Any]], None] | None = None,
     format_summary: Callable[[dict[str, Any]], str] | None = None,
 ) -> int:
     """The hub process until the run ends; never returns (`fast_exit`).
 
-    `args` carries the `skycell hub` flags (tools/processes.py): Zenoh's mode, listen and
+    `args` carries the `skycell hub` flags (tools/swarm/processes.py): Zenoh's mode, listen and
     connect, the test hooks (trajectory, barrier, ready_file, pace), progress, quiet, verbose
     and exit_with_parent. `open_recorder()` opens the MCAP recording (None: no recording),
     `write_summary(out)` writes --summary-json before the recording is closed with it;
@@ -550,38 +538,26 @@ def run_hub(
     )
     creds = from_args(args)
     secure = creds is not None
+    if creds is not None and creds.agent_id is not None:
+        raise CredentialError("--cert", str(creds.cert), f"{creds.name}'s; the hub needs hub's")
     listen = args.listen or [default_endpoint("tcp/127.0.0.1:7447", secure)]
-    connect = args.connect or []
-    check_endpoints(listen, secure, "--listen")
-    check_endpoints(connect, secure, "--connect")
-    sec = None
-    if creds is not None:
-        if creds.agent_id is not None:
-            raise CredentialError("--cert", str(creds.cert), f"{creds.name}'s; the hub needs hub's")
-        router = args.mode == "router"
-        sec = session_security(creds, K.Keys(swarm.key_prefix), world.uavs.count, router)
-    cfg = zenoh_config(
-        args.mode, listen=listen, connect=connect, lease_s=swarm.lease_s, security=sec,
+    bus = open_member(
+        "hub", creds, args.mode, listen, args.connect or [], n_agents=world.uavs.count,
+        prefix=swarm.key_prefix, lease_s=swarm.lease_s, router=args.mode == "router",
         # what Zenoh reassembles at most: the largest report of this run (docs/ZENOH.md, Limits)
         max_message_bytes=report_max_bytes(world.uavs.count, scenario["episodes"], world.steps),
     )  # fmt: skip
-    try:
-        bus = ZenohBus.open(cfg)
-    except Exception as exc:  # noqa: BLE001 - zenoh.ZError: a port in use, a bad endpoint
-        print(open_failure("hub", exc, listen), file=sys.stderr)
-        fast_exit(2)
     recorder = None
     hub: HubProcess | None = None
     rc = 0
-    stopped = ""  # the signal that stopped the run early
+    stopped = ""  # why the run stopped early (StopReason's value)
 
-    def on_signal(signum: int, _frame: Any) -> None:
+    def on_stop(reason: StopReason) -> None:
         if hub is not None:
-            hub.stop_reason = signal.Signals(signum).name
+            hub.stop_reason = reason
         bus.wake()
 
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    on_stop_signals(on_stop)
     try:
         recorder = open_recorder() if open_recorder is not None else None
         hub = HubProcess(
@@ -589,7 +565,6 @@ def run_hub(
             swarm,
             scenario,
             bus,
-            summarise=summarise,
             trajectory=bool(args.trajectory),
             barrier=args.barrier,
             recorder=recorder,
@@ -632,9 +607,9 @@ def run_hub(
                 print(format_summary(out), flush=True)
     except Stop as exc:
         log.warning("hub stopping: %s", exc)
-        rc = {"SIGTERM": 143, "SIGINT": 130, FORGED_END: FORGED_END_STATUS}.get(str(exc), 1)
-        stopped = str(exc)
-        if stopped == FORGED_END:
+        rc = STOP_STATUS.get(exc.reason, 1)
+        stopped = exc.reason.value
+        if exc.reason is StopReason.FORGED_END:
             print("skycell hub: stopped: an End this hub did not send arrived (--insecure: "
                   "anyone who reaches the port can send one); the summary is marked "
                   f"interrupted: {FORGED_END!r}", file=sys.stderr)  # fmt: skip

@@ -171,6 +171,11 @@ class World:
 
     # ------------------------------------------------------------------ episode
     def reset(self) -> StepInfo:
+        """Start the next episode of every run: UAVs at their start positions with full
+        batteries, users placed anew (each group by its placement, drawn from the run's own
+        seed and the episode number, so run r's episode e is the same in any batch). Returns
+        the StepInfo of step 0: positions, the channel and scores before anyone has moved,
+        zero energy this step. Call it before the first `step`, and again after the last."""
         self.episode += 1
         self.t = 0
         cfg, R, U, N = self.cfg, self.R, self.U, self.N
@@ -255,7 +260,13 @@ class World:
         return self._step(World.discrete_moves(idx, self.cfg), idx)
 
     def step(self, moves: np.ndarray) -> StepInfo:
-        """Advance every run by one step; `moves` (R, U, 3) the desired displacements."""
+        """Advance every run by one step. `moves` (R, U, 3) are the desired displacements in
+        metres (x, y, z). A move that would leave the area or the altitude band, be longer
+        than the largest step, or come within d_col of another UAV is not executed: that UAV
+        hovers (StepInfo.executed says which moved; docs/MODEL.md, kinematics). Each UAV pays
+        the propulsion energy of what it did, users move by their mobility models, the channel
+        and the association are computed anew, and UAVs whose battery is spent die
+        (StepInfo.died). Returns the StepInfo after the step."""
         return self._step(np.asarray(moves, dtype=np.float64), None)
 
     def _step(self, moves: np.ndarray, index: np.ndarray | None) -> StepInfo:

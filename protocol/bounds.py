@@ -20,8 +20,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from .config import from_mapping
+from .errors import ProtocolError
 from .messages import Action, Observation, Telemetry
-from .protocol_error import ProtocolError
 
 __all__ = ["Bounds"]
 

@@ -32,6 +32,7 @@ from typing import Any
 
 import msgpack
 
+from .errors import ProtocolError
 from .fields import (
     ARRAY_HEAD,
     CHECKS,
@@ -60,7 +61,6 @@ from .messages import (
     Telemetry,
     Welcome,
 )
-from .protocol_error import ProtocolError
 
 __all__ = [
     "SCHEMA_VERSION",

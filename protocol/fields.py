@@ -14,9 +14,9 @@ from __future__ import annotations
 from collections.abc import Callable, Container
 from typing import Any
 
+from .errors import ProtocolError
 from .keys import SESSION_RE
 from .messages import Action, End, Join, Leave, Observation, Telemetry, Welcome
-from .protocol_error import ProtocolError
 
 N_ACTIONS = 7  # the discrete moves 0..6 (docs/MODEL.md, Kinematics)
 MAX_LAST_ACTION = 3  # the longest continuous action any method reports in telemetry

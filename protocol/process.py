@@ -1,10 +1,16 @@
-"""What the hub and agent processes do alike as OS processes: their `ps` title, their exit."""
+"""What the hub and agent processes do alike as OS processes: their `ps` title, how they open
+their Zenoh session (`open_member`), how they are stopped (`Stop`, `StopReason`, the signals)
+and how they exit."""
 
 from __future__ import annotations
 
+import enum
 import logging
 import os
+import signal
 import sys
+from collections.abc import Callable
+from typing import Any
 
 
 def set_title(title: str) -> None:
@@ -41,3 +47,77 @@ def open_failure(who: str, exc: BaseException, listen: list[str] | None) -> str:
         )
     first = text.split(" at /")[0].strip()  # Zenoh appends where in its source it failed
     return f"skycell {who}: error: cannot open the Zenoh session: {first}"
+
+
+class StopReason(enum.Enum):
+    """Why a hub or an agent process ends before its run does; the value is what its log, its
+    exit and the summary's `interrupted` say."""
+
+    SIGTERM = "SIGTERM"
+    SIGINT = "SIGINT"
+    PARENT_GONE = "parent gone"  # the hub's parent (`skycell up`) died (--exit-with-parent)
+    HUB_GONE = "hub gone"  # an agent's hub vanished for longer than its grace
+    FORGED_END = "forged End"  # an End this hub did not send arrived (--insecure)
+
+    @property
+    def signalled(self) -> bool:
+        return self in (StopReason.SIGTERM, StopReason.SIGINT)
+
+
+class Stop(Exception):
+    """Raised out of a process's loop to end it for `reason`."""
+
+    def __init__(self, reason: StopReason) -> None:
+        super().__init__(reason.value)
+        self.reason = reason
+
+
+def on_stop_signals(stop: Callable[[StopReason], None]) -> None:
+    """SIGTERM and SIGINT call `stop(reason)`. It runs in a signal handler between two
+    bytecodes of the loop, so it only records the reason and wakes the bus; the loop raises
+    `Stop` at its next check."""
+
+    def handler(signum: int, _frame: Any) -> None:
+        stop(StopReason(signal.Signals(signum).name))
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+def open_member(
+    who: str,
+    creds: Any,
+    mode: str,
+    listen: list[str],
+    connect: list[str],
+    *,
+    n_agents: int,
+    prefix: str,
+    lease_s: float,
+    router: bool,
+    connect_timeout_ms: int | None = None,
+    retry_s: float = 0.0,
+    max_message_bytes: int | None = None,
+) -> Any:
+    """A swarm member's open Zenoh session (a `ZenohBus`), the same way for the hub and an
+    agent: the endpoints checked against the transport (tls/ with credentials, tcp/ without),
+    the access control of `creds` (protocol/security.Credentials, or None: --insecure) for
+    `n_agents` in the router layout or not, the session configuration, the session. One that
+    will not open (a port in use, a bad endpoint) ends the process: one line, status 2."""
+    from skycell.protocol.keys import Keys
+    from skycell.protocol.security import check_endpoints, session_security
+    from skycell.protocol.zenoh_bus import ZenohBus, zenoh_config
+
+    secure = creds is not None
+    check_endpoints(listen, secure, "--listen")
+    check_endpoints(connect, secure, "--connect")
+    sec = session_security(creds, Keys(prefix), n_agents, router) if secure else None
+    cfg = zenoh_config(
+        mode, listen=listen, connect=connect, lease_s=lease_s,
+        connect_timeout_ms=connect_timeout_ms, security=sec, max_message_bytes=max_message_bytes,
+    )  # fmt: skip
+    try:
+        return ZenohBus.open(cfg, retry_s=retry_s)
+    except Exception as exc:  # noqa: BLE001 - zenoh.ZError: a port in use, a bad endpoint
+        print(open_failure(who, exc, listen), file=sys.stderr)
+        fast_exit(2)

@@ -1,5 +1,5 @@
 """The recording contract: what a skycell MCAP file holds, for its writer (hub/recording/) and
-its readers (tools/mcap_read.py, tools/replay.py, tools/overhead.py) alike.
+its readers (tools/recording/: mcap_read.py, replay.py, overhead.py) alike.
 
 Topic names, the JSON Schemas of the hub's msgpack channels (docs/RECORDING.md prints them and
 a test holds the two equal), the schema of every protocol message as the codec writes it, the
@@ -186,7 +186,7 @@ SCHEMAS: dict[str, dict] = {
         "actions, then its observations), each the codec's bytes exactly as on the wire. "
         "Message i is data[sum(lens[:i]) : sum(lens[:i + 1])], Zenoh key keys[i], wall time "
         "log_ns[i] and sim time pub_ns[i] (an observation belongs to the step after the "
-        "bundle's). tools/mcap_read.py yields them as one message per key.",
+        "bundle's). tools/recording/mcap_read.py yields them as one message per key.",
         {
             "keys": _arr({"type": "string"}) | {"description": "the Zenoh key of each message"},
             "lens": _BIN | {"description": "byte length of each: little-endian uint32"},

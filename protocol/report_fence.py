@@ -42,9 +42,9 @@ import numpy as np
 
 from .accounting import LONG_PAYLOAD, ZENOH_PUT_OVERHEAD
 from .codec import max_size
+from .errors import ProtocolError
 from .keys import Keys
 from .messages import Observation, Telemetry
-from .protocol_error import ProtocolError
 from .sizes import telemetry_sizes
 
 __all__ = ["REJECTS_PER_S_MAX", "SLACK_S", "WINDOW", "ReportFence"]

@@ -1,10 +1,13 @@
 """Who may join the swarm and who may say what: Zenoh's mutual TLS and access control.
 
 A swarm's credentials are a certificate authority of its own and one key + certificate per
-member, the hub's with common name ``hub``, agent j's with ``agent-j`` (tools/credentials.py
+member, the hub's with common name ``hub``, agent j's with ``agent-j`` (tools/swarm/credentials.py
 makes them), or ``agent-j.gG`` once `skycell credentials revoke` has issued the G-th
-generation of j's identity: the hub's certificate then records the generations in force and
-the hub's access control names only those (Zenoh 1.10.2 checks no revocation list). Each
+generation of j's identity: every member's certificate then records the generations in force
+(`generations`), the hub's access control names only those (Zenoh 1.10.2 checks no revocation
+list), and so does each agent's for its peers, which also accept the next `GENERATIONS_AHEAD`
+generations: a peer started before a revocation cannot know the old name is revoked (Zenoh
+builds access control once, when a session opens), but it does not refuse the new one. Each
 certificate is checked for its validity dates when it is loaded. Every Zenoh session of
 the swarm listens and connects on ``tls/`` endpoints only, with mutual authentication
 (`enable_mtls`): a process without a certificate signed by the swarm's CA cannot open a link
@@ -55,9 +58,16 @@ SWARM_SIZE_RE = re.compile(r"agents=(\d+)")
 # a member's common name: agent-J, or agent-J.gG for the G-th generation of its identity
 # (G >= 2: `skycell credentials revoke` issued it, and the hub's access control names only it)
 _AGENT_RE = re.compile(r"agent-(0|[1-9][0-9]*)(?:\.g([2-9]|[1-9][0-9]+))?")
-# the hub certificate's record of the generations in force (agent id:generation, those >= 2),
-# written by `skycell credentials revoke` into an organizational unit of its subject
+# a certificate's record of the generations in force (agent id:generation, those >= 2),
+# written by `skycell credentials revoke` into an organizational unit of every member's subject
 GENERATIONS_RE = re.compile(r"^generations=((?:\d+:\d+)(?:;\d+:\d+)*)?$")
+
+# in peer mode an agent names each peer m by m's generation in force (its own certificate's
+# record) and the next few: a member re-issued after this agent's certificate was made is
+# still accepted by it (the hub, restarted with its new certificate, refuses the old one).
+# More revocations of one member than this before a peer gets its new certificate, and the
+# peer refuses the member again (docs/ZENOH.md, "Revocation").
+GENERATIONS_AHEAD = 4
 
 READS = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "reply"]
 ALL_MESSAGES = [
@@ -96,7 +106,7 @@ def generation_of(name: str) -> int:
 
 
 def format_generations(generations: dict[int, int]) -> str:
-    """The hub certificate's organizational unit for `generations` (id -> G, those >= 2)."""
+    """A certificate's organizational unit for `generations` (id -> G, those >= 2)."""
     items = sorted((j, g) for j, g in generations.items() if g >= 2)
     return "generations=" + ";".join(f"{j}:{g}" for j, g in items)
 
@@ -149,8 +159,9 @@ class Credentials:
     key: Path
     name: str
     agents: int
-    # the hub's certificate only: agent id -> the generation of its identity in force (those
-    # >= 2, written by `credentials revoke`); the hub's access control names only that one
+    # agent id -> the generation of its identity in force (those >= 2), as this certificate
+    # records it (`credentials revoke` re-issues every member's with the record): the hub's
+    # access control names only that one, an agent's names it and the next GENERATIONS_AHEAD
     generations: dict[int, int] = field(default_factory=dict)
 
     @classmethod
@@ -204,12 +215,13 @@ class Credentials:
                 str(paths["--cert"]),
                 f"common name {name!r}; allowed: hub, agent-J or agent-J.gG",
             )
-        gens = _generations(own) if name == HUB_NAME else {}
+        gens = _generations(own)
         return cls(paths["--ca"], paths["--cert"], paths["--key"], name, int(m.group(1)), gens)
 
     @classmethod
     def from_dir(cls, folder: str | Path, name: str) -> Credentials:
-        """``DIR/ca.pem``, ``DIR/NAME.pem``, ``DIR/NAME.key`` (tools/credentials.py's layout)."""
+        """``DIR/ca.pem``, ``DIR/NAME.pem``, ``DIR/NAME.key`` (the layout of
+        tools/swarm/credentials.py)."""
         d = Path(folder)
         return cls.load(d / "ca.pem", d / f"{name}.pem", d / f"{name}.key")
 
@@ -247,16 +259,19 @@ def _common_name(cert: Any) -> str:
 # ---- access control -----------------------------------------------------------------------
 class _Acl:
     """Builds one session's `access_control` section: subjects by common name, rules, and a
-    policy per (rules, subject)."""
+    policy per (rules, subject). `aliases`: a name's subject matches these common names
+    instead (a peer's generations, `peer_names`)."""
 
-    def __init__(self) -> None:
+    def __init__(self, aliases: dict[str, list[str]] | None = None) -> None:
         self.rules: list[dict[str, Any]] = []
         self.subjects: dict[str, dict[str, Any]] = {}
         self.policies: list[dict[str, Any]] = []
+        self.aliases = aliases or {}
 
     def subject(self, name: str) -> str:
         sid = f"cn-{name}"
-        self.subjects.setdefault(sid, {"id": sid, "cert_common_names": [name]})
+        names = self.aliases.get(name, [name])
+        self.subjects.setdefault(sid, {"id": sid, "cert_common_names": names})
         return sid
 
     def allow(self, names: list[str], messages: list[str], flows: list[str], kes: list[str]):
@@ -282,10 +297,26 @@ class _Acl:
         }
 
 
+# what a session may send a member besides data: declarations, queries and their replies
+# (their key expressions are wildcards the receiver's ingress checks)
+NON_DATA = [m for m in ALL_MESSAGES if m not in ("put", "delete", "liveliness_token")]
+
+
 def _egress(acl: _Acl, members: list[str], keys: Keys) -> None:
-    # what this session sends: anything of the swarm's, to members only (what they receive is
-    # checked on their side, as ingress)
-    acl.allow(members, ALL_MESSAGES, ["egress"], [f"{keys.prefix}/**"])
+    # declarations and queries to members only; data goes by `_egress_data`, recipient by
+    # recipient
+    acl.allow(members, NON_DATA, ["egress"], [f"{keys.prefix}/**"])
+
+
+def _egress_data(acl: _Acl, name: str, puts: list[str], tokens: list[str]) -> None:
+    """What this session may put to member `name` and which tokens it may show it: exactly
+    what `name`'s own ingress accepts from this session. The receiver's check is the one that
+    counts; this one keeps a put from leaving towards a member it is not for, even where Zenoh
+    routes it there (a new link before its declarations are known: docs/ZENOH.md,
+    "Security", egress), so a member that drops its own access control reads nothing of
+    another's (agent 2's Join reached agent 3's holder once that way)."""
+    acl.allow([name], ["put"], ["egress"], puts)
+    acl.allow([name], ["liveliness_token"], ["egress"], tokens)
 
 
 def hub_acl(
@@ -302,6 +333,12 @@ def hub_acl(
     agents = [agent_name(j, gens.get(j, 1)) for j in range(n_agents)]
     _egress(acl, agents, keys)
     for j, name in enumerate(agents):
+        puts = [keys.obs(j), keys.welcome(str(j)), keys.end()]
+        tokens = [keys.hub_live()]
+        if router:  # it forwards agent j its telemetry and the others' tokens
+            puts.append(keys.telemetry_for(j))
+            tokens.append(keys.all_live())
+        _egress_data(acl, name, puts, tokens)
         acl.allow(
             [name],
             ["put"],
@@ -317,19 +354,39 @@ def hub_acl(
         )
     reads = ["declare_liveliness_subscriber", "liveliness_query", "reply"]
     acl.allow(agents, reads, ["ingress"], [keys.hub_live(), keys.all_live()])
-    del router  # the same rules serve both: a router forwards only what ingress let in
     return acl.config()
 
 
-def agent_acl(keys: Keys, j: int, n_agents: int, router: bool) -> dict[str, Any]:
+def peer_names(m: int, generations: dict[int, int] | None = None) -> list[str]:
+    """The common names an agent accepts for its peer m: m's generation in force (as the
+    agent's own certificate records it; 1 where absent) and the next GENERATIONS_AHEAD, never
+    an earlier one."""
+    g = (generations or {}).get(m, 1)
+    return [agent_name(m, x) for x in range(g, g + GENERATIONS_AHEAD + 1)]
+
+
+def agent_acl(
+    keys: Keys, j: int, n_agents: int, router: bool, generations: dict[int, int] | None = None
+) -> dict[str, Any]:
     """Agent j's access control: from the hub its own observation, the Welcomes, End and the
     hub's token (and, behind a router, the telemetry for j and the others' tokens, which the
     router already checked); from agent-m directly (peer mode) only telemetry for j from m
-    and m's token."""
+    and m's token, m known by `peer_names(m, generations)`."""
     p = keys.prefix
-    acl = _Acl()
-    others = [agent_name(m) for m in range(n_agents) if m != j]
+    gens = generations or {}
+    peers = {agent_name(m, gens.get(m, 1)): peer_names(m, gens) for m in range(n_agents) if m != j}
+    others = list(peers)
+    acl = _Acl(peers)
     _egress(acl, [HUB_NAME, *([] if router else others)], keys)
+    # to the hub: its join and leave, action, reports, its token and its telemetry (which a
+    # router hub forwards; a peer-mode hub subscribes to none, so none leaves towards it)
+    to_hub = [keys.join_as(j), keys.action(j), keys.report(j), f"{p}/t/*/{j}"]
+    _egress_data(acl, HUB_NAME, to_hub, [keys.live(j)])
+    if not router:  # to peer m: the telemetry for m, and its token
+        for m in range(n_agents):
+            if m != j:
+                name = agent_name(m, gens.get(m, 1))
+                _egress_data(acl, name, [keys.telemetry_from(m, j)], [keys.live(j)])
     hub_puts = [keys.obs(j), keys.welcome(str(j)), keys.end()]
     hub_tokens = [keys.hub_live()]
     if router:
@@ -342,7 +399,7 @@ def agent_acl(keys: Keys, j: int, n_agents: int, router: bool) -> dict[str, Any]
         for m in range(n_agents):
             if m == j:
                 continue
-            name = agent_name(m)
+            name = agent_name(m, gens.get(m, 1))
             acl.allow([name], ["put"], ["ingress"], [keys.telemetry_from(j, m)])
             acl.allow([name], ["liveliness_token"], ["ingress"], [keys.live(m)])
             acl.allow([name], ["declare_subscriber"], ["ingress"], [f"{p}/t/{m}/*"])
@@ -368,7 +425,7 @@ def session_security(creds: Credentials, keys: Keys, n_agents: int, router: bool
     else:
         if j >= n_agents:
             raise CredentialError("--cert", str(creds.cert), f"agent-{j}: the swarm has {n_agents}")
-        acl = agent_acl(keys, j, n_agents, router)
+        acl = agent_acl(keys, j, n_agents, router, creds.generations)
     return {"tls": creds.tls(), "access_control": acl}
 
 

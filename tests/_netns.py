@@ -51,6 +51,17 @@ class NetnsError(RuntimeError):
     """An `ip` command failed (its command line and stderr)."""
 
 
+HOSTS_TEST_ENV = "SKYCELL_HOSTS_TEST"
+# the hosts tests (this module's users: tests/test_netns.py, tests/test_experiment_ray.py) are
+# a CI step of their own, as the compose test is, so that `make test` stays short: they build
+# hosts of their own and run about 5 minutes on 2 cores (5 min 20 s from a fresh clone)
+NOT_SELECTED = f"hosts test: set {HOSTS_TEST_ENV}=1 (make hosts-test) to run it"
+
+
+def selected() -> bool:
+    return os.environ.get(HOSTS_TEST_ENV) == "1"
+
+
 def unavailable() -> str | None:
     """Why namespaces cannot be made here (not root, no `ip`, the kernel refuses), or None.
     Tries for real: makes a namespace with a veth pair and a bridge, then deletes it."""

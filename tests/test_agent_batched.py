@@ -18,8 +18,8 @@ from skycell.agent.maddpg import u_to_heading_distance
 from skycell.agent.methods import make_policy
 from skycell.protocol.config import ConfigError
 from skycell.tools import scenario as sc
-from skycell.tools.local_swarm import build_policies, run_local
-from skycell.tools.train import train
+from skycell.tools.learn.train import train
+from skycell.tools.swarm.local_swarm import build_policies, run_local
 
 U = 4
 

@@ -107,10 +107,10 @@ def test_mismatch_names_what_differs(tmp_path):
         load_checkpoint(tmp_path, expect_method="mad")
     with pytest.raises(CheckpointError, match=r"number of agents: checkpoint has 3, expected 4"):
         load_checkpoint(tmp_path, n_agents=4)
-    with pytest.raises(CheckpointError, match=r"state size: checkpoint has 23, expected 5"):
+    with pytest.raises(CheckpointError, match=r"state size: checkpoint has 35, expected 5"):
         load_checkpoint(tmp_path, state_size=5)
     ck = load_checkpoint(tmp_path)
-    with pytest.raises(CheckpointError, match="state size differs: checkpoint 23"):
+    with pytest.raises(CheckpointError, match="state size differs: checkpoint 35"):
         bad = cfg()
         bad.state.max_neighbours = 4
         ck.policy(0, bad)

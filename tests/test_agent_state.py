@@ -24,7 +24,8 @@ from skycell.agent.state import (
 )
 from skycell.protocol.messages import Observation, Telemetry
 
-CFG = StateConfig()
+CFG = StateConfig(neighbours="distance")  # the paper's layout
+BEARING = StateConfig()  # the default: distances, then where the neighbours are
 
 
 def obs(agent=0, pos=(500.0, 250.0, 100.0), score=40, energy=168.48, neighbours=(), step=3,
@@ -45,7 +46,8 @@ def tel(sender, pos, score=10, energy=150.0, step=3, episode=0, **kw) -> Telemet
 
 
 def test_sizes():
-    assert cmad_state_size(6) == 23
+    assert cmad_state_size(6) == 23 and cmad_state_size(6, bearing=True) == 35
+    assert BEARING.bearing and not CFG.bearing
     assert mad_state(obs(), CFG).shape == (5,)
     assert maddpg_obs_size(8) == 39
 
@@ -68,6 +70,27 @@ def test_cmad_layout_ordering_and_padding():
                                rtol=1e-6)  # fmt: skip
 
 
+def test_cmad_bearing_layout_adds_where_the_neighbours_are():
+    o = obs(pos=(500.0, 250.0, 100.0), score=40, energy=168.48, neighbours=(3, 1, 2))
+    inbox = {
+        1: tel(1, (500.0, 250.0 + 300.0, 100.0), score=20, energy=100.0),  # 300 m north
+        2: tel(2, (500.0, 250.0, 100.0 + 100.0), score=30, energy=120.0),  # 100 m above
+        3: tel(3, (500.0 - 120.0, 250.0 - 160.0, 100.0), score=5, energy=170.0),  # 200 m SW
+    }
+    s = cmad_state(o, inbox, BEARING)
+    assert s.dtype == np.float32 and s.shape == (35,)
+    assert s[:23].tobytes() == cmad_state(o, inbox, CFG).tobytes()  # the paper's part, as is
+    # nearest first (2, 3, 1), as the distances: x offsets, then y offsets, over R_c
+    np.testing.assert_allclose(s[23:29], [0, -120 / 500, 0, 0, 0, 0], rtol=1e-6, atol=0)
+    np.testing.assert_allclose(s[29:35], [0, -160 / 500, 300 / 500, 0, 0, 0], rtol=1e-6, atol=0)
+    # the same distances on the other side give other offsets: the direction is seen
+    mirror = {j: tel(j, (1000.0 - t.pos[0], 500.0 - t.pos[1], t.pos[2]), score=t.score,
+                     energy=t.energy) for j, t in inbox.items()}  # fmt: skip
+    m = cmad_state(o, mirror, BEARING)
+    assert m[:23].tobytes() == s[:23].tobytes() and not np.array_equal(m[23:], s[23:])
+    np.testing.assert_allclose(m[23:], -s[23:], rtol=1e-6)
+
+
 def test_cmad_missing_and_stale_neighbours_are_padding():
     o = obs(neighbours=(1, 2, 3))
     inbox = {
@@ -81,10 +104,12 @@ def test_cmad_missing_and_stale_neighbours_are_padding():
     assert s[18:23].tolist() == [0.0] * 5
     empty = cmad_state(obs(), {}, CFG)
     assert empty[5:11].tolist() == [1.0] * 6 and empty[11:].tolist() == [0.0] * 12
+    empty = cmad_state(obs(), {}, BEARING)
+    assert empty[5:11].tolist() == [1.0] * 6 and empty[11:].tolist() == [0.0] * 24
 
 
 def test_cmad_keeps_only_k_nearest():
-    cfg = StateConfig(max_neighbours=2)
+    cfg = StateConfig(max_neighbours=2, neighbours="distance")
     o = obs(pos=(0.0, 0.0, 100.0), neighbours=(1, 2, 3))
     inbox = {k: tel(k, (100.0 * k, 0.0, 100.0), score=k) for k in (3, 2, 1)}
     s = cmad_state(o, inbox, cfg)
@@ -169,12 +194,12 @@ def _as_messages(pos, score, energy, nbr, received, i, j, n_users):
 
 
 @settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 2**31), u=st.integers(1, 9), k=st.integers(0, 6))
-def test_cmad_batched_bit_identical(seed, u, k):
-    cfg = StateConfig(max_neighbours=k)
+@given(seed=st.integers(0, 2**31), u=st.integers(1, 9), k=st.integers(0, 6), b=st.booleans())
+def test_cmad_batched_bit_identical(seed, u, k, b):
+    cfg = StateConfig(max_neighbours=k, neighbours="bearing" if b else "distance")
     pos, score, energy, nbr, received = _random_world(seed, 3, u, k)
     batch = cmad_state_batch(pos, score, energy, nbr, 400, cfg, received=received)
-    assert batch.shape == (3, u, 5 + 3 * k)
+    assert batch.shape == (3, u, 5 + (5 if b else 3) * k)
     for i in range(3):
         for j in range(u):
             o, inbox = _as_messages(pos, score, energy, nbr, received, i, j, 400)
@@ -206,7 +231,7 @@ def test_distance_uses_float32_rounded_positions():
     # 0.1 is not a float32: the batched path must round it as the wire does
     pos = np.array([[[0.1, 0.0, 100.0], [0.1 + 300.0, 0.0, 100.0]]])
     nbr = np.array([[[1], [0]]])
-    b = cmad_state_batch(pos, np.zeros((1, 2)), np.zeros((1, 2)), nbr, 400, StateConfig())
+    b = cmad_state_batch(pos, np.zeros((1, 2)), np.zeros((1, 2)), nbr, 400, BEARING)
     assert b[0, 0, 5] == pytest.approx(300.0 / 500.0, rel=1e-6)
     assert math.isfinite(float(b.sum()))
 
@@ -230,6 +255,7 @@ def _cmad_case(draw):
         range_m=draw(st.sampled_from([500.0, 0.1])),
         max_neighbours=k,
         e_ref=draw(st.sampled_from([176.35, 1.0])),
+        neighbours=draw(st.sampled_from(["bearing", "distance"])),
     )
     m = draw(st.integers(0, 9))
     tie = draw(st.booleans())
@@ -273,6 +299,7 @@ def test_cmad_scalar_path_is_taken_for_wire_messages():
     o = obs(pos=(500.0, 250.0, 100.0), neighbours=(3, 1))
     inbox = {1: tel(1, (510.0, 250.0, 100.0)), 3: tel(3, (500.0, 260.0, 90.0))}
     assert _cmad_state_scalar(o, fresh_neighbours(o, inbox), CFG) is not None
+    assert _cmad_state_scalar(o, fresh_neighbours(o, inbox), BEARING) is not None
     # an int where the wire has floats: the array path, same answer
     o2 = obs(pos=(500, 250, 100), neighbours=(3, 1))
     assert _cmad_state_scalar(o2, fresh_neighbours(o2, inbox), CFG) is None

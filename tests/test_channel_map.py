@@ -9,8 +9,8 @@ import pytest
 
 from skycell.hub import channel as ch
 from skycell.hub.config import AreaConfig, ChannelConfig
-from skycell.tools.channel_map import spread_placement
 from skycell.tools.cli import main
+from skycell.tools.diagnose.channel_map import spread_placement
 
 
 def test_spread_placement_is_deterministic_spread_and_inside():

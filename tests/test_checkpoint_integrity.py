@@ -1,5 +1,5 @@
 """Checkpoints and training folders checked end to end (issue 23, item 8; agent/checkpoint.py,
-tools/train.py).
+tools/learn/train.py).
 
 Before: deleting manifest.json turned the check into a warning (a flipped .pt loaded, exit 0);
 progress.json, curves.csv and replay/*.npz were covered by nothing and damage there gave
@@ -21,7 +21,7 @@ import pytest
 from skycell.agent.checkpoint import MANIFEST, CheckpointError, load_checkpoint
 from skycell.tools import scenario as sc
 from skycell.tools.cli import main
-from skycell.tools.train import train
+from skycell.tools.learn.train import train
 
 SMALL = ["uavs.count=3", "steps=8", "users.0.count=20", "users.1.count=20", "episodes=4"]
 FAST = ["ddqn.batch_size=8", "ddqn.buffer_size=200", "ddqn.learning_starts=8", "method=mad"]

@@ -116,7 +116,7 @@ def test_up_stopped_by_sigterm_writes_its_summary_so_far(tmp_path, transport):
     assert 0 < summary["steps"] < 100000
     assert summary["transport"] == transport
     if transport == "local":
-        from skycell.tools.mcap_read import open_recording
+        from skycell.tools.recording.mcap_read import open_recording
 
         rec = open_recording(tmp_path / "run.mcap")
         assert not rec.truncated

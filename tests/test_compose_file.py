@@ -116,7 +116,7 @@ def test_docker_compose_1_accepts_the_file(tmp_path):
 def test_the_agent_takes_its_id_from_the_environment(tmp_path):
     """compose's SKYCELL_AGENT_ID is --want-id's default; a certificate naming another agent
     is refused before any network is opened: one line, exit status 2."""
-    from skycell.tools.credentials import init
+    from skycell.tools.swarm.credentials import init
 
     creds = init(tmp_path / "c", 8)
     env = {**os.environ, "SKYCELL_AGENT_ID": "3"}

@@ -9,6 +9,13 @@ hub started with it names only the new one, so the old certificate, signed by th
 within its dates, gets nothing in. `Credentials.load` now checks validity dates, for the hub as
 for agents: an expired certificate used to fail later as "no Welcome" (exit 3), and a hub with
 one started and waited.
+
+Peer mode (agents check each other's messages): every agent named its peers by generation 1,
+so its peers refused a re-issued agent-J.g2 (its telemetry dropped both ways, counted as
+missed, silently) and accepted the revoked agent-J certificate. Now `revoke` re-issues every
+member's certificate with the record of generations, each agent names its peers by it, and
+accepts the next few generations too, so a peer still on its older certificate does not
+refuse the new one.
 """
 
 from __future__ import annotations
@@ -26,14 +33,17 @@ from test_hostile_members import KEYS, Member, scenario, until_hub_ends
 from skycell.protocol.codec import decode, encode
 from skycell.protocol.messages import Join
 from skycell.protocol.security import (
+    GENERATIONS_AHEAD,
     CredentialError,
     Credentials,
+    agent_acl,
     agent_id_of,
     generation_of,
     hub_acl,
 )
-from skycell.tools.credentials import init, revoke
-from skycell.tools.zenoh_swarm import Swarm, skycell_cmd
+from skycell.tools import scenario as sc
+from skycell.tools.swarm.credentials import init, revoke
+from skycell.tools.swarm.zenoh_swarm import Swarm, skycell_cmd
 
 NOW = datetime.datetime.now(datetime.UTC)
 DAY = datetime.timedelta(days=1)
@@ -178,6 +188,92 @@ def test_a_hub_with_an_expired_certificate_does_not_start(tmp_path):
     assert r.returncode == 2, r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "expired" in lines[0] and str(cert) in lines[0], r.stderr
+
+
+def test_revoke_records_the_generations_in_every_members_certificate(tmp_path):
+    """Peers learn who is in force from their own certificate: each gets the record, keeps
+    its key and name, and names the re-issued member (and its next generations), never the
+    revoked one."""
+    d = init(tmp_path / "c", 3, days=2)
+    keys = {f: (d / f).read_bytes() for f in ("hub.key", "agent-0.key", "agent-2.key")}
+    revoke(d, "agent-1")
+    assert {f: (d / f).read_bytes() for f in keys} == keys  # the others keep their keys
+    for name in ("hub", "agent-0", "agent-2"):
+        c = Credentials.from_dir(d, name)
+        assert c.generations == {1: 2} and c.name == name
+    acl = agent_acl(KEYS, 0, 3, router=False, generations={1: 2})
+    ahead = {f"agent-1.g{g}" for g in range(2, 3 + GENERATIONS_AHEAD)}
+    two = {"agent-2"} | {f"agent-2.g{g}" for g in range(2, 2 + GENERATIONS_AHEAD)}
+    assert names_in(acl) == {"hub"} | ahead | two
+    assert "agent-1" not in names_in(acl)
+    # an agent on a certificate from before the revocation: the new one is among its names
+    assert "agent-1.g2" in names_in(agent_acl(KEYS, 0, 3, router=False))
+    # behind a router an agent accepts the hub alone, whatever the record
+    assert names_in(agent_acl(KEYS, 0, 3, router=True, generations={1: 2})) == {"hub"}
+
+
+@pytest.mark.slow
+def test_in_peer_mode_a_reissued_member_flies_and_its_old_certificate_is_refused(tmp_path):
+    """A peer swarm of 3 after agent 1's revocation: the hub and agent 0 on their new
+    certificates, agent 2 still on its certificate from before (a peer not yet restarted),
+    agent 1 on its new generation, and a thief holding agent 1's old certificate, subscribed
+    to the telemetry addressed to agent 1. Before: both peers refused agent-1.g2 (every one
+    of its telemetry messages missed, both ways, silently) and both sent their telemetry to
+    the thief. Now nothing is missed, agent 0 sends the thief nothing, and agent 2, which
+    cannot know agent-1 is revoked, still does (the documented residual: restart every peer
+    with its new certificate)."""
+    from test_zenoh_security import Hostile, tls_section
+
+    s = sc.load(
+        "paper-gmm",
+        [
+            "method=cmad",
+            "uavs.count=3",
+            "steps=150",
+            "episodes=1",
+            "seed=11",
+            "users.0.count=30",
+            "users.1.count=30",
+            "comms.range_m=100000",
+        ],
+    )  # fmt: skip  (all neighbours, always)
+    sw = Swarm(s, workdir=tmp_path / "sw", log=None, hub_args=["--pace", "0.03"])
+    creds = sw.credentials
+    stolen = tmp_path / "stolen"
+    stolen.mkdir()
+    for f in ("ca.pem", "agent-1.pem", "agent-1.key"):
+        shutil.copy2(creds / f, stolen / f)
+    stale = (creds / "agent-2.pem").read_bytes()
+    revoke(creds, "agent-1")
+    (creds / "agent-2.pem").write_bytes(stale)
+    thief = None
+    try:
+        sw.start()
+        thief = Hostile(sw.endpoint, tls_section(stolen, "agent-1"), ("sc/t/1/*",))
+        t_end = time.monotonic() + 120
+        while sw.hub.poll() is None:
+            assert time.monotonic() < t_end, "the run never ended"
+            thief.pump(0.1)
+        out = sw.wait(timeout=30)
+    except BaseException:
+        print(sw.logs())
+        raise
+    finally:
+        if thief is not None:
+            thief.close()
+        sw.close()
+    assert sw.hub_rc == 0 and out["joins"] == 3 and out["steps"] == 150
+    assert out["missed_telemetry"] == 0 and out["missed_actions"] == 0, {
+        k: out[k] for k in ("missed_telemetry", "late_telemetry", "missed_actions")
+    }
+    assert out["overhead_payload_bits"] > 0
+    got = set(thief.got)
+    # the peer on its new certificate sends the old one nothing: no telemetry, no token
+    assert not {"sc/t/1/0", "live sc/l/0"} & got, sorted(got)
+    # the one on its old certificate cannot know it is revoked
+    assert {"sc/t/1/2", "live sc/l/2"} <= got, sorted(got)
+    assert Credentials.from_dir(creds, "agent-2").generations == {}
+    assert Credentials.from_dir(creds, "agent-0").generations == {1: 2}
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import shutil
 from pathlib import Path
 
@@ -14,14 +15,14 @@ import pytest
 from skycell.agent.shipped import reward_overrides
 from skycell.protocol.config import ConfigError
 from skycell.protocol.sizes import telemetry_sizes
-from skycell.tools import experiment_spec as spec
-from skycell.tools import experiment_stats as st
 from skycell.tools.cli import main
-from skycell.tools.experiment import run_cell, run_experiment
-from skycell.tools.experiment_claims import order, rankings
-from skycell.tools.experiment_report import EE
+from skycell.tools.experiment import spec
+from skycell.tools.experiment import stats as st
+from skycell.tools.experiment.claims import order, rankings
+from skycell.tools.experiment.report import EE
+from skycell.tools.experiment.runner import run_cell, run_experiment
+from skycell.tools.learn.train import train
 from skycell.tools.scenario import SCENARIO_DIR
-from skycell.tools.train import train
 
 DUBLIN_CSV = (SCENARIO_DIR / "../../shared/data/drumcondra_bins_126.csv").resolve()
 
@@ -63,12 +64,14 @@ def test_smoke_writes_the_csv_every_figure_and_the_report_and_a_rerun_recomputes
     assert seeds == sorted((p, "cmad", k) for p in points for k in ("0", "1"))
     summary = _rows(out / "summary.csv")
     assert len(summary) == 24 and {s["seeds"] for s in summary} == {"1", "2"}
-    # the learners' intervals are over their 2 training seeds, the references' over their runs
+    # 2 training seeds and 4 evaluation runs: too few for any interval (tools/experiment/stats.py
+    # MIN_SAMPLES), and the summary says so rather than printing their range as one
     assert {(s["method"] in spec.LEARNERS, s["interval_over"]) for s in summary} == {
-        (True, "training seeds"), (False, "evaluation runs")}  # fmt: skip
+        (True, "none: 2 training seeds"),
+        (False, "none: 4 evaluation runs: no interval (needs 5)")}  # fmt: skip
     for s in summary:
-        lo, hi = float(s[f"{EE}_lo"]), float(s[f"{EE}_hi"])
-        assert 0 < lo <= float(s[EE]) <= hi and float(s["ee_normalised_lo"]) > 0
+        assert math.isnan(float(s[f"{EE}_lo"])) and math.isnan(float(s[f"{EE}_hi"]))
+        assert float(s[EE]) > 0
     # the reference policies: untrained, one cell per point, in the summary beside the learners
     refs = [r for r in rows if r["method"] in ("random", "hover", "spread")]
     assert len(refs) == 12
@@ -383,8 +386,8 @@ def test_overhead_from_recordings_cmad_within_its_bound_maddpg_grows(tmp_path):
     bound (U_L - 1) E at every fleet size, while MADDPG's, which sends to every other UAV,
     grow with the number of UAVs."""
     from skycell.tools import scenario as sc
-    from skycell.tools.overhead import report
-    from skycell.tools.up import run_up
+    from skycell.tools.recording.overhead import report
+    from skycell.tools.swarm.up import run_up
 
     got = {}
     for method in ("cmad", "maddpg"):
@@ -435,7 +438,7 @@ def test_a_damaged_campaign_file_is_named_in_one_line_not_a_traceback(smoke, tmp
         path.write_bytes(keep)
         if (cell / "eval.json.keep").exists():
             (cell / "eval.json.keep").rename(cell / "eval.json")
-    from skycell.tools.experiment import _episodes_done
+    from skycell.tools.experiment.runner import _episodes_done
 
     (tmp_path / "progress.json").write_text('{"episodes_done": -5}')
     from skycell.agent.checkpoint import CheckpointError

@@ -1,6 +1,6 @@
-"""The statistics of `skycell experiment` (tools/experiment_stats.py) on made-up cells: ratio
+"""The statistics of `skycell experiment` (tools/experiment/stats.py) on made-up cells: ratio
 intervals above -100 %, positive bands above zero, a chain that never hides a settled pair,
-the verdict rule, no interval below 2 seeds, a deterministic report; and the study's smoke
+the verdict rule, no interval below 5 seeds, a deterministic report; and the study's smoke
 schedule end to end, its report rebuilt identically from the files a campaign commits."""
 
 from __future__ import annotations
@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 
 from skycell.protocol.config import ConfigError
-from skycell.tools import experiment_spec as spec
-from skycell.tools import experiment_stats as st
 from skycell.tools.cli import main
-from skycell.tools.experiment import COMMITTED, export_cells, run_experiment
-from skycell.tools.experiment_claims import chain, claims, point_rows, rankings, report_markdown
-from skycell.tools.experiment_report import EE, METRICS, aggregate, groups
+from skycell.tools.experiment import spec
+from skycell.tools.experiment import stats as st
+from skycell.tools.experiment.claims import chain, claims, point_rows, rankings, report_markdown
+from skycell.tools.experiment.report import EE, METRICS, aggregate, groups
+from skycell.tools.experiment.runner import COMMITTED, export_cells, run_experiment
 
 VERDICTS = (st.CONSISTENT, st.CONTRADICTS, st.NOT_SETTLED)
 
@@ -67,12 +67,13 @@ def test_a_ratio_interval_stays_above_minus_100_percent_even_for_a_huge_drop():
 
 
 def test_a_positive_metric_s_band_stays_above_zero():
-    # three seeds, one far off: mean - t * s / sqrt(n) is below zero here
-    x = [1.0, 2.0, 3_000.0]
-    assert np.mean(x) - 4.303 * np.std(x, ddof=1) / math.sqrt(3) < 0
+    # five seeds, one far off: mean - t * s / sqrt(n) is below zero here
+    x = [1.0, 2.0, 3.0, 4.0, 3_000.0]
+    assert np.mean(x) - 2.776 * np.std(x, ddof=1) / math.sqrt(5) < 0
     iv = st.mean_interval(x, "training seeds", ("test",))
     assert iv.has and 0 < iv.lo <= iv.value <= iv.hi
-    rows, grp = _world({"cmad": (dict(enumerate(x)), None), "mad": ({0: 5.0, 1: 6.0}, None)})
+    mad = {k: 5.0 + k for k in range(5)}
+    rows, grp = _world({"cmad": (dict(enumerate(x)), None), "mad": (mad, None)})
     agg = aggregate(rows, [], grp)
     for a in agg:
         for key in (EE, "coverage_pct"):
@@ -143,7 +144,7 @@ def test_the_verdict_words_follow_the_rule():
     assert below.startswith("contradicts it")
     spans = st.verdict(st.Interval(1.05, 0.95, 1.2, "training seeds", "BCa", 10), 1.15)
     assert spans.startswith("not settled")
-    none = st.verdict(st.Interval(1.3, why="1 training seed: no interval (needs 2)"), 1.15)
+    none = st.verdict(st.Interval(1.3, why="1 training seed: no interval (needs 5)"), 1.15)
     assert none.startswith("not settled") and "1 training seed" in none
     # a level: inside the paper's range, outside it, across its edge
     lv = st.level_verdict
@@ -171,26 +172,37 @@ def test_the_verdict_words_follow_the_rule():
         assert sum(v.startswith(w) for w in VERDICTS) == 1 or v == "n/a"
 
 
-def test_fewer_than_two_seeds_gives_no_interval_and_says_so():
-    rows, grp = _world({"cmad": ({0: 100.0}, None), "mad": ({0: 90.0, 1: 95.0}, None),
-                        "hover": ({0: 80.0}, [70.0, 90.0, 80.0, 80.0])})  # fmt: skip
+def test_fewer_than_five_seeds_gives_no_interval_and_says_so():
+    # four seeds far apart from a fifth-seed learner: a bootstrap over four would settle it
+    cmad = {k: 100.0 + k for k in range(4)}
+    mad = {k: 50.0 + k for k in range(6)}
+    rows, grp = _world({"cmad": (cmad, None), "mad": (mad, None),
+                        "hover": ({0: 80.0}, [70.0, 90.0, 80.0, 80.0, 81.0])})  # fmt: skip
     iv = grp["8", "cmad"].interval(EE)
-    assert not iv.has and iv.value == 100.0 and "1 training seed: no interval" in iv.why
+    assert not iv.has and iv.value == 101.5 and iv.n == 4
+    assert iv.why == "4 training seeds: no interval (needs 5)"
+    assert st.mean_interval(list(cmad.values()) + [104.0], "training seeds", ("t",)).has
     for other in ("mad", "hover"):
         iv = st.compare(grp["8", "cmad"], grp["8", other], EE)
-        assert not iv.has and "no interval (needs 2)" in iv.why
+        assert not iv.has and "no interval (needs 5)" in iv.why
         assert "no interval" in st.gain_text(iv)
-    # mad's seed 1 has no cmad partner: paired by training seed, one pair is left
-    assert st.compare(grp["8", "mad"], grp["8", "cmad"], EE).n == 1
+    # mad's seeds 4 and 5 have no cmad partner: paired by training seed, four pairs are left
+    assert st.compare(grp["8", "mad"], grp["8", "cmad"], EE).n == 4
     agg = {a["method"]: a for a in aggregate(rows, [], grp)}
-    assert agg["cmad"]["interval_over"] == "none: 1 training seed"
+    assert agg["cmad"]["interval_over"] == "none: 4 training seeds"
     assert math.isnan(agg["cmad"][f"{EE}_lo"]) and agg["mad"]["interval_over"] == "training seeds"
     assert agg["hover"]["interval_over"] == "evaluation runs"
     line = next(r for r in point_rows(list(agg.values())) if "| CMAD-DDQN |" in r)
-    assert "100 (no interval)" in line
+    assert "102 (no interval)" in line or "101 (no interval)" in line
     exp = spec.Experiment(name="t", reference="8", axes=[spec.Axis("uavs", values=[8])])
     got = {c: v for c, _, _, v in claims(exp, list(agg.values()), grp)}
-    assert got["EE of CMAD-DDQN vs MAD-DDQN at 8"].startswith("not settled (1 paired training")
+    assert got["EE of CMAD-DDQN vs MAD-DDQN at 8"].startswith("not settled (4 paired training")
+    # the learning-curve band: the mean itself below five seeds, a band from five
+    stack = np.array([[1.0, 2.0], [3.0, 5.0], [2.0, 4.0], [4.0, 1.0]])
+    m, lo, hi = st.band(stack, ("t",))
+    assert np.array_equal(lo, m) and np.array_equal(hi, m)
+    m, lo, hi = st.band(np.vstack([stack, [[2.5, 3.0]]]), ("t",))
+    assert np.all(lo < m) and np.all(m < hi)
 
 
 def test_the_report_is_the_same_when_rebuilt_twice(tmp_path):
@@ -229,7 +241,8 @@ def test_the_study_smoke_runs_end_to_end_and_rebuilds_from_the_committed_files(t
     assert main(["experiment", "study", "--schedule", "smoke", "--out", str(out),
                  "--report-only", "--export", str(copy), "--quiet"]) == 0  # fmt: skip
     kept = {p.name for p in copy.rglob("*") if p.is_file()}
-    assert kept == {*COMMITTED, "experiment.json", "cells.csv", "summary.csv", "report.md"}
+    assert kept == {*COMMITTED, "experiment.json", "cells.csv", "summary.csv", "report.md",
+                    "cells.sha256.json"}  # fmt: skip
     assert len(list(copy.glob("cells/*/*/seed-*/eval.json"))) == 18
     for name in ("cells.csv", "summary.csv", "report.md"):
         (copy / name).unlink()  # rebuilt below from the cells alone
@@ -252,5 +265,5 @@ def test_the_study_smoke_runs_end_to_end_and_rebuilds_from_the_committed_files(t
     assert "| paper | CMAD-DDQN | 1 | none: 1 training seed |" in text
     assert "| EE of CMAD-DDQN vs MAD-DDQN at paper | +15 % |" in text
     line = next(ln for ln in text.splitlines() if "CMAD-DDQN vs MAD-DDQN at paper" in ln)
-    assert "not settled (1 paired training seed: no interval (needs 2))" in line
+    assert "not settled (1 paired training seed: no interval (needs 5))" in line
     assert Path(part["report"]) == copy / "report.md"

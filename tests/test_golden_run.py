@@ -45,6 +45,8 @@ ARGS = [
     "ddqn.learning_starts=32",
     "--set",
     "reward=paper",  # the reward the file was made with (issue 18 made "ee" the default)
+    "--set",
+    "state.neighbours=distance",  # and the state (the bearing form became the default)
     "--learn",
     "--no-log",
     "--quiet",

@@ -30,8 +30,8 @@ from skycell.protocol.messages import Action, End, Join, Observation
 from skycell.protocol.reports import pack_rows
 from skycell.protocol.zenoh_bus import ZenohBus, zenoh_config
 from skycell.tools import scenario as sc
-from skycell.tools.overhead import format_report, report
-from skycell.tools.zenoh_swarm import Swarm, skycell_cmd
+from skycell.tools.recording.overhead import format_report, report
+from skycell.tools.swarm.zenoh_swarm import Swarm, skycell_cmd
 
 KEYS = K.Keys()
 INT32_MAX = 2**31 - 1

@@ -4,7 +4,10 @@
 - no module imports another module's private (underscore) name;
 - protocol/ (the contract) imports no hub/, agent/ or tools/ module and no torch;
 - hub/ (the world) imports no agent/ (learners), no tools/ (CLI, workflows) and no torch;
-- agent/ (the learners) imports no hub/ and no tools/.
+- agent/ (the learners) imports no hub/ and no tools/;
+- tools/ stacks in levels (TOOLS_LEVELS): its root helpers, then the recording, diagnose and
+  swarm sub-packages, then learn, then experiment, then the fronts (cli, forkserver, bench);
+  nothing imports a part of a higher level, and at most a dozen modules sit at its top.
 
 What counts as an edge: every `import` and `from ... import` anywhere in a file, at module
 level, inside functions and under `if TYPE_CHECKING`, because a function-level import runs
@@ -117,7 +120,7 @@ def test_the_walk_sees_the_package():
     assert "skycell.protocol.messages" in graph["skycell.agent.process"]
     assert "skycell.tools.args" in graph["skycell.tools.cli"]
     # a function-level import is an edge too
-    assert "skycell.hub.process" in graph["skycell.tools.processes"]
+    assert "skycell.hub.process" in graph["skycell.tools.swarm.processes"]
     assert _cycles({"a": {"b": 1}, "b": {"c": 1}, "c": {"a": 1}, "d": {"a": 1}}) == [
         ["a", "b", "c"]
     ]
@@ -195,3 +198,58 @@ def test_rules_catch_what_they_forbid(tmp_path):
         ("skycell.hub.world", "x", 1),
         ("skycell", "config", 2),
     ]
+
+
+# tools/, bottom to top: a module may import its own level and those below, never above
+TOOLS_LEVELS = (
+    ("scenario", "args", "progress", "summary", "pipe", "interrupted"),
+    ("recording", "diagnose", "swarm"),
+    ("learn",),
+    ("experiment",),
+    ("cli", "forkserver", "bench", "pettingzoo_env"),
+)
+TOOLS_TOP_MAX = 12
+
+
+def _tools_part(module: str) -> str | None:
+    """The part of tools/ a module belongs to: its sub-package, or its own name at the top."""
+    parts = module.split(".")
+    if parts[:2] != ["skycell", "tools"] or len(parts) < 3:
+        return None
+    return parts[2]
+
+
+def _tools_level(module: str) -> int | None:
+    part = _tools_part(module)
+    for level, names in enumerate(TOOLS_LEVELS):
+        if part in names:
+            return level
+    return None
+
+
+def test_tools_stacks_in_levels():
+    graph = _graph()
+    tools = [m for m in graph if _tools_part(m) is not None]
+    unplaced = sorted(m for m in tools if _tools_level(m) is None)
+    assert not unplaced, f"put these in a level of TOOLS_LEVELS: {unplaced}"
+    bad = []
+    for m in tools:
+        for target, line in graph[m].items():
+            lt = _tools_level(target)
+            if lt is not None and lt > _tools_level(m):
+                bad.append(f"{MODULES[m].relative_to(ROOT)}:{line} imports {target} (level {lt})")
+    assert not bad, "tools/ imports upward:\n" + "\n".join(bad)
+    top = sorted(p.stem for p in (ROOT / "tools").glob("*.py") if p.stem != "__init__")
+    assert len(top) <= TOOLS_TOP_MAX, f"{len(top)} modules at tools/'s top: {top}"
+    assert {"swarm", "learn", "experiment", "recording", "diagnose"} <= {
+        p.parent.name for p in (ROOT / "tools").glob("*/__init__.py")
+    }
+
+
+def test_the_tools_rule_catches_an_upward_import():
+    assert _tools_level("skycell.tools.swarm.up") < _tools_level("skycell.tools.learn.train")
+    assert _tools_level("skycell.tools.experiment.runner") > _tools_level(
+        "skycell.tools.learn.train"
+    )
+    assert _tools_level("skycell.tools.cli") == len(TOOLS_LEVELS) - 1
+    assert _tools_level("skycell.hub.world") is None and _tools_part("skycell.tools") is None

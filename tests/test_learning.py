@@ -14,8 +14,8 @@ import pytest
 
 from skycell.agent.checkpoint import load_checkpoint
 from skycell.tools import scenario as sc
-from skycell.tools.evaluate import evaluate
-from skycell.tools.train import train
+from skycell.tools.learn.evaluate import evaluate
+from skycell.tools.learn.train import train
 
 SCENARIO = [
     "uavs.count=4",

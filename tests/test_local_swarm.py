@@ -13,9 +13,9 @@ from skycell.protocol import keys
 from skycell.protocol.codec import encode
 from skycell.protocol.messages import Action, Telemetry
 from skycell.tools import scenario as sc
-from skycell.tools.local_swarm import run_local
 from skycell.tools.summary import UP_SUMMARY_KEYS
-from skycell.tools.up import run_up
+from skycell.tools.swarm.local_swarm import run_local
+from skycell.tools.swarm.up import run_up
 
 SMALL = ["steps=25", "episodes=1", "users.0.count=60", "users.1.count=60"]
 
@@ -78,7 +78,7 @@ def test_ledger_equals_bytes_that_crossed_the_bus(monkeypatch):
             super().__init__(*a, **k)
             buses.append(self)
 
-    monkeypatch.setattr("skycell.tools.local_swarm.LocalBus", Spy)
+    monkeypatch.setattr("skycell.tools.swarm.local_swarm.LocalBus", Spy)
     run = run_local(small("cmad"))
     bus = buses[0]
     tele = {k: v for k, v in bus.bytes_published.items() if k.startswith("sc/t/")}
@@ -123,7 +123,7 @@ def _inject(run_hook):
         if info.step == 3:
             run_hook(hub, holder["ep"].publish)
 
-    import skycell.tools.local_swarm as ls
+    import skycell.tools.swarm.local_swarm as ls
 
     old = ls.LocalBus
     ls.LocalBus = Grab

@@ -16,8 +16,8 @@ from skycell.agent.maddpg import MADDPG, NETS
 from skycell.agent.maddpg_group import MaddpgGroup
 from skycell.agent.methods import make_policy
 from skycell.tools import scenario as sc
-from skycell.tools.local_swarm import build_policies, run_local
-from skycell.tools.train import train
+from skycell.tools.learn.train import train
+from skycell.tools.swarm.local_swarm import build_policies, run_local
 
 U, D = 4, 19  # 4 agents; maddpg_obs_size(4)
 

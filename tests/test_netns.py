@@ -40,13 +40,13 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from _netns import PREFIX, SUBNET, Network, namespaces, unavailable
+from _netns import NOT_SELECTED, PREFIX, SUBNET, Network, namespaces, selected, unavailable
 
 from skycell.agent.process import HUB_GRACE_S
 from skycell.tools import scenario as sc
-from skycell.tools.zenoh_swarm import Swarm, skycell_cmd
+from skycell.tools.swarm.zenoh_swarm import Swarm, skycell_cmd
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(not selected(), reason=NOT_SELECTED)]
 
 PORT = 7447
 LEASE_S = 1.0
@@ -56,6 +56,9 @@ ZENOH_OPEN_TIMEOUT_S = 10.0  # Zenoh's transport/unicast/open_timeout default, m
 # session close waits for its reconnection attempt to the unreachable hub to time out
 # (docs/ZENOH.md, "Across hosts"); with room for a loaded machine
 LEAVE_BOUND_S = LEASE_S + HUB_GRACE_S + ZENOH_OPEN_TIMEOUT_S + 4.0
+# the short cut's longest: the agent leaves once the hub's token has been gone HUB_GRACE_S,
+# which it sees a lease after the cut; heal with 0.8 s to spare
+CUT1_MAX_S = LEASE_S + HUB_GRACE_S - 0.8
 WALL_CLOCK = {"steps_per_second", "wall_s", "transport"}
 
 
@@ -298,7 +301,7 @@ def test_seeded_run_across_hosts_equals_the_in_process_run(network, tmp_path):
         except BaseException:
             print(sw.logs())
             raise
-    from skycell.tools.up import run_up
+    from skycell.tools.swarm.up import run_up
 
     ref = run_up(s, transport="local", learn=True, progress=False)
     assert out["security"] == "mtls+acl" and out["missed_telemetry"] == 0
@@ -330,11 +333,14 @@ def test_a_cut_agent_is_gone_and_rejoins_once_healed(network, tmp_path):
             ids = {i: sw.agent_id(i, timeout=60) for i in range(n)}
             assert ids == {i: i for i in range(n)}  # a secure agent's id is its certificate's
             sw.wait_steps(10)
-            # 1. a short cut (1.5 s: over the lease, under the agent's grace for a vanished
-            #    hub): the agent's own session reconnects and is waited for again
+            # 1. a short cut (over the lease, under the agent's grace for a vanished hub: at
+            #    most CUT1_MAX_S): the agent's own session reconnects and is waited for again;
+            #    the others fly on once the hub has seen agent 1 gone (a lease, then paced steps)
             t_cut1, step = time.time(), sw.steps_done
             net.cut("agent-1")
-            time.sleep(1.5)
+            time.sleep(LEASE_S)
+            while sw.steps_done <= step + 10 and time.time() - t_cut1 < CUT1_MAX_S:
+                time.sleep(0.05)
             assert sw.steps_done > step + 10, "the swarm stalled while agent 1 was cut off"
             net.heal("agent-1")
             t_heal1 = time.time()
@@ -370,7 +376,12 @@ def test_a_cut_agent_is_gone_and_rejoins_once_healed(network, tmp_path):
     # missing one would be a missed action (or an absent one); the run went on
     assert out["steps"] == steps and "interrupted" not in out
     assert out["missed_actions"] <= 10
-    assert out["absent_actions"] < out["steps"] - back
+    # absences only between an agent's gone and its ready again, none after its return
+    absent = 0
+    for j in (1, 2):
+        gone, ready = events(out, "gone", j), events(out, "ready", j)
+        absent += ready[-1]["step"] - gone[0]["step"] + 1
+    assert 0 < out["absent_actions"] <= absent, (out["absent_actions"], absent)
     assert rcs == [0, 0, HUB_GONE_RC, 0], sw.logs()
 
 

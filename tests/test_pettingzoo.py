@@ -8,8 +8,8 @@ from pettingzoo.test import parallel_api_test
 
 from skycell.agent.methods import CmadPolicy
 from skycell.tools import scenario as sc
-from skycell.tools.local_swarm import run_local
-from skycell.tools.pettingzoo_env import SkycellParallelEnv
+from skycell.tools.learn.pettingzoo_env import SkycellParallelEnv
+from skycell.tools.swarm.local_swarm import run_local
 
 SMALL = ["uavs.count=4", "steps=30", "users.0.count=50", "users.1.count=50"]
 
@@ -23,7 +23,10 @@ def test_spaces_are_the_cmad_ddqn_ones():
     env = SkycellParallelEnv("paper-gmm", overrides=SMALL)
     obs, _ = env.reset(seed=1)
     assert set(obs) == {"uav_0", "uav_1", "uav_2", "uav_3"}
-    assert env.observation_space("uav_0").shape == (23,)
+    assert env.observation_space("uav_0").shape == (35,)  # the bearing form, the default
+    paper = SkycellParallelEnv("paper-gmm", overrides=[*SMALL, "state.neighbours=distance"])
+    assert paper.observation_space("uav_0").shape == (23,)
+    assert paper.reset(seed=1)[0]["uav_0"].shape == (23,)
     assert env.action_space("uav_0").n == 7
     for v in obs.values():
         assert v.dtype == np.float32 and env.observation_space("uav_0").contains(v)
@@ -118,3 +121,13 @@ def test_rewards_are_the_ones_swarm_agents_score_for_either_reward(monkeypatch):
             for j in range(4):
                 assert rewards[f"uav_{j}"] == scored[(t + 1, j)], (reward, t, j)
         assert len({round(r, 9) for r in scored.values()}) > 4  # the reward varies
+
+
+def test_the_adapter_still_imports_from_where_it_was():
+    """README promises `skycell.tools.pettingzoo_env` kept working when tools/ got its
+    sub-packages: the same class and factory, not a copy."""
+    from skycell.tools import pettingzoo_env as old
+    from skycell.tools.learn import pettingzoo_env as new
+
+    assert old.SkycellParallelEnv is SkycellParallelEnv is new.SkycellParallelEnv
+    assert old.parallel_env is new.parallel_env

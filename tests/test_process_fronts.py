@@ -1,4 +1,4 @@
-"""The `skycell hub` / `skycell agent` fronts (tools/processes.py): flags that would be
+"""The `skycell hub` / `skycell agent` fronts (tools/swarm/processes.py): flags that would be
 dropped are refused, the Welcome carries what an agent needs without the world's physics, and
 the processes of a real swarm carry readable titles in `ps`."""
 
@@ -19,7 +19,7 @@ from skycell.protocol.config import ConfigError, from_mapping
 from skycell.protocol.messages import Welcome
 from skycell.tools import scenario as sc
 from skycell.tools.cli import COMMANDS, build_parser, main
-from skycell.tools.processes import hub_scenario, welcome_mapping
+from skycell.tools.swarm.processes import hub_scenario, welcome_mapping
 
 
 @pytest.mark.parametrize(

@@ -7,8 +7,9 @@ import logging
 import msgpack
 
 from skycell.protocol.codec import encode
-from skycell.protocol.errors import ProtocolError, RejectLog
+from skycell.protocol.errors import ProtocolError
 from skycell.protocol.messages import Action, Telemetry
+from skycell.protocol.rejects import RejectLog
 
 GOOD = encode(Telemetry(1, 0, 0, (1.0, 2.0, 3.0), 4, 5.0))
 BAD = {

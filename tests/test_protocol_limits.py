@@ -21,8 +21,9 @@ from skycell.hub.world import World
 from skycell.protocol import keys as K
 from skycell.protocol.bounds import Bounds
 from skycell.protocol.codec import MAX_AGENTS, TAGS, decode, encode, max_size
-from skycell.protocol.errors import ProtocolError, RejectLog
+from skycell.protocol.errors import ProtocolError
 from skycell.protocol.messages import Action, Join, Observation, Telemetry
+from skycell.protocol.rejects import RejectLog
 from skycell.protocol.reports import decode_report, encode_report, report_max_bytes
 from skycell.tools import scenario as sc
 

@@ -20,7 +20,7 @@ from test_hostile_members import KEYS, Member, scenario, until_hub_ends
 from skycell.hub.rebinds import EVENTS_PER_ID, REBIND_BURST, REBIND_EVERY_S, RebindLimit
 from skycell.protocol.codec import decode, encode
 from skycell.protocol.messages import Join
-from skycell.tools.zenoh_swarm import Swarm
+from skycell.tools.swarm.zenoh_swarm import Swarm
 
 FLOOD_S = 5.0
 

@@ -25,8 +25,8 @@ from skycell.protocol.recording import (
     RecordingVersionError,
 )
 from skycell.tools import scenario as sc
-from skycell.tools.mcap_read import open_recording
-from skycell.tools.up import run_up
+from skycell.tools.recording.mcap_read import open_recording
+from skycell.tools.swarm.up import run_up
 
 RERUN = Path(sys.executable).with_name("rerun")
 ENV = {**os.environ, "RERUN_ANALYTICS": "0"}

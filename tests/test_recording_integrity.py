@@ -21,9 +21,9 @@ from mcap.records import Attachment, Footer
 from skycell.hub.recording import Recorder
 from skycell.protocol.recording import WORLD
 from skycell.tools import scenario as sc
-from skycell.tools.local_swarm import run_local
-from skycell.tools.mcap_read import Chunk, Recording, RecordingCorrupt, open_recording
-from skycell.tools.overhead import report
+from skycell.tools.recording.mcap_read import Chunk, Recording, RecordingCorrupt, open_recording
+from skycell.tools.recording.overhead import report
+from skycell.tools.swarm.local_swarm import run_local
 
 
 @pytest.fixture(scope="module")

@@ -13,12 +13,13 @@ from pathlib import Path
 
 import pytest
 
+from skycell.hub.run_summary import METRIC_KEYS
 from skycell.protocol.bus import LocalEndpoint
 from skycell.protocol.codec import decode
 from skycell.protocol.messages import Action, Observation
 from skycell.tools import scenario as sc
-from skycell.tools.mcap_read import episode_figures, open_recording
-from skycell.tools.up import run_up
+from skycell.tools.recording.mcap_read import episode_figures, open_recording
+from skycell.tools.swarm.up import run_up
 
 RERUN = Path(sys.executable).with_name("rerun")
 ENV = {**os.environ, "RERUN_ANALYTICS": "0", "TQDM_DISABLE": "1"}
@@ -289,7 +290,7 @@ def test_world_records_hold_every_step_across_small_chunks(tmp_path, writer):
     import numpy as np
 
     from skycell.hub.recording import Recorder
-    from skycell.tools.local_swarm import run_local
+    from skycell.tools.swarm.local_swarm import run_local
 
     scenario = sc.load(
         "paper-gmm",
@@ -329,14 +330,7 @@ def test_world_records_hold_every_step_across_small_chunks(tmp_path, writer):
     assert deaths, "the small battery should kill some UAVs"
     for ep, expected in enumerate(run.hub.counters.episode_summaries):
         rebuilt = episode_figures(rec_.metrics(ep))
-        for key in (
-            "energy_efficiency_bits_per_joule",
-            "coverage_pct",
-            "total_energy_j",
-            "fairness_users",
-            "fairness_load",
-            "deaths",
-        ):
+        for key in METRIC_KEYS:
             assert rebuilt[key] == pytest.approx(expected[key], rel=1e-9, abs=1e-12), key
 
 

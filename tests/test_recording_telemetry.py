@@ -19,10 +19,10 @@ import msgpack
 import pytest
 
 from skycell.tools import scenario as sc
-from skycell.tools.mcap_read import open_recording
-from skycell.tools.overhead import format_report, report
-from skycell.tools.up import run_up
-from skycell.tools.zenoh_swarm import Swarm
+from skycell.tools.recording.mcap_read import open_recording
+from skycell.tools.recording.overhead import format_report, report
+from skycell.tools.swarm.up import run_up
+from skycell.tools.swarm.zenoh_swarm import Swarm
 
 pytestmark = pytest.mark.slow
 SMALL = ["users.0.count=30", "users.1.count=30"]

@@ -25,8 +25,8 @@ from skycell.hub.world import World
 from skycell.protocol.config import ConfigError
 from skycell.protocol.messages import Observation
 from skycell.tools import scenario as sc
-from skycell.tools.evaluate import BatchedSpread, evaluate
-from skycell.tools.local_swarm import run_local
+from skycell.tools.learn.evaluate import BatchedSpread, evaluate
+from skycell.tools.swarm.local_swarm import run_local
 
 SKYCELL = str(Path(sys.executable).with_name("skycell"))
 ROOT = Path(__file__).resolve().parents[1]

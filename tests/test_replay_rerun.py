@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from skycell.tools import scenario as sc
-from skycell.tools.overhead import report
-from skycell.tools.up import run_up
+from skycell.tools.recording.overhead import report
+from skycell.tools.swarm.up import run_up
 
 ENV = {**os.environ, "RERUN_ANALYTICS": "0"}
 STEPS = 60

@@ -1,17 +1,20 @@
 """The committed campaign (results/study-study, issue 19) rebuilds from its own files: the
 tables and report a clone regenerates with `--report-only` are the committed ones to the
-byte, and docs/RESULTS.md's table of the study quotes those cells."""
+byte, its cells.sha256.json lists every committed cell file and matches it, and
+docs/RESULTS.md's table of the study quotes those cells."""
 
 from __future__ import annotations
 
 import csv
+import json
 import re
 import shutil
 from pathlib import Path
 
 import pytest
 
-from skycell.tools.experiment import TABLES, run_experiment
+from skycell.tools.experiment import files
+from skycell.tools.experiment.runner import TABLES, run_experiment
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDY = ROOT / "results" / "study-study"
@@ -27,6 +30,22 @@ def test_the_committed_report_rebuilds_from_the_committed_cells(tmp_path):
     assert res["computed"] == 0 and res["cells"] == 66
     for name in TABLES:
         assert (copy / name).read_text() == (STUDY / name).read_text(), name
+
+
+def test_the_committed_manifest_lists_and_matches_every_committed_cell_file():
+    """A silently edited eval.json would change the rebuilt report with it: the manifest is
+    what the rebuild checks, so it must cover every file under cells/ and nothing else."""
+    sums = json.loads((STUDY / files.CELLS_MANIFEST).read_text())
+    assert sums["format"] == files.CELLS_FORMAT
+    done = files.finished(STUDY)
+    assert len(done) >= 1
+    cells = (STUDY / "cells").rglob("*.*")
+    on_disk = {
+        p.relative_to(STUDY).as_posix() for p in cells if p.suffix != ".png"
+    }  # plots: ignored
+    assert sorted(sums["sha256"]) == sorted({files.MANIFEST, *on_disk})
+    assert sorted(sums["sha256"]) == sorted(files.campaign_files(STUDY, done))
+    assert files.check(STUDY, done, allow=False) is True  # every hash as the file is
 
 
 def test_results_md_quotes_the_committed_cells():

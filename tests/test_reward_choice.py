@@ -18,7 +18,7 @@ from skycell.agent.reward import Snapshot, ee_reward, ee_scale
 from skycell.protocol.config import ConfigError
 from skycell.protocol.messages import Action
 from skycell.tools import scenario as sc
-from skycell.tools.local_swarm import run_local
+from skycell.tools.swarm.local_swarm import run_local
 
 
 def test_ee_reward_is_the_neighbourhoods_users_per_joule_scaled_by_hover():
@@ -170,3 +170,30 @@ def test_a_checkpoint_learns_on_only_with_its_own_reward(tmp_path):
     with pytest.raises(CheckpointError) as exc:
         ck.refuse_other_reward(other.agent)
     assert "agent.reward = 'ee'" in str(exc.value) and "'paper'" in str(exc.value)
+
+
+def test_a_cmad_checkpoint_flies_in_its_own_state_form_and_learns_on_only_in_it(tmp_path):
+    # the paper's distance form, saved; the default became the bearing form (agent/state.py)
+    s = sc.load("paper-gmm", ["uavs.count=2", "state.neighbours=distance"])
+    assert sc.load("paper-gmm").agent.state.neighbours == "bearing"
+    pols = [make_policy("cmad", j, 2, j, s.agent) for j in range(2)]
+    assert pols[0].state_size == 23
+    save_checkpoint(tmp_path, pols, s.to_dict(), "test", s.world.model_fingerprint())
+    ck = load_checkpoint(tmp_path)
+    assert ck.neighbours == "distance" and ck.config().state.neighbours == "distance"
+    default = sc.load("paper-gmm", ["uavs.count=2"])
+    flown = ck.policy(0, default.agent)  # flying: built in the checkpoint's own form
+    assert flown.state_size == 23 and flown.cfg.state.neighbours == "distance"
+    ck.refuse_other_reward(s.agent)  # its own form: goes on
+    with pytest.raises(CheckpointError) as exc:
+        ck.refuse_other_reward(default.agent)
+    text = str(exc.value)
+    assert "agent.state.neighbours = 'distance'" in text and "'bearing'" in text
+    # a checkpoint saved before the choice (no `neighbours` in its hyperparameters) is the
+    # paper's form
+    for st in ck.agents.values():
+        st["hyperparameters"]["state"].pop("neighbours")
+    assert ck.neighbours == "distance" and ck.policy(1, default.agent).state_size == 23
+    with pytest.raises(ConfigError) as bad:
+        sc.load("paper-gmm", ["state.neighbours=angles"])
+    assert "agent.state.neighbours" in str(bad.value) and "'bearing'" in str(bad.value)

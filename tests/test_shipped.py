@@ -1,4 +1,4 @@
-"""Shipped agents (agent/shipped.py, tools/ship.py): how a trained run becomes one, which runs
+"""Shipped agents (agent/shipped.py, tools/learn/ship.py): how a trained run becomes one, which runs
 they fit and which they refuse by name, and that the ones in checkpoints/ are what they say."""
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ import pytest
 from skycell.agent import shipped
 from skycell.agent.checkpoint import load_checkpoint
 from skycell.tools import scenario as sc
-from skycell.tools.ship import ship
-from skycell.tools.train import train
+from skycell.tools.learn.ship import ship
+from skycell.tools.learn.train import train
 
 TINY = ["uavs.count=3", "steps=25", "users.0.count=40", "users.1.count=40", "episodes=2"]
 FAST = ["ddqn.batch_size=32", "ddqn.buffer_size=500", "ddqn.learning_starts=32"]
@@ -89,7 +89,7 @@ def test_a_run_fits_only_the_same_method_fleet_and_world(shipped_tiny):
 
 
 def test_up_flies_what_fits_and_says_so(shipped_tiny, monkeypatch, capsys):
-    from skycell.tools.up import shipped_checkpoint
+    from skycell.tools.swarm.up import shipped_checkpoint
 
     s, base, folder = shipped_tiny
     monkeypatch.setattr(shipped, "root", lambda: base)
@@ -121,7 +121,7 @@ def test_ship_refuses_bad_input_by_name(tmp_path):
 def test_compare_puts_every_shipped_method_beside_random_on_the_same_runs(
     shipped_tiny, monkeypatch, tmp_path
 ):
-    from skycell.tools.compare import compare, plot, table
+    from skycell.tools.learn.compare import compare, plot, table
 
     s, base, _ = shipped_tiny
     monkeypatch.setattr(shipped, "root", lambda: base)
@@ -148,7 +148,7 @@ def test_the_shipped_agents_fit_paper_gmm_and_beat_random(reward_set, method):
     scenario they claim, and on seeded runs they never trained on (the evaluator's seeds
     start a million above the training seed) their EE beats the random policy's with the two
     95 % CIs apart."""
-    from skycell.tools.evaluate import evaluate
+    from skycell.tools.learn.evaluate import evaluate
 
     rewards = shipped.reward_overrides(reward_set)
     s = sc.load("paper-gmm", [f"method={method}", "steps=300", *rewards])
@@ -219,8 +219,8 @@ def test_standalone_agents_fly_the_shipped_ones_as_compose_runs_them(tmp_path):
     picks the shipped agents that the hub's Welcome fits, says so in its log, and flies them:
     the Zenoh swarm's summary equals the in-process run of the same seed with the shipped
     checkpoint named outright."""
-    from skycell.tools.up import run_up
-    from skycell.tools.zenoh_swarm import AGENTS_CHOOSE, Swarm
+    from skycell.tools.swarm.up import run_up
+    from skycell.tools.swarm.zenoh_swarm import AGENTS_CHOOSE, Swarm
 
     s = sc.load("paper-gmm", ["method=cmad", "steps=30", "seed=3", "episodes=1"])
     found, why = shipped.find("cmad", s.to_dict(), s.world.model_fingerprint())
@@ -246,7 +246,7 @@ def test_a_shipped_checkpoint_flies_like_the_full_one_but_cannot_learn(shipped_t
     to learn from them is refused by name instead of training a critic-less MADDPG or a DDQN
     without its optimiser state."""
     from skycell.agent.checkpoint import CheckpointError
-    from skycell.tools.evaluate import evaluate
+    from skycell.tools.learn.evaluate import evaluate
 
     s, base, folder = shipped_tiny
     full = load_checkpoint(folder.parents[3] / "train")

@@ -6,8 +6,9 @@ Zenoh 1.10.2's TLS listener pauses its accept loop for 100 ms after every failed
 (eclipse-zenoh/zenoh#2685), so plain TCP connects and closes at 20 a second queue every
 member's handshake behind the attacker's: that residual is upstream and is measured in
 docs/BENCHMARKS.md ("Connection churn"), not timed here. What the swarm does about it is
-tested: each member's link waits in that queue with one connection (`TLS_OPEN_TIMEOUT_MS`)
-instead of giving up at Zenoh's default 10 s and starting again at the back, the swarm forms
+tested: each member's link waits on one connection (`TLS_OPEN_TIMEOUT_MS`) instead of giving
+up at Zenoh's default 10 s and starting again at the back (against a listener that never
+answers, with Zenoh's default beside it as the control), the swarm forms
 and flies once the attacker's queue is served, and every socket the attacker left half-closed
 on the hub's port (CLOSE-WAIT) is gone soon after it leaves.
 """
@@ -23,7 +24,7 @@ import pytest
 
 from skycell.protocol.zenoh_bus import TLS_OPEN_TIMEOUT_MS
 from skycell.tools import scenario as sc
-from skycell.tools.zenoh_swarm import Swarm
+from skycell.tools.swarm.zenoh_swarm import Swarm
 
 N = 4
 RATE = 20.0  # plain TCP connect + close per second, twice what the listener serves
@@ -163,10 +164,11 @@ def test_the_swarm_forms_through_connection_churn_and_the_hub_drops_what_it_left
         assert attacker.held == HOLD and attacker.churned >= RATE * ATTACK_S * 0.8
         assert peak_close_wait > 20, "the attack did not queue anything: it tests nothing"
         # the swarm forms, every agent within the bound
-        assert len(joined) == N, f"joined {sorted(joined)} within {JOIN_BOUND_S} s\n{logs}"
-        # each agent waited in the queue on one connection instead of starting again at the
-        # back every 10 s (Zenoh's default open_timeout: 2 or 3 connections each here)
-        assert all(len(v) == 1 for v in links.values()), links
+        assert len(joined) == N, f"joined {sorted(joined)} within {JOIN_BOUND_S} s\n{logs}\n{links}"
+        # How many connections each agent used is not asserted here: the hub's listener also
+        # drops a handshake it has not finished in 10 s (Zenoh's tls_handshake_timeout_ms),
+        # which a loaded machine reaches while the attacker's queue is served (CI did: 3 each).
+        # That the agent's own side waits is tested below against a listener that never answers.
         attacker.join(timeout=ATTACK_S + 5)
         t_left = time.monotonic()
         while close_wait(sw.port) and time.monotonic() - t_left < DRAIN_BOUND_S:
@@ -175,6 +177,75 @@ def test_the_swarm_forms_through_connection_churn_and_the_hub_drops_what_it_left
         out = sw.wait(timeout=60)
         assert sw.hub_rc == 0, sw.logs()
         assert out["security"] == "mtls+acl" and out["joins"] == N and out["steps"] == 20
+
+
+class SilentListener(threading.Thread):
+    """Accepts TCP connections and never says a word: a TLS handshake that never ends, as a
+    member's link sees the hub's while the hub's accept loop is queued behind an attacker."""
+
+    def __init__(self):
+        super().__init__(daemon=True)
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.sock.settimeout(0.2)
+        self.port = self.sock.getsockname()[1]
+        self.accepted: list[float] = []
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        held = []
+        while not self.stop.is_set():
+            try:
+                conn, _ = self.sock.accept()
+            except TimeoutError:
+                continue
+            self.accepted.append(time.monotonic())
+            held.append(conn)
+        for c in held:
+            c.close()
+        self.sock.close()
+
+
+@pytest.mark.slow
+def test_a_member_waits_on_one_link_where_zenoh_would_start_again_at_10_s(tmp_path):
+    """The agent's own session configuration (protocol/security + zenoh_bus, as
+    agent/process.py builds it) against a listener that never answers: one connection held
+    for longer than Zenoh's default open_timeout (10 s), where that default opens a second."""
+    import zenoh
+
+    from skycell.protocol import keys as K
+    from skycell.protocol.security import Credentials, session_security
+    from skycell.protocol.zenoh_bus import zenoh_config
+    from skycell.tools.swarm.credentials import init
+
+    d = init(tmp_path / "credentials", 1, days=1)
+    creds = Credentials.load(d / "ca.pem", d / "agent-0.pem", d / "agent-0.key")
+    wait_s = 12.5  # past 10 s; both sessions run side by side, each to its own listener
+    runs = {}
+    sessions = []
+    for name, open_timeout in (("ours", None), ("zenoh's default", 10_000)):
+        srv = SilentListener()
+        srv.start()
+        cfg = zenoh_config(
+            "peer", [], [f"tls/127.0.0.1:{srv.port}"], lease_s=1.0,
+            security=session_security(creds, K.Keys("sc"), 1, router=False),
+        )  # fmt: skip
+        if open_timeout is not None:
+            cfg.insert_json5("transport/unicast/open_timeout", str(open_timeout))
+        t0 = time.monotonic()
+        sessions.append(zenoh.open(cfg))
+        runs[name] = (srv, t0)
+    time.sleep(wait_s)
+    got = {}
+    for name, (srv, t0) in runs.items():  # the listeners go first: a session in the middle
+        srv.stop.set()  # of opening a link does not close in time
+        srv.join(timeout=5)
+        got[name] = [round(t - t0, 1) for t in srv.accepted]
+    for s in sessions:
+        s.close()
+    assert TLS_OPEN_TIMEOUT_MS > wait_s * 1000
+    assert len(got["ours"]) == 1, got  # waited on its one connection
+    # the control: the same session with Zenoh's 10 s gave that connection up and opened another
+    assert len(got["zenoh's default"]) >= 2 and got["zenoh's default"][1] >= 9.5, got
 
 
 # ---- the benchmark (docs/BENCHMARKS.md, "Connection churn"): not a test ---------------------

@@ -12,10 +12,10 @@ import torch
 from skycell.agent.checkpoint import CheckpointError, load_checkpoint
 from skycell.tools import scenario as sc
 from skycell.tools.cli import main
-from skycell.tools.evaluate import evaluate
-from skycell.tools.local_swarm import build_policies, run_local
-from skycell.tools.simulate import simulate
-from skycell.tools.train import train
+from skycell.tools.learn.evaluate import evaluate
+from skycell.tools.learn.simulate import simulate
+from skycell.tools.learn.train import train
+from skycell.tools.swarm.local_swarm import build_policies, run_local
 
 SMALL = ["uavs.count=5", "steps=30", "users.0.count=60", "users.1.count=60", "episodes=1"]
 FAST_DDQN = ["ddqn.batch_size=32", "ddqn.buffer_size=2000", "ddqn.learning_starts=32"]

@@ -19,7 +19,7 @@ import pytest
 from test_netns import WALL_CLOCK, golden_scenario
 
 from skycell.protocol.zenoh_bus import DROP_WAIT_US, zenoh_config
-from skycell.tools.zenoh_swarm import Swarm
+from skycell.tools.swarm.zenoh_swarm import Swarm
 
 pytestmark = pytest.mark.slow
 
@@ -47,7 +47,7 @@ def test_router_swarm_on_one_core_misses_nothing(tmp_path):
                 raise
     finally:
         os.sched_setaffinity(0, mine)
-    from skycell.tools.up import run_up
+    from skycell.tools.swarm.up import run_up
 
     ref = run_up(s, transport="local", learn=True, progress=False)
     assert (out["missed_telemetry"], out["missed_actions"]) == (0, 0)

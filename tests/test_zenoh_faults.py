@@ -18,7 +18,7 @@ from skycell.protocol.codec import decode, encode
 from skycell.protocol.messages import Action, Observation
 from skycell.protocol.zenoh_bus import ZenohBus, zenoh_config
 from skycell.tools import scenario as sc
-from skycell.tools.zenoh_swarm import Swarm
+from skycell.tools.swarm.zenoh_swarm import Swarm
 
 pytestmark = pytest.mark.slow
 

@@ -20,8 +20,8 @@ from skycell.protocol.codec import decode, encode
 from skycell.protocol.messages import Observation, Telemetry
 from skycell.protocol.zenoh_bus import ZenohBus, zenoh_config
 from skycell.tools import scenario as sc
-from skycell.tools.local_swarm import run_local
-from skycell.tools.zenoh_swarm import Swarm
+from skycell.tools.swarm.local_swarm import run_local
+from skycell.tools.swarm.zenoh_swarm import Swarm
 
 pytestmark = pytest.mark.slow
 

@@ -19,7 +19,7 @@ from test_hostile_members import KEYS, Member, scenario, until_hub_ends
 
 from skycell.protocol.reports import report_max_bytes
 from skycell.protocol.zenoh_bus import RX_MARGIN_BYTES, rx_max_message_size, zenoh_config
-from skycell.tools.zenoh_swarm import Swarm
+from skycell.tools.swarm.zenoh_swarm import Swarm
 
 BIG = 10 * 2**20  # what issue 23 sent: 10 MB
 N_BIG = 12

@@ -28,11 +28,11 @@ from skycell.protocol.codec import decode, encode
 from skycell.protocol.messages import Action, End, Join, Leave, Observation, Telemetry, Welcome
 from skycell.protocol.security import CredentialError, Credentials, check_endpoints, from_args
 from skycell.protocol.zenoh_bus import ZenohBus, zenoh_config
-from skycell.tools import credentials
 from skycell.tools import scenario as sc
 from skycell.tools.cli import build_parser, main
-from skycell.tools.up import run_up
-from skycell.tools.zenoh_swarm import Swarm
+from skycell.tools.swarm import credentials
+from skycell.tools.swarm.up import run_up
+from skycell.tools.swarm.zenoh_swarm import Swarm
 
 # what the member with agent 3's certificate subscribes to: its own keys and others'
 MEMBER_READS = ("sc/**", "sc/o/3", "sc/o/0", "sc/o/1", "sc/t/3/*", "sc/t/0/*", "sc/t/1")
@@ -203,6 +203,59 @@ def test_strangers_and_a_member_speaking_for_others_change_nothing(tmp_path):
     assert {k: out.get(k) for k in want} == want
 
 
+def _allowed(acl: dict, flow: str, message: str) -> dict[str, list[str]]:
+    """common name -> the key expressions `acl` allows `message` on, in `flow`."""
+    rules = {r["id"]: r for r in acl["rules"]}
+    names = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
+    out: dict[str, list[str]] = {}
+    for pol in acl["policies"]:
+        for rid in pol["rules"]:
+            r = rules[rid]
+            if flow in r["flows"] and message in r["messages"]:
+                for sid in pol["subjects"]:
+                    for name in names[sid]:
+                        out.setdefault(name, []).extend(r["key_exprs"])
+    return out
+
+
+@pytest.mark.parametrize("router", [False, True], ids=["peer", "router"])
+def test_every_put_and_token_a_session_may_send_is_one_its_recipient_accepts(router):
+    """Egress, recipient by recipient, within the recipient's ingress: a member that runs
+    no access control of its own is sent nothing that is not for it (docs/ZENOH.md,
+    "Security", egress). Before, any put of the swarm's (`sc/**`) could leave to any member."""
+    import zenoh
+
+    from skycell.protocol.security import agent_acl, agent_id_of, agent_name, hub_acl
+
+    n, keys = 4, K.Keys("sc")
+    acls = {"hub": hub_acl(keys, n, router)}
+    acls |= {agent_name(j): agent_acl(keys, j, n, router) for j in range(n)}
+    sent = 0
+    for sender, acl in acls.items():
+        for message in ("put", "liveliness_token", "delete"):
+            for name, kes in _allowed(acl, "egress", message).items():
+                j = agent_id_of(name)  # a later generation of agent j: agent j's rules
+                recipient = name if j is None else agent_name(j)
+                accepted = _allowed(acls[recipient], "ingress", message).get(sender, [])
+                for ke in kes:
+                    ok = any(zenoh.KeyExpr(a).includes(zenoh.KeyExpr(ke)) for a in accepted)
+                    assert ok, f"{sender} may send {recipient} a {message} on {ke}: not accepted"
+                    sent += 1
+
+    # and what the swarm needs leaves: the hub's observation for agent 2, agent 2's action
+    # to the hub and (peer mode) its telemetry to agent 3
+    def may(sender: str, recipient: str, key: str) -> bool:
+        kes = _allowed(acls[sender], "egress", "put").get(recipient, [])
+        return any(zenoh.KeyExpr(a).includes(zenoh.KeyExpr(key)) for a in kes)
+
+    assert may("hub", "agent-2", "sc/o/2") and not may("hub", "agent-3", "sc/o/2")
+    assert may("agent-2", "hub", "sc/a/2") and may("agent-2", "hub", "sc/j/2")
+    assert not router or not may("agent-2", "agent-3", "sc/t/3/2")
+    assert router or may("agent-2", "agent-3", "sc/t/3/2")
+    assert not may("agent-2", "agent-3", "sc/j/2")  # the Join that once reached agent 3
+    assert sent > 0
+
+
 def test_credentials_init_and_what_it_refuses(tmp_path, capsys):
     d = tmp_path / "creds"
     assert main(["credentials", "init", str(d), "--agents", "3", "--host", "uav.example"]) == 0
@@ -267,7 +320,7 @@ def test_telemetry_keys_name_receiver_then_sender():
 def test_security_bytes_from_the_recording_equal_the_summarys(tmp_path):
     """`skycell overhead RUN.mcap` counts the security bytes apart too, from the recording
     alone (the hub writes "security" into its identity), and gets the summary's figure."""
-    from skycell.tools.overhead import format_report, report
+    from skycell.tools.recording.overhead import format_report, report
 
     s = scenario(3, 20)
     log = tmp_path / "run.mcap"
@@ -291,7 +344,9 @@ def test_a_member_cannot_keep_a_dead_agent_alive_or_take_its_id(tmp_path):
     """Agent 1 is SIGKILLed while a session with agent 3's certificate squats agent 1's
     liveliness token and asks for id 1: the hub still sees 1 gone within a lease, gives id 1
     to no one but the restarted agent 1 (its certificate), and the run completes."""
-    n, steps, lease = 4, 300, 1.0
+    # 900 paced steps (18 s or more): room for a killed agent's restart on a loaded machine
+    # (300 were too few there once: the run ended before agent 1 was back)
+    n, steps, lease = 4, 900, 1.0
     s = scenario(n, steps)
     with Swarm(s, workdir=tmp_path / "swarm", hub_args=["--pace", "0.02"]) as sw:
         try:
@@ -311,6 +366,12 @@ def test_a_member_cannot_keep_a_dead_agent_alive_or_take_its_id(tmp_path):
                 member.put("sc/j/3", encode(Join(session=me, method="cmad", wanted=1)), me.encode())
                 member.pump(0.1)
             sw.spawn_agent(["--want-id", "1"], name="agent-1-again")
+            again = sw.dir / "agent-1-again.id"
+            t_end = time.monotonic() + 60
+            while not (again.is_file() and again.read_text().strip()):
+                assert time.monotonic() < t_end, "the restarted agent 1 never became ready"
+                member.pump(0.05)
+            assert again.read_text().strip() == "1"
             out = sw.wait(timeout=120)
             member.close()
         except BaseException:
@@ -348,3 +409,59 @@ def test_a_squatted_hub_token_keeps_no_agent_once_the_hub_is_killed(tmp_path):
         finally:
             member.close()
     assert took < 6.0, f"agents took {took:.1f} s to leave"
+
+
+def test_the_egress_rules_hold_back_a_put_zenoh_would_route_to_a_member_it_is_not_for(tmp_path):
+    """Real sessions: agent 2's session, its access control widened on ingress only so that
+    agent 3's holder may declare a subscription to agent 2's Join key (the route Zenoh would
+    have on a link whose declarations race: docs/ZENOH.md, "Security", egress). With the egress
+    rules agent 3's holder receives nothing of it, while the telemetry for agent 3 arrives; the
+    same sessions with the egress of before (any put of the swarm's to any member) deliver it.
+    """
+    from skycell.protocol.security import ALL_MESSAGES, NON_DATA, session_security
+    from skycell.tools.swarm.zenoh_swarm import free_port
+
+    d = credentials.init(tmp_path / "creds", 4, days=1)
+    c2 = Credentials.from_dir(d, "agent-2")
+    c3 = Credentials.from_dir(d, "agent-3")
+
+    def run(old_egress: bool) -> set[str]:
+        sec = session_security(c2, K.Keys("sc"), 4, router=False)
+        acl = sec["access_control"]
+        if old_egress:  # what every session had before: any message, data too, to members
+            data = {r["id"] for r in acl["rules"] if r["flows"] == ["egress"]
+                    and r["messages"] != NON_DATA}  # fmt: skip
+            acl["rules"] = [r for r in acl["rules"] if r["id"] not in data]
+            for r in acl["rules"]:
+                if r["flows"] == ["egress"]:
+                    r["messages"] = list(ALL_MESSAGES)
+            acl["policies"] = [p for p in acl["policies"] if not set(p["rules"]) & data]
+        acl["rules"].append({"id": "race", "messages": ["declare_subscriber"],
+                             "flows": ["ingress"], "permission": "allow",
+                             "key_exprs": ["sc/j/2"]})  # fmt: skip
+        acl["policies"].append({"rules": ["race"], "subjects": ["cn-agent-3"]})
+        port = free_port()
+        cfg = zenoh_config("peer", [f"tls/127.0.0.1:{port}"], [], lease_s=1.0, security=sec)
+        honest = ZenohBus.open(cfg)
+        hcfg = zenoh_config("peer", [], [f"tls/127.0.0.1:{port}"], lease_s=1.0)
+        hcfg.insert_json5("transport/link/tls", json.dumps(c3.tls()))
+        hostile = ZenohBus.open(hcfg)
+        got: list[str] = []
+        for key in ("sc/j/2", "sc/t/3/2"):
+            hostile.subscribe(key, lambda k, _p: got.append(k))
+        try:
+            t_end = time.monotonic() + 10
+            while time.monotonic() < t_end and "sc/t/3/2" not in got:
+                honest.publish("sc/j/2", b"join")
+                honest.publish("sc/t/3/2", b"telemetry")
+                hostile.pump(0.05)
+            for _ in range(20):  # the Join's last chances
+                honest.publish("sc/j/2", b"join")
+                hostile.pump(0.02)
+        finally:
+            hostile.close()
+            honest.close()
+        return set(got)
+
+    assert run(old_egress=False) == {"sc/t/3/2"}
+    assert run(old_egress=True) == {"sc/t/3/2", "sc/j/2"}  # the check can see a leak

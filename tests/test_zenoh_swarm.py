@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from skycell.tools import scenario as sc
-from skycell.tools.local_swarm import run_local
-from skycell.tools.zenoh_swarm import Swarm
+from skycell.tools.swarm.local_swarm import run_local
+from skycell.tools.swarm.zenoh_swarm import Swarm
 
 pytestmark = pytest.mark.slow
 
@@ -86,7 +86,7 @@ def test_who_sends_to_whom(tmp_path, monkeypatch):
     """CMAD: only to agents that list the sender as a neighbour (checked message by message
     in the reference; the Zenoh swarm matches it link by link above); MAD: nothing; MADDPG:
     every other agent, every step."""
-    import skycell.tools.local_swarm as ls
+    import skycell.tools.swarm.local_swarm as ls
     from skycell.protocol.accounting import Ledger
 
     sent: list[tuple[int, int, int, int]] = []

@@ -19,9 +19,9 @@ import yaml
 
 from skycell.tools import scenario as sc
 from skycell.tools.cli import build_parser
-from skycell.tools.credentials import init
 from skycell.tools.summary import UP_SUMMARY_KEYS
-from skycell.tools.zenoh_swarm import Swarm
+from skycell.tools.swarm.credentials import init
+from skycell.tools.swarm.zenoh_swarm import Swarm
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[1]
@@ -227,7 +227,7 @@ def test_compose_topology_runs_natively(tmp_path):
         assert cmd[cmd.index("--mode") + 1] == "client"
         sw.start()
         out = sw.wait(timeout=120)
-    from skycell.tools.local_swarm import run_local
+    from skycell.tools.swarm.local_swarm import run_local
 
     ref = run_local(s)
     assert out["steps"] == 20 and out["missed_telemetry"] == 0

@@ -33,16 +33,16 @@ COMMANDS: dict[str, str] = {
     "up": "skycell.tools.cli",
     "train": "skycell.tools.cli",
     "eval": "skycell.tools.cli",
-    "ship": "skycell.tools.ship",
-    "compare": "skycell.tools.compare",
-    "hub": "skycell.tools.processes",
-    "agent": "skycell.tools.processes",
-    "credentials": "skycell.tools.credentials",
-    "replay": "skycell.tools.replay",
-    "overhead": "skycell.tools.overhead",
-    "experiment": "skycell.tools.experiment",
-    "channel-map": "skycell.tools.channel_map",
-    "model-facts": "skycell.tools.model_facts",
+    "ship": "skycell.tools.learn.ship",
+    "compare": "skycell.tools.learn.compare",
+    "hub": "skycell.tools.swarm.processes",
+    "agent": "skycell.tools.swarm.processes",
+    "credentials": "skycell.tools.swarm.credentials",
+    "replay": "skycell.tools.recording.replay",
+    "overhead": "skycell.tools.recording.overhead",
+    "experiment": "skycell.tools.experiment.runner",
+    "channel-map": "skycell.tools.diagnose.channel_map",
+    "model-facts": "skycell.tools.diagnose.model_facts",
 }
 
 
@@ -57,7 +57,7 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from skycell.tools.simulate import simulate
+    from skycell.tools.learn.simulate import simulate
     from skycell.tools.summary import format_table, write_json
 
     scenario = load_scenario(args)
@@ -69,7 +69,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def cmd_up(args: argparse.Namespace) -> int:
     from skycell.tools.summary import format_table, write_json
-    from skycell.tools.up import replay_hint, run_status, run_up, shipped_checkpoint
+    from skycell.tools.swarm.up import replay_hint, run_status, run_up, shipped_checkpoint
 
     reward_flag_overrides(args)
     extra = [f"uavs.count={args.agents}"]
@@ -116,8 +116,8 @@ def cmd_up(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     import time
 
+    from skycell.tools.learn.train import train
     from skycell.tools.summary import write_json
-    from skycell.tools.train import train
 
     reward_flag_overrides(args)
     extra = [f"method={args.method}"]
@@ -149,7 +149,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from skycell.hub.config import WORLD_MODEL_VERSION
-    from skycell.tools.evaluate import evaluate
+    from skycell.tools.learn.evaluate import evaluate
     from skycell.tools.scenario import check_checkpoint_model
     from skycell.tools.summary import format_table, write_json
 
@@ -212,7 +212,8 @@ def build_parser() -> argparse.ArgumentParser:
             "--allow-unverified",
             action="store_true",
             help="load a checkpoint or resume a training folder that has no manifest.json "
-            "(its files cannot be checked for damage), with a warning",
+            "(its files cannot be checked for damage), or adopt a campaign's finished cells "
+            "that its cells.sha256.json does not list, with a warning",
         )
     return parser
 

@@ -27,7 +27,7 @@ def _preload() -> None:
     import skycell.agent.process  # noqa: F401
     import skycell.agent.runtime  # noqa: F401
     import skycell.tools.cli  # noqa: F401
-    import skycell.tools.processes  # noqa: F401
+    import skycell.tools.swarm.processes  # noqa: F401
     from skycell.agent.methods import make_policy
 
     # The first policy built in a process pays about a second of torch's lazy set-up; pay

@@ -14,14 +14,8 @@ from typing import Any
 
 import numpy as np
 
-METRIC_KEYS = (
-    "energy_efficiency_bits_per_joule",
-    "coverage_pct",
-    "total_energy_j",
-    "fairness_users",
-    "fairness_load",
-    "deaths",
-)
+from skycell.hub.run_summary import METRIC_KEYS  # what every run's figures are named
+
 # What every `up` summary holds, on either transport (the JSON contract of --summary-json).
 UP_SUMMARY_KEYS = (
     *METRIC_KEYS,
@@ -45,24 +39,6 @@ def mean_ci95(values: Sequence[float] | np.ndarray) -> tuple[float, float]:
     if x.size < 2:
         return float(x.mean()), 0.0
     return float(x.mean()), float(1.96 * x.std(ddof=1) / math.sqrt(x.size))
-
-
-def combine_episodes(episodes: Sequence[Mapping[str, float]]) -> dict[str, float]:
-    """Whole-run figures from per-episode ones: EE is total bits over total energy (Eq. 8
-    over the run), energy and deaths add up, the rest average over episodes."""
-    if not episodes:
-        return {k: 0.0 for k in METRIC_KEYS}
-    bits = sum(e["total_bits"] for e in episodes)
-    energy = sum(e["total_energy_j"] for e in episodes)
-    return {
-        "energy_efficiency_bits_per_joule": bits / energy if energy > 0 else 0.0,
-        "coverage_pct": float(np.mean([e["coverage_pct"] for e in episodes])),
-        "total_energy_j": energy,
-        "total_bits": bits,
-        "fairness_users": float(np.mean([e["fairness_users"] for e in episodes])),
-        "fairness_load": float(np.mean([e["fairness_load"] for e in episodes])),
-        "deaths": float(sum(e["deaths"] for e in episodes)),
-    }
 
 
 def write_json(path: str | Path | None, summary: Mapping[str, Any]) -> None:

@@ -52,6 +52,25 @@ def run_section(module: str, quick: bool) -> str:
     return res.stdout
 
 
+def _sections(text: str) -> list[tuple[str, str]]:
+    """(heading, text) of every `## ` section of a Markdown file, in order."""
+    out: list[tuple[str, str]] = []
+    for chunk in ("\n" + text).split("\n## ")[1:]:
+        out.append((chunk.splitlines()[0].strip(), "## " + chunk.rstrip() + "\n"))
+    return out
+
+
+def kept_sections(path: Path, written: list[str]) -> list[str]:
+    """The sections of the existing file that this run did not write (a section written by
+    hand, such as the cluster or container benchmarks, or one of a module not run this time
+    with --only), so regenerating some sections never drops the others. A module whose
+    heading changed leaves its old section behind, to be deleted by hand."""
+    if not path.is_file():
+        return []
+    new = {h for text in written for h, _ in _sections(text)}
+    return [text for h, text in _sections(path.read_text()) if h not in new]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--only", default=",".join(SECTIONS), help="comma-separated sections")
@@ -72,11 +91,13 @@ def main(argv: list[str] | None = None) -> int:
         "the load of this shared machine.",
         "",
     ]
+    written = []
     for name in names:
         t0 = time.perf_counter()
         print(f"bench: {name} ...", flush=True)
-        parts.append(run_section(SECTIONS[name], args.quick).rstrip() + "\n")
+        written.append(run_section(SECTIONS[name], args.quick).rstrip() + "\n")
         print(f"bench: {name} done in {time.perf_counter() - t0:.0f} s", flush=True)
+    parts += written + kept_sections(Path(args.out), written)
     Path(args.out).write_text("\n".join(parts))
     print(f"bench: wrote {args.out}")
     return 0

@@ -15,8 +15,8 @@ import sys
 CHILD = r"""
 import json, resource, sys, time
 from skycell.tools import scenario as sc
-from skycell.tools.evaluate import evaluate
-from skycell.tools.local_swarm import build_policies
+from skycell.tools.learn.evaluate import evaluate
+from skycell.tools.swarm.local_swarm import build_policies
 runs, steps, method = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
 s = sc.load("paper-gmm", [f"steps={steps}", f"method={method}"])
 pols = build_policies(s, s.world.uavs.count, learn=False) if method != "random" else None

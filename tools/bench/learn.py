@@ -9,7 +9,7 @@ setting), 8 agents, 23-128-64-7, RMSprop, Double-DQN target, at minibatch 128 an
 2. the update alone: 8 `DDQN.update` calls (the per-agent path), and one `DdqnGroup.flush`
    (agent/grouped.py: the 8 gradient steps stacked), on minibatches drawn from full replays;
 3. the whole training loop per environment step once learning has started: the loop
-   `skycell train` runs (tools/train.py: the in-process swarm with every message encoded and
+   `skycell train` runs (tools/learn/train.py: the in-process swarm with every message encoded and
    decoded, state building, rewards, replay, epsilon-greedy acting, the episode tracker),
    grouped (the default) and per agent (`--per-agent-updates`), on paper-gmm with 8 UAVs and
    `learning_starts` = the minibatch, timed from the step after learning started;
@@ -144,8 +144,8 @@ class _TrainLoop:
         )
 
     def __call__(self) -> tuple[float, float]:
-        from skycell.tools.local_swarm import build_policies, run_local
-        from skycell.tools.train import EpisodeTracker
+        from skycell.tools.learn.train import EpisodeTracker
+        from skycell.tools.swarm.local_swarm import build_policies, run_local
 
         s = self.scenario
         pols = build_policies(s, AGENTS, learn=True)

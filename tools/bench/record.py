@@ -120,7 +120,7 @@ def timed(cls: type) -> type:
 def one_run(scenario, cls: type | None, path: Path | None) -> dict[str, float]:
     """One in-process run (the way `skycell up --transport local` runs it); steps/s from the
     swarm's own clock, recorder busy time, close time and file size."""
-    from skycell.tools.local_swarm import run_local
+    from skycell.tools.swarm.local_swarm import run_local
 
     rec = None
     if cls is not None:
@@ -187,8 +187,8 @@ def compare(
 
 
 def replay_figures(scenario, cls: type, tmp: Path, name: str) -> dict[str, float]:
-    from skycell.tools.mcap_read import open_recording
-    from skycell.tools.replay import save_rrd
+    from skycell.tools.recording.mcap_read import open_recording
+    from skycell.tools.recording.replay import save_rrd
 
     mcap = tmp / f"episode-{name}.mcap"
     one_run(scenario, cls, mcap)

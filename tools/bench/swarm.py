@@ -22,8 +22,8 @@ from pathlib import Path
 from typing import Any
 
 from skycell.tools import scenario as sc
-from skycell.tools.local_swarm import run_local
-from skycell.tools.zenoh_swarm import Swarm
+from skycell.tools.swarm.local_swarm import run_local
+from skycell.tools.swarm.zenoh_swarm import Swarm
 
 
 def _scenario(n: int, steps: int, method: str = "cmad", extra: list[str] = ()) -> sc.Scenario:
