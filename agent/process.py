@@ -38,8 +38,7 @@ from skycell.protocol.bounds import Bounds
 from skycell.protocol.codec import encode
 from skycell.protocol.config import ConfigError, from_mapping
 from skycell.protocol.errors import ProtocolError
-from skycell.protocol.messages import End, Join, Leave, Welcome
-from skycell.protocol.process import (
+from skycell.protocol.member import (
     Stop,
     StopReason,
     fast_exit,
@@ -47,6 +46,7 @@ from skycell.protocol.process import (
     open_member,
     set_title,
 )
+from skycell.protocol.messages import End, Join, Leave, Welcome
 from skycell.protocol.rejects import RejectLog
 from skycell.protocol.reports import REPORT_EVERY_S, REPORT_EVERY_STEPS, encode_report
 from skycell.protocol.security import (

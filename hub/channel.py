@@ -24,7 +24,7 @@ Squared distances come from one matrix product per run, in float64:
 d_ij^2 = |p_j|^2 - 2 p_j.u_i + |u_i|^2 with p_j = (x, y, h) and u_i = (x, y, 0), i.e. rows
 (-2x_j, -2y_j, 1, |p_j|^2) times columns (x_i, y_i, |u_i|^2, 1). The cancellation costs
 about 1e-12 relative (d^2 >= h_min^2); the gains are then float32 (numpy's float32 acos and
-exp are vectorised: the a2g terms cost about 15 us for 8 x 400 links). The heavy
+exp are vectorised: docs/BENCHMARKS.md, "Channel choices", times them against float64). The heavy
 (runs x UAVs x users) part is computed in tiles of a few runs by a block of users, on two
 threads (TILE_ELEMENTS says why tiles are as large as they are). Every per-user number depends
 only on that run's UAVs and that user (one matrix product of the same shape per run, reductions over
@@ -65,9 +65,8 @@ from skycell.hub.kinematics import c_einsum
 
 CHANNEL_DTYPE = np.float32
 # runs x UAVs x users per tile, 1 MB per float32 temporary: on two threads a tile must be
-# large, or the numpy calls' Python overhead (taken under the GIL) serialises them: measured
-# here on 2000 runs of 8 x 400, tiles of 2^16 ran slower on two threads than on one (a2g
-# 60 ms against 47 ms a step), tiles of 2^18 twice as fast (29 ms)
+# large, or the numpy calls' Python overhead (taken under the GIL) serialises them
+# (docs/BENCHMARKS.md, "Channel choices", times 2^16, 2^18 and 2^20 on one and two threads)
 TILE_ELEMENTS = 1 << 18
 FAST_ELEMENTS = 1 << 16  # up to this many links in all, the one-tile shortcut
 THREADS = max(1, min(2, os.cpu_count() or 1))

@@ -39,8 +39,8 @@ _F32 = np.float32
 
 
 def cos_sin(angle: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """cos and sin in float32 (numpy vectorises those; float64 trig here is ~25x slower),
-    returned as float64. A heading good to 1e-7 is ample for a pedestrian."""
+    """cos and sin in float32 (numpy vectorises those, float64 trig far less: docs/BENCHMARKS.md,
+    "Channel choices"), returned as float64. A heading good to 1e-7 is ample for a pedestrian."""
     a = np.ascontiguousarray(angle, dtype=_F32)
     return np.cos(a).astype(np.float64), np.sin(a).astype(np.float64)
 

@@ -41,9 +41,7 @@ from skycell.protocol import keys as K
 from skycell.protocol.bounds import WELCOME_KEY as BOUNDS_KEY
 from skycell.protocol.codec import encode
 from skycell.protocol.errors import ProtocolError
-from skycell.protocol.messages import End, Join, Leave, Welcome
-from skycell.protocol.methods import canonical, sends
-from skycell.protocol.process import (
+from skycell.protocol.member import (
     Stop,
     StopReason,
     fast_exit,
@@ -51,6 +49,8 @@ from skycell.protocol.process import (
     open_member,
     set_title,
 )
+from skycell.protocol.messages import End, Join, Leave, Welcome
+from skycell.protocol.methods import canonical, sends
 from skycell.protocol.rejects import RejectLog
 from skycell.protocol.report_fence import ReportFence
 from skycell.protocol.reports import (

@@ -88,8 +88,10 @@ class World:
         seeds: Sequence[int],
         base_dir: str | Path | None = None,
     ):
-        # The world is numpy on the CPU, with no device to choose (numpy measured faster than
-        # torch here, see hub/channel.py); a GPU learner converts the arrays it needs.
+        # The world is numpy on the CPU, with no device to choose: its bit-for-bit guarantees
+        # rest on numpy's float32 functions (docs/BENCHMARKS.md, "Channel choices", times a
+        # torch version of the channel's core against it); a GPU learner converts the arrays
+        # it needs.
         cfg.validate()
         for g in cfg.users:
             g.validate()

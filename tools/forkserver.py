@@ -15,7 +15,7 @@ import os
 import signal
 import sys
 
-from skycell.protocol.process import fast_exit, set_title
+from skycell.protocol.member import fast_exit, set_title
 
 
 def _preload() -> None:

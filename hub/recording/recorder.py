@@ -17,7 +17,7 @@ step's batch as one entry with its payloads joined); `on_step` copies the world'
 arrays and its running metrics (hub/metrics.py) into one of two sets of per-chunk buffers in
 shared memory and queues placeholders for the step's /world (with its /viz messages) and
 /metrics records and a marker for its telemetry rows. Every `flush_steps` steps, `flush_s`
-seconds or about `chunk_size` bytes the chunk is handed to the writer (hub/recording/process.py,
+seconds or about `chunk_size` bytes the chunk is handed to the writer (hub/recording/sinks.py,
 a child process by default), which builds and writes it through mcap's Writer
 (hub/recording/writer.py). The hub knows no learning: nothing here depends on agent/.
 """
@@ -39,8 +39,8 @@ import numpy as np
 
 from skycell.hub.recording.identity import plain, run_identity
 from skycell.hub.recording.layout import STEP_ARRAYS, world_layout
-from skycell.hub.recording.process import InlineSink, ProcessSink
 from skycell.hub.recording.records import copy_running, running_fields
+from skycell.hub.recording.sinks import InlineSink, ProcessSink
 from skycell.hub.recording.writer import TEL
 from skycell.protocol.accounting import Ledger, wire_bytes
 from skycell.protocol.recording import EPISODE, EVENTS, METRICS, SUMMARY, WORLD

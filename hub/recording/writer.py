@@ -1,6 +1,6 @@
 """The MCAP file of one run, written through the `mcap` library's Writer.
 
-It lives in the writer process (hub/recording/process.py, the default) or, with
+It lives in the writer process (hub/recording/sinks.py, the default) or, with
 `writer="inline"`, in the hub's own thread. A chunk arrives as the Recorder's queued entries in
 call order (topic, bytes or a placeholder, wall time, world index; or a batch of (key, bytes)
 pairs), the chunk's world rows (numpy arrays in shared memory, one row per step) and its

@@ -17,6 +17,7 @@ from pathlib import Path
 
 SECTIONS = {
     "world": "skycell.tools.bench.world",
+    "channel": "skycell.tools.bench.channel",
     "learn": "skycell.tools.bench.learn",
     "eval": "skycell.tools.bench.eval",
     "swarm": "skycell.tools.bench.swarm",
