@@ -1,11 +1,10 @@
-"""All U agents' networks in one set of tensors: weights (U, in, out), one bmm per layer.
+"""All U agents' trained networks evaluated as one (learning off): states (R, U, S) ->
+actions (R, U), one batched matmul per layer instead of R x U tiny ones, the same math as U
+separate networks (the vectorised evaluator, tools/learn/evaluate.py). The stack and its
+forward are agent/stacked.py's, which grouped training uses too.
 
-Greedy inference for R runs x U agents at once (the vectorised evaluator): states (R, U, S)
--> actions (R, U), one batched matmul per layer instead of R x U tiny ones; the same math as U
-separate networks. (Training all agents' DDQN updates at once is agent/grouped.py.)
-
-Agents are still independent: nothing is shared but the tensor that holds them. Stacked
-weight [u] = linear.weight.T, so building a stack from the agents' networks is a copy.
+Agents are still independent: nothing is shared but the tensor that holds them, and building
+a stack from the agents' networks is a copy (evaluation never rebinds a learner).
 """
 
 from __future__ import annotations
@@ -17,61 +16,35 @@ import torch
 from torch import nn
 
 from skycell.agent.policy import MOVE_SLACK
+from skycell.agent.stacked import Stack, forward, linears
 
 
-def _linears(net: nn.Module) -> list[nn.Linear]:
-    return [m for m in net.modules() if isinstance(m, nn.Linear)]
+class StackedMLP:
+    """Copies of U ReLU MLPs with identical shapes; input (U, B, in) -> (U, B, out)."""
 
-
-class StackedMLP(nn.Module):
-    """U ReLU MLPs with identical shapes; input (U, B, in) -> (U, B, out)."""
-
-    def __init__(self, sizes: Sequence[int], n: int, out_tanh: bool = False):
-        super().__init__()
-        self.sizes = list(sizes)
-        self.out_tanh = out_tanh
-        self.weights = nn.ParameterList(
-            nn.Parameter(torch.zeros(n, a, b)) for a, b in zip(sizes[:-1], sizes[1:], strict=True)
-        )
-        self.biases = nn.ParameterList(nn.Parameter(torch.zeros(n, 1, b)) for b in sizes[1:])
-
-    @classmethod
-    def from_modules(cls, nets: Sequence[nn.Module]) -> StackedMLP:
-        layers = [_linears(n) for n in nets]
-        sizes = [layers[0][0].in_features] + [lin.out_features for lin in layers[0]]
-        last = list(nets[0].modules())[-1]
-        out = cls(sizes, len(nets), out_tanh=isinstance(last, nn.Tanh))
-        out.copy_from(nets)
-        return out
+    def __init__(self, nets: Sequence[nn.Module], device: str | torch.device = "cpu"):
+        first = linears(nets[0])
+        sizes = [first[0].in_features] + [lin.out_features for lin in first]
+        stack = Stack(sizes, len(nets), torch.device(device))
+        for u, net in enumerate(nets):
+            stack.copy_in(stack.P, u, net)
+        self.sizes = sizes
+        self.out_tanh = isinstance(list(nets[0].modules())[-1], nn.Tanh)
+        # each weight held in memory as (U, in, out), seen in the stack's shape: bmm rounds
+        # by the memory order of its right-hand side, and evaluation's numbers have always
+        # been those of this order (the training stack multiplies the other, as nn.Linear)
+        self.layers = [(w.transpose(1, 2).contiguous().transpose(1, 2), b) for w, b in stack.P]
 
     @torch.no_grad()
-    def copy_from(self, nets: Sequence[nn.Module]) -> None:
-        for u, net in enumerate(nets):
-            for w, b, lin in zip(self.weights, self.biases, _linears(net), strict=True):
-                w[u].copy_(lin.weight.T)
-                b[u, 0].copy_(lin.bias)
-
-    @torch.no_grad()
-    def copy_to(self, nets: Sequence[nn.Module]) -> None:
-        for u, net in enumerate(nets):
-            for w, b, lin in zip(self.weights, self.biases, _linears(net), strict=True):
-                lin.weight.copy_(w[u].T)
-                lin.bias.copy_(b[u, 0])
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            x = torch.baddbmm(b, x, w)
-            if i < last:
-                x = torch.relu(x)
-        return torch.tanh(x) if self.out_tanh else x
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return forward(self.layers, x, self.out_tanh)
 
 
 class BatchedGreedy:
     """Greedy actions of U trained Q-networks over R runs in one pass (learning off)."""
 
     def __init__(self, nets: Sequence[nn.Module], device: str = "cpu"):
-        self.net = StackedMLP.from_modules(nets).to(device)
+        self.net = StackedMLP(nets, device)
         self.device = torch.device(device)
 
     @classmethod
@@ -98,7 +71,7 @@ class BatchedActor:
         device: str = "cpu",
         form: str = "cartesian",
     ):
-        self.net = StackedMLP.from_modules(actors).to(device)
+        self.net = StackedMLP(actors, device)
         self.device = torch.device(device)
         self.max_distance = max_distance
         self.form = form

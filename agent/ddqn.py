@@ -19,9 +19,10 @@ Decisions the paper leaves open, settled here:
   epsilon draws use numpy Generators derived from the same seed. torch runs on fixed threads
   (`torch_threads`): a different thread count may change reduction order, hence the bits.
 - In-process training (`skycell train`) runs the gradient steps of all agents of a run stacked
-  in one `DdqnGroup` (agent/grouped.py); a learner in a group queues its step there and reads
-  the stacked weights through views. `update` below is the per-agent path (agent processes,
-  `skycell up --learn`, `train --per-agent-updates`); both compute the same step.
+  in one `DdqnGroup` (agent/grouped.py); a learner in a group holds a seat there
+  (agent/stacked.py, `Seat`), queues its step through it and reads the stacked weights
+  through views. `update` below is the per-agent path (agent processes, `skycell up --learn`,
+  `train --per-agent-updates`); both compute the same step.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from torch import nn
 
 from skycell.agent.config import DDQNConfig
 from skycell.agent.replay_buffer import ReplayBuffer
+from skycell.agent.stacked import SOLO, Seat
 from skycell.protocol.config import ConfigError
 
 
@@ -147,11 +149,8 @@ class DDQN:
         self.grad_steps = 0
         self.episode = 0  # completed training episodes: drives epsilon
         self.last_loss = float("nan")
+        self.seat: Seat = SOLO  # in a DdqnGroup (agent/grouped.py) its steps run there
         self._fast: tuple[nn.Module, _FastForward | None] | None = None
-        # set while the learner trains inside a DdqnGroup (agent/grouped.py): its updates
-        # run there, stacked with the other agents'
-        self._group = None
-        self._slot = -1
 
     # ------------------------------------------------------------ acting
     @property
@@ -160,9 +159,7 @@ class DDQN:
         return linear_schedule(c.eps_start, c.eps_end, c.episodes, self.episode)
 
     def greedy(self, state: np.ndarray) -> int:
-        group = self._group
-        if group is not None and group.pending:
-            group.flush()  # act with the weights of this step's update, as the paper does
+        self.seat.flush()  # act with the weights of this step's update, as the paper does
         fast = self._fast
         if fast is None or fast[0] is not self.q:
             fast = self._fast = _FastForward.build(self.q, self.state_size, self.device)
@@ -199,8 +196,8 @@ class DDQN:
         if len(self.replay) >= self.cfg.learning_starts and (
             self.env_steps % self.cfg.train_every == 0
         ):
-            if self._group is not None:
-                self._group.due(self._slot)
+            if self.seat.grouped:
+                self.seat.queue()
             else:
                 self.update(self.replay.sample(self.cfg.batch_size))
             return True
@@ -208,7 +205,7 @@ class DDQN:
 
     def update(self, batch: dict[str, np.ndarray]) -> float:
         """One gradient step on a minibatch (numpy arrays, as `ReplayBuffer.sample` gives)."""
-        if self._group is not None:
+        if self.seat.grouped:
             raise RuntimeError(
                 "this learner trains in a DdqnGroup (agent/grouped.py): its steps run in "
                 "the group's flush(); call group.release() to train it on its own"
@@ -227,7 +224,7 @@ class DDQN:
         self.optimizer.step()
         self.grad_steps += 1
         if self.grad_steps % self.cfg.target_period == 0:
-            self.q_target.load_state_dict(self.q.state_dict())
+            self.q_target.load_state_dict(self.q.state_dict())  # the target sync
         self.last_loss = float(loss.detach())
         return self.last_loss
 
@@ -237,13 +234,7 @@ class DDQN:
     # ------------------------------------------------------------ checkpoints
     def learner_state(self) -> dict:
         """Everything but the replay: weights, optimiser, counters and RNG states."""
-        if self._group is not None:
-            self._group.export(self._slot)  # runs a queued step first
-        q, q_target = self.q.state_dict(), self.q_target.state_dict()
-        if self._group is not None:
-            for sd in (q, q_target):  # views of the group's storage: save this agent's own
-                for k, v in sd.items():
-                    sd[k] = v.clone()
+        q, q_target = self.seat.export(self.q, self.q_target)  # a queued step runs first
         return {
             "q": q,
             "q_target": q_target,
@@ -278,8 +269,14 @@ class DDQN:
         self.torch_gen.set_state(st["torch_rng"])
         self.replay.rng.bit_generator.state = st["replay_rng"]
         self.explore_rng.bit_generator.state = st["explore_rng"]
-        if self._group is not None:
-            self._group.reload(self._slot)
+        self.seat.reload()
+
+    # ------------------------------------------------------------ the group's seam
+    def join(self, seat: Seat) -> None:
+        """Take a seat in a group (SOLO: leave it). Joining made the parameters views of the
+        group's storage, so the greedy fast path, which holds the old ones, is rebuilt."""
+        self.seat = seat
+        self._fast = None
 
 
 class _FastForward:

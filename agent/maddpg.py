@@ -49,6 +49,7 @@ from skycell.agent.config import MADDPGConfig
 from skycell.agent.ddqn import linear_schedule, mlp, seed_streams, torch_device
 from skycell.agent.policy import MOVE_SLACK
 from skycell.agent.replay_buffer import ReplayBuffer
+from skycell.agent.stacked import SOLO, Seat
 
 ACTION_FEATURES = 3  # cartesian: dx, dy, distance over max_distance; polar: cos, sin, distance
 ACTION_FORM = "cartesian"  # the default form (agent/config.py MADDPG_ACTION_FORMS)
@@ -166,10 +167,7 @@ class MADDPG:
         self.grad_steps = 0
         self.episode = 0
         self.last_losses = (float("nan"), float("nan"))
-        # set while the learner trains inside a MaddpgGroup (agent/maddpg_group.py): its
-        # updates run there, stacked with the other agents'
-        self._group = None
-        self._slot = -1
+        self.seat: Seat = SOLO  # in a MaddpgGroup (agent/maddpg_group.py) its steps run there
 
     @property
     def noise_std(self) -> float:
@@ -178,9 +176,7 @@ class MADDPG:
 
     def act_u(self, obs: np.ndarray, explore: bool) -> np.ndarray:
         """The actor's output in [-1, 1]^2, with exploration noise when `explore`."""
-        group = self._group
-        if group is not None and group.pending:
-            group.flush()  # act with the weights of this step's update
+        self.seat.flush()  # in a group: act with the weights of this step's update
         with torch.no_grad():
             x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
             u = self.actor(x[None])[0].cpu().numpy().astype(np.float64)
@@ -206,15 +202,15 @@ class MADDPG:
         if len(self.replay) >= self.cfg.learning_starts and (
             self.env_steps % self.cfg.train_every == 0
         ):
-            if self._group is not None:
-                self._group.due(self._slot)
+            if self.seat.grouped:
+                self.seat.queue()
             else:
                 self.update(self.replay.sample(self.cfg.batch_size))
             return True
         return False
 
     def update(self, batch: dict[str, np.ndarray]) -> tuple[float, float]:
-        if self._group is not None:
+        if self.seat.grouped:
             raise RuntimeError(
                 "this learner trains in a MaddpgGroup (agent/maddpg_group.py): its steps run "
                 "in the group's flush(); call group.release() to train it on its own"
@@ -257,13 +253,8 @@ class MADDPG:
         self.episode += 1
 
     def learner_state(self) -> dict:
-        if self._group is not None:
-            self._group.export(self._slot)  # runs a queued step first
-        nets = {n: getattr(self, n).state_dict() for n in NETS}
-        if self._group is not None:
-            for sd in nets.values():  # views of the group's storage: save this agent's own
-                for k, v in sd.items():
-                    sd[k] = v.clone()
+        # a queued step runs first
+        nets = dict(zip(NETS, self.seat.export(*(getattr(self, n) for n in NETS)), strict=True))
         return {
             **nets,
             "actor_opt": self.actor_opt.state_dict(),
@@ -303,5 +294,8 @@ class MADDPG:
         self.torch_gen.set_state(st["torch_rng"])
         self.replay.rng.bit_generator.state = st["replay_rng"]
         self.noise_rng.bit_generator.state = st["noise_rng"]
-        if self._group is not None:
-            self._group.reload(self._slot)
+        self.seat.reload()
+
+    def join(self, seat: Seat) -> None:
+        """Take a seat in a group (SOLO: leave it); agent/stacked.py, `Seat`."""
+        self.seat = seat

@@ -81,9 +81,9 @@ def _transition(rng):
 def _snapshot(lr: DDQN) -> list[torch.Tensor]:
     """Weights, target weights and (grouped or not) RMSprop square averages, copied."""
     out = [p.detach().clone() for p in (*lr.q.parameters(), *lr.q_target.parameters())]
-    g = lr._group
+    g = lr.seat.group
     if g is not None:
-        out += [t[lr._slot].clone() for w, b in g.SQ for t in (w, b)]
+        out += [t[lr.seat.slot].clone() for w, b in g.SQ for t in (w, b)]
     else:
         out += [lr.optimizer.state[p]["square_avg"].clone() for p in lr.q.parameters()
                 if p in lr.optimizer.state]  # fmt: skip

@@ -39,10 +39,10 @@ def _transition(rng):
 def _snapshot(lr: MADDPG) -> list[torch.Tensor]:
     """Every network's weights and (grouped or not) both Adam moments, copied."""
     out = [t.detach().clone() for n in NETS for t in getattr(lr, n).parameters()]
-    g = lr._group
+    g = lr.seat.group
     if g is not None:
-        for st in (g.actor, g.critic):
-            out += [t.clone() for t in (*st.slices(st.M, lr._slot), *st.slices(st.V, lr._slot))]
+        for adam in (g.actor_adam, g.critic_adam):
+            out += [t.clone() for t in adam.of_agent(lr.seat.slot)]
     else:
         for opt in (lr.actor_opt, lr.critic_opt):
             states = [opt.state[p] for grp in opt.param_groups for p in grp["params"]

@@ -107,7 +107,7 @@ class Evaluator:
         elif self.method == "spread":
             self.spread = BatchedSpread(len(seeds), n, scenario.agent)
         elif self.method in ("cmad", "mad"):
-            self.net = StackedMLP.from_modules([p.learner.q for p in policies]).to(self.device)
+            self.net = StackedMLP([p.learner.q for p in policies], self.device)
         elif self.method == "maddpg":
             self.actor = BatchedActor.from_policies(policies, device)
         elif self.method != "hover":
