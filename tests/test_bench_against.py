@@ -35,6 +35,13 @@ def test_tables_are_read_with_their_units_and_rows():
     assert cells[(m, "updates only", "8 x `MADDPG.update`")] == pytest.approx(36.74)
     assert cells[(m, "updates only", "speed-up")] == pytest.approx(2.16)
     assert len(cells) == 7
+    # only the cells printed with a time unit are times: a column such as "telemetry wait ms"
+    # holding 0.02 is 0.02, not 20 ms
+    assert cells.times == {
+        (head, "1 run, 8 UAVs x 400 users", "per step"),
+        (head, "2000 runs, 8 UAVs x 400 users", "per step"),
+    }
+    assert against._fmt(0.0702, True) == "70.20 ms" and against._fmt(0.02, False) == "0.02"
 
 
 def _round(step_s: float, rate: float) -> dict:

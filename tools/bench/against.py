@@ -29,11 +29,20 @@ _NUM = re.compile(r"^\**\s*(-?[\d,]*\.?\d+)\s*(us|ms|s|MiB|x|%)?\b")
 _UNIT_S = {"us": 1e-6, "ms": 1e-3, "s": 1.0}
 
 
-def parse_tables(markdown: str) -> dict[tuple[str, str, str], float]:
+class Cells(dict):
+    """{(table header, row label, column header): value}, and which of its keys are times
+    (`times`), so that a unitless figure is never printed as one."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.times: set[tuple[str, str, str]] = set()
+
+
+def parse_tables(markdown: str) -> Cells:
     """{(table header, row label, column header): value} of every numeric cell of every
     Markdown table; times in seconds, other units as printed. A cell such as "16.97 (16.99)"
     counts by its first number."""
-    out: dict[tuple[str, str, str], float] = {}
+    out = Cells()
     header: list[str] | None = None
     for line in markdown.splitlines():
         line = line.strip()
@@ -53,6 +62,8 @@ def parse_tables(markdown: str) -> dict[tuple[str, str, str], float]:
                 continue
             value = float(m.group(1).replace(",", "")) * _UNIT_S.get(m.group(2) or "", 1.0)
             out[(key, cells[0], col)] = value
+            if m.group(2) in _UNIT_S:
+                out.times.add((key, cells[0], col))
     return out
 
 
@@ -115,9 +126,11 @@ def compare(
     return rows, len(every) - len(shared)
 
 
-def _fmt(v: float) -> str:
+def _fmt(v: float, is_time: bool) -> str:
     if v == 0:
         return "0"
+    if not is_time:
+        return f"{v:,.3g}" if abs(v) < 1000 else f"{v:,.0f}"
     if abs(v) < 1e-3:
         return f"{v * 1e6:.1f} us"
     if abs(v) < 1.0:
@@ -158,6 +171,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in names:
         mod = SECTIONS[name]
         new, old = [], []
+        times: set[tuple[str, str, str]] = set()
         t0 = time.monotonic()
         for r in range(args.rounds):
             first, second = ((here, sys.executable, new), (other, str(py_other), old))[
@@ -165,6 +179,7 @@ def main(argv: list[str] | None = None) -> int:
             ]
             for tree, py, into in (first, second):
                 into.append(parse_tables(run_section(py, tree, mod, args.quick)))
+                times |= into[-1].times
             print(f"{name}: round {r + 1}/{args.rounds} ({time.monotonic() - t0:.0f} s)",
                   file=sys.stderr, flush=True)  # fmt: skip
         rows, unmatched = compare(new, old, args.noise)
@@ -172,9 +187,10 @@ def main(argv: list[str] | None = None) -> int:
         out += ["| table | row | column | other | this | ratio (min-max) | |"]
         out += ["| --- | --- | --- | ---: | ---: | ---: | --- |"]
         for table, row, col, o, n, med, lo, hi, verdict in rows:
+            key = (table, row, col)
             short = table if len(table) <= 40 else table[:37] + "..."
             out.append(
-                f"| {short} | {row} | {col} | {_fmt(o)} | {_fmt(n)} | "
+                f"| {short} | {row} | {col} | {_fmt(o, key in times)} | {_fmt(n, key in times)} | "
                 f"{med:.2f} ({lo:.2f}-{hi:.2f}) | {verdict} |"
             )
         slower = sum(r[-1] == "**slower**" for r in rows)
