@@ -1,7 +1,7 @@
-"""The committed campaign (results/study-study, issue 19) rebuilds from its own files: the
-tables and report a clone regenerates with `--report-only` are the committed ones to the
-byte, its cells.sha256.json lists every committed cell file and matches it, and
-docs/RESULTS.md's table of the study quotes those cells."""
+"""The committed campaigns (results/*/, issue 19) rebuild from their own files: the tables
+and report a clone regenerates with `--report-only` are the committed ones to the byte, each
+folder's cells.sha256.json lists every committed cell file and matches it, and docs/RESULTS.md
+quotes those cells and reports."""
 
 from __future__ import annotations
 
@@ -17,35 +17,46 @@ from skycell.tools.experiment import files
 from skycell.tools.experiment.runner import TABLES, run_experiment
 
 ROOT = Path(__file__).resolve().parents[1]
-STUDY = ROOT / "results" / "study-study"
-pytestmark = pytest.mark.skipif(not (STUDY / "experiment.json").is_file(), reason="no campaign")
+RESULTS = ROOT / "results"
+STUDY = RESULTS / "study-study"
+CAMPAIGNS = sorted(p.parent for p in RESULTS.glob("*/experiment.json"))
+pytestmark = pytest.mark.skipif(not CAMPAIGNS, reason="no campaign committed")
 
 
-def test_the_committed_report_rebuilds_from_the_committed_cells(tmp_path):
-    copy = tmp_path / "study-study"
-    shutil.copytree(STUDY, copy)
+@pytest.mark.parametrize("folder", CAMPAIGNS, ids=lambda p: p.name)
+def test_the_committed_report_rebuilds_from_the_committed_cells(tmp_path, folder):
+    manifest = json.loads((folder / "experiment.json").read_text())
+    assert folder.name == f"{manifest['experiment']}-{manifest['schedule']}"
+    copy = tmp_path / folder.name
+    shutil.copytree(folder, copy)
     for name in TABLES:
         (copy / name).unlink()
-    res = run_experiment("study", "study", out=copy, progress=False, report_only=True)
-    assert res["computed"] == 0 and res["cells"] == 66
+    res = run_experiment(
+        manifest["experiment"], manifest["schedule"], out=copy, progress=False, report_only=True
+    )
+    assert res["computed"] == 0
+    assert res["cells"] - res["missing"] == len(files.finished(folder))
+    if folder == STUDY:
+        assert res["missing"] == 0 and res["cells"] == 66  # the study is complete
     for name in TABLES:
-        assert (copy / name).read_text() == (STUDY / name).read_text(), name
+        assert (copy / name).read_text() == (folder / name).read_text(), name
 
 
-def test_the_committed_manifest_lists_and_matches_every_committed_cell_file():
+@pytest.mark.parametrize("folder", CAMPAIGNS, ids=lambda p: p.name)
+def test_the_committed_manifest_lists_and_matches_every_committed_cell_file(folder):
     """A silently edited eval.json would change the rebuilt report with it: the manifest is
     what the rebuild checks, so it must cover every file under cells/ and nothing else."""
-    sums = json.loads((STUDY / files.CELLS_MANIFEST).read_text())
+    sums = json.loads((folder / files.CELLS_MANIFEST).read_text())
     assert sums["format"] == files.CELLS_FORMAT
-    done = files.finished(STUDY)
+    done = files.finished(folder)
     assert len(done) >= 1
-    cells = (STUDY / "cells").rglob("*.*")
+    cells = (folder / "cells").rglob("*.*")
     on_disk = {
-        p.relative_to(STUDY).as_posix() for p in cells if p.suffix != ".png"
+        p.relative_to(folder).as_posix() for p in cells if p.suffix != ".png"
     }  # plots: ignored
     assert sorted(sums["sha256"]) == sorted({files.MANIFEST, *on_disk})
-    assert sorted(sums["sha256"]) == sorted(files.campaign_files(STUDY, done))
-    assert files.check(STUDY, done, allow=False) is True  # every hash as the file is
+    assert sorted(sums["sha256"]) == sorted(files.campaign_files(folder, done))
+    assert files.check(folder, done, allow=False) is True  # every hash as the file is
 
 
 def test_results_md_quotes_the_committed_cells():
