@@ -218,6 +218,12 @@ def test_a_half_trained_cell_resumes_to_the_uninterrupted_result(tmp_path):
     assert json.loads((folder / "progress.json").read_text())["episodes_done"] == 3
     for key in ("energy_efficiency_bits_per_joule", "coverage_pct", "overhead_bits_per_uav_step"):
         assert resumed[key] == whole[key]
+    # the compute counts the stopped run's training episodes too, not this run's alone
+    curves = list(csv.DictReader((folder / "curves.csv").open()))
+    before = sum(float(r["wall_s"]) for r in curves if int(r["episode"]) < 2)
+    assert (resumed["resumed_at_episode"], whole["resumed_at_episode"]) == (2, 0)
+    assert before > 0 and whole["cell_wall_s"] == whole["run_wall_s"]
+    assert resumed["cell_wall_s"] == pytest.approx(resumed["run_wall_s"] + before, rel=1e-12)
 
 
 def test_every_shipped_experiment_reads_and_its_cells_match_the_paper_s_design():

@@ -166,6 +166,24 @@ def _episodes_done(folder: Path, episodes: int) -> int:
     return episodes_done(path, episodes) if path.is_file() else 0
 
 
+def _training_wall(path: Path, episodes: int) -> float:
+    """Seconds the first `episodes` training episodes took (curves.csv's wall_s): what an
+    earlier, stopped run of a resumed cell spent training, so its cell wall is not this run's
+    alone."""
+    import csv
+
+    if episodes == 0 or not path.is_file():
+        return 0.0
+    with path.open() as f:
+        try:
+            rows = [r for r in csv.DictReader(f) if int(r["episode"]) < episodes]
+            return sum(float(r["wall_s"]) for r in rows)
+        except (KeyError, TypeError, ValueError, csv.Error) as exc:
+            raise ConfigError(
+                "--out", str(path), f"is damaged ({exc}); delete its cell folder to redo it"
+            ) from None
+
+
 def _read_greedy(path: Path) -> list[dict[str, float]]:
     import csv
 
@@ -222,6 +240,8 @@ def run_cell(
     scenario = cell.load()
     eval_scenario = cell.load_eval()  # the same world, run for the evaluation's steps
     t0 = time.perf_counter()
+    resumed_at = _episodes_done(folder, cell.episodes) if cell.learner else 0
+    earlier_s = _training_wall(folder / "curves.csv", resumed_at)
     policies = None
     if cell.learner:
         command = (
@@ -248,12 +268,17 @@ def run_cell(
     result = evaluate(
         eval_scenario, policies, runs=cell.runs, seed=cell.eval_seed(scenario), progress=False
     )
+    run_wall = time.perf_counter() - t0
     result.update(
         cell=cell.recipe(),
         commit=commit,
         provenance=provenance(commit, _device(scenario) if cell.learner else "cpu"),
         eval_seeds=[cell.eval_seed(scenario), cell.eval_seed(scenario) + cell.runs - 1],
-        cell_wall_s=time.perf_counter() - t0,
+        # a resumed cell: this run's wall and the training episodes an earlier run did
+        # (their greedy evaluations before the stop are not counted: nothing recorded them)
+        run_wall_s=run_wall,
+        cell_wall_s=run_wall + earlier_s,
+        resumed_at_episode=resumed_at,
         finished=dt.datetime.now().isoformat(timespec="seconds"),
     )
     write_json(folder / "eval.json", result)
