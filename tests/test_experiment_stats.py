@@ -16,7 +16,14 @@ from skycell.protocol.config import ConfigError
 from skycell.tools.cli import main
 from skycell.tools.experiment import spec
 from skycell.tools.experiment import stats as st
-from skycell.tools.experiment.claims import chain, claims, point_rows, rankings, report_markdown
+from skycell.tools.experiment.claims import (
+    chain,
+    claims,
+    point_rows,
+    rankings,
+    report_markdown,
+    seed_rows,
+)
 from skycell.tools.experiment.report import EE, METRICS, aggregate, groups
 from skycell.tools.experiment.runner import COMMITTED, export_cells, run_experiment
 
@@ -203,6 +210,21 @@ def test_fewer_than_five_seeds_gives_no_interval_and_says_so():
     assert np.array_equal(lo, m) and np.array_equal(hi, m)
     m, lo, hi = st.band(np.vstack([stack, [[2.5, 3.0]]]), ("t",))
     assert np.all(lo < m) and np.all(m < hi)
+
+
+def test_every_training_seed_is_listed_and_counted_against_the_floors():
+    """Below five seeds the report draws no interval, so it lists the seeds themselves and
+    counts those above hovering and spread (by the references' mean over their runs)."""
+    rows, grp = _world({"cmad": ({2: 90.0, 0: 120.0, 1: 70.0}, None),
+                        "mad": ({0: 60.0, 1: 65.0}, None),
+                        "hover": ({0: 80.0}, [70.0, 90.0, 80.0, 80.0, 80.0]),
+                        "spread": ({0: 100.0}, [100.0, 99.0, 101.0, 100.0, 100.0])})  # fmt: skip
+    got = {r.split(" | ")[1]: r for r in seed_rows(grp)}
+    assert set(got) == {"CMAD-DDQN", "MAD-DDQN"}  # learners only
+    assert got["CMAD-DDQN"] == "| 8 | CMAD-DDQN | 0, 1, 2 | 120; 70; 90 | 93 | 2 of 3 | 1 of 3 |"
+    assert got["MAD-DDQN"] == "| 8 | MAD-DDQN | 0, 1 | 60; 65 | 62 | 0 of 2 | 0 of 2 |"
+    rows, grp = _world({"cmad": ({0: 90.0}, None), "spread": ({0: 85.0}, [85.0] * 5)})
+    assert seed_rows(grp) == ["| 8 | CMAD-DDQN | 0 | 90 | 90 |  | 1 of 1 |"]  # no hover cell
 
 
 def test_the_report_is_the_same_when_rebuilt_twice(tmp_path):

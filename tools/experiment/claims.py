@@ -179,6 +179,29 @@ def floors(grp: Groups) -> list[str]:
     return rows
 
 
+def seed_rows(grp: Groups) -> list[str]:
+    """Table rows: every learner's EE per training seed at every point, and how many seeds
+    clear each floor. Below MIN_SAMPLES seeds no interval is drawn, and these values are the
+    evidence itself: a reader sees whether three seeds agree, not only their mean."""
+    rows = []
+    for point in _points(grp):
+        refs = {f: grp[point, f].interval(EE).value for f in ("hover", "spread")
+                if (point, f) in grp}  # fmt: skip
+        x_refs = [refs.get(f) for f in ("hover", "spread")]
+        for learner in spec.LEARNERS:
+            g = grp.get((point, learner))
+            if g is None:
+                continue
+            x = g.values(EE)
+            above = ["" if r is None else f"{sum(v > r for v in x)} of {len(x)}" for r in x_refs]
+            rows.append(
+                f"| {point} | {LABEL[learner]} | {', '.join(str(k) for k in sorted(g.seeds))} | "
+                f"{'; '.join(f'{v:,.0f}' for v in x)} | {np.mean(x):,.0f} | "
+                f"{' | '.join(above)} |"
+            )
+    return rows
+
+
 def reward_pairs(exp: spec.Experiment, grp: Groups) -> list[str]:
     """With a reward axis: per learner and per value of the other axes, the first reward set's
     EE and coverage over the others', paired by training seed on the same evaluation runs (a
@@ -505,6 +528,21 @@ def report_markdown(
             f"{', '.join(refs)}: reference policies (docs/MODEL.md, Reference policies), "
             "untrained, one cell per point; a learner ranked below one has not cleared that "
             "floor.",
+        ]
+    per_seed = seed_rows(grp)
+    if per_seed:
+        lines += [
+            "",
+            "## Every training seed",
+            "",
+            "Each learner's EE per training seed (the mean over the point's evaluation runs, in "
+            "seed order, separated by semicolons), their mean, and how many of the seeds are "
+            "above hovering's and the spread grid's EE at the point: with fewer than "
+            f"{st.MIN_SAMPLES} seeds no interval is drawn and these values are the evidence.",
+            "",
+            "| point | method | seeds | EE per seed (bit/J) | mean | above hover | above spread |",
+            "| --- | --- | --- | --- | --- | --- | --- |",
+            *per_seed,
         ]
     curve = learning_rows(learning)
     if curve:
