@@ -35,6 +35,7 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
+from torch import nn
 
 from skycell.agent.ddqn import DDQN
 from skycell.agent.stacked import (
@@ -86,6 +87,9 @@ class DdqnGroup(Group):
         )
         self._import(u, optimiser_states(old))
         lr.join(Seat(self, u))
+
+    def nets(self, lr: DDQN) -> tuple[nn.Module, ...]:
+        return lr.q, lr.q_target
 
     def _import(self, u: int, states: list[dict | None]) -> None:
         self.opt_steps[u] = state_steps(states, f"learner {u}: its optimiser's parameters")

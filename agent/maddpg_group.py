@@ -115,6 +115,9 @@ class MaddpgGroup(Group):
         self._import(u, states)
         lr.join(Seat(self, u))
 
+    def nets(self, lr: MADDPG) -> tuple[nn.Module, ...]:
+        return tuple(net for kind in self._kinds(lr) for net in kind[:2])
+
     def _import(self, u: int, states: list[list[dict | None]]) -> None:
         self.opt_steps[u] = state_steps(
             [s for kind in states for s in kind], f"learner {u}: its actor and critic optimisers"

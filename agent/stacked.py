@@ -443,10 +443,20 @@ class Group:
         self.pending = bool(self.queued.any())
         self.take_in(u)
 
+    def nets(self, lr: Any) -> tuple[nn.Module, ...]:
+        """The learner's modules whose parameters are views of this group's storage."""
+        raise NotImplementedError
+
+    @torch.no_grad()
     def release(self) -> None:
         """Hand every learner its own optimiser state back and leave the group: from here on
-        each trains per agent again (its parameters stay views of this storage)."""
+        each trains per agent again. Its parameters get storage of their own (same values,
+        same Parameter objects, so its torch optimiser still holds them): as views of the
+        group's, `torch.save` of its state would write every agent's weights."""
         self.flush()
         for u, lr in enumerate(self.learners):
             self.export(u)
             lr.join(SOLO)
+            for net in self.nets(lr):
+                for p in net.parameters():
+                    p.data = p.data.clone()

@@ -209,7 +209,13 @@ def test_a_grouped_learner_acts_on_its_updated_weights_and_can_leave():
         assert not group.pending
     with pytest.raises(RuntimeError, match="DdqnGroup"):
         grp[0].update(grp[0].replay.sample(16))
+    before = [p.detach().clone() for net in (grp[0].q, grp[0].q_target) for p in net.parameters()]
     group.release()
+    # its weights are its own now (a checkpoint of it holds one agent's), and unchanged
+    after = [p for net in (grp[0].q, grp[0].q_target) for p in net.parameters()]
+    for p, q in zip(after, before, strict=True):
+        assert p.untyped_storage().nbytes() == p.numel() * p.element_size()
+        assert torch.equal(p, q)
     batch = ref.replay.sample(16)
     grp[0].update(batch)  # its own torch RMSprop again, with the group's state
     ref.update(batch)

@@ -152,7 +152,14 @@ def test_a_grouped_learner_acts_on_its_updated_weights_and_can_leave():
         assert not group.pending
     with pytest.raises(RuntimeError, match="MaddpgGroup"):
         grp[0].update(grp[0].replay.sample(16))
+    nets = (grp[0].actor, grp[0].actor_target, grp[0].critic, grp[0].critic_target)
+    before = [p.detach().clone() for net in nets for p in net.parameters()]
     group.release()
+    # its weights are its own now (a checkpoint of it holds one agent's), and unchanged
+    after = [p for net in nets for p in net.parameters()]
+    for p, q in zip(after, before, strict=True):
+        assert p.untyped_storage().nbytes() == p.numel() * p.element_size()
+        assert torch.equal(p, q)
     batch = ref.replay.sample(16)
     grp[0].update(batch)  # its own torch Adam again, with the group's state
     ref.update(batch)
