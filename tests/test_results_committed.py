@@ -82,3 +82,20 @@ def test_results_md_quotes_the_committed_cells():
         ci95 = float(r["energy_efficiency_bits_per_joule_ci95"])
         assert int(ci.replace(",", "")) == round(ci95)
         assert float(cov) == round(float(r["coverage_pct"]), 1)
+
+
+def test_results_md_quotes_every_other_campaign_s_report_as_committed():
+    """The sections on the other campaigns quote their report.md's tables, each table after
+    a marker naming the report: every row quoted must be a row of that report as committed,
+    and every committed campaign is quoted somewhere."""
+    text = (ROOT / "docs" / "RESULTS.md").read_text()
+    quotes = re.findall(
+        r"^<!-- quoted from (results/[\w.-]+)/report\.md -->\n((?:\|.*\n)+)", text, flags=re.M
+    )
+    for folder, rows in quotes:
+        report = set((ROOT / folder / "report.md").read_text().splitlines())
+        for row in rows.splitlines():
+            assert row in report, (folder, row)
+    quoted = {folder for folder, _ in quotes}
+    others = {f"results/{p.name}" for p in CAMPAIGNS if p != STUDY}
+    assert quoted == others
