@@ -100,7 +100,11 @@ def test_smoke_writes_the_csv_every_figure_and_the_report_and_a_rerun_recomputes
         and "| EE of CMAD-DDQN vs MADDPG at 8-ee | +65 % |" in report
         and "| EE of CMAD-DDQN vs MADDPG at 8-paper | +65 % |" in report  # each reward set
     )
-    ranking = report.split("## The ranking at each point")[1].split("## Where the")[0]
+    ranking = report.split("## The ranking at each point")[1].split("\n## ")[0]
+    per_seed = report.split("## Every training seed")[1].split("\n## ")[0]
+    for point in points:  # each learner's two seeds, listed
+        listed = [ln for ln in per_seed.splitlines() if ln.startswith(f"| {point} | ")]
+        assert len(listed) == 3 and all(" | 0, 1 | " in ln for ln in listed)
     chains, pairs = ranking.split("Every pair, the higher")
     for point in points:
         assert sum(ln.startswith(f"| {point} | ") for ln in chains.splitlines()) == 1
