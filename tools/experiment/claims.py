@@ -185,9 +185,8 @@ def seed_rows(grp: Groups) -> list[str]:
     evidence itself: a reader sees whether three seeds agree, not only their mean."""
     rows = []
     for point in _points(grp):
-        refs = {f: grp[point, f].interval(EE).value for f in ("hover", "spread")
-                if (point, f) in grp}  # fmt: skip
-        x_refs = [refs.get(f) for f in ("hover", "spread")]
+        x_refs = [grp[point, f].interval(EE).value if (point, f) in grp else None
+                  for f in ("hover", "spread")]  # fmt: skip
         for learner in spec.LEARNERS:
             g = grp.get((point, learner))
             if g is None:
