@@ -40,7 +40,7 @@ COMMANDS: dict[str, str] = {
     "credentials": "skycell.tools.swarm.credentials",
     "replay": "skycell.tools.recording.replay",
     "overhead": "skycell.tools.recording.overhead",
-    "experiment": "skycell.tools.experiment.runner",
+    "experiment": "skycell.tools.experiment.command",
     "channel-map": "skycell.tools.diagnose.channel_map",
     "model-facts": "skycell.tools.diagnose.model_facts",
 }

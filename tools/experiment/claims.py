@@ -345,6 +345,14 @@ def compute_lines(rows: list[dict[str, Any]]) -> list[str]:
     for m, v in by.items():
         out.append(f"| {LABEL.get(m, m)} | {len(v)} | {sum(v):,.0f} | {sum(v) / 3600:.2f} |")
     out.append(f"| all | {len(rows)} | {total:,.0f} | {total / 3600:.2f} |")
+    reused = [r for r in rows if r.get("reused_from")]
+    if reused:
+        wall = sum(float(r["cell_wall_s"]) for r in reused)
+        where = sorted({str(r["reused_from"]).split("/", 1)[0] for r in reused})
+        out += ["", f"{len(reused)} of these cells were computed once, by {', '.join(where)}, "
+                f"and reused here (`--reuse-from`; cells.csv's `reused_from`): {wall:,.0f} s "
+                f"of the wall time above ({wall / 3600:.2f} h) was spent there, so this "
+                f"campaign computed {(total - wall) / 3600:.2f} h itself."]  # fmt: skip
     prov: dict[tuple[str, ...], int] = {}
     for r in rows:
         k = tuple(str(r.get(f, "")) for f in ("commit", "cpu", "torch", "device", "python"))

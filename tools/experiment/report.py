@@ -98,6 +98,8 @@ def tidy_rows(
         )
         prov = res.get("provenance", {})  # where it ran: these columns only may differ
         row.update({k: prov.get(k, "") for k in ("cpu", "node", "python", "torch", "device")})
+        src = res.get("reused_from")  # computed by another campaign (tools/experiment/reuse.py)
+        row["reused_from"] = f"{src['experiment']}/{src['cell']}" if src else ""
         rows.append(row)
     return rows
 
@@ -110,7 +112,7 @@ def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
 
 
 TEXT_COLUMNS = {"experiment", "point", "method", "schedule", "commit", "ci_over", "cpu", "node",
-                "python", "torch", "device"}  # fmt: skip
+                "python", "torch", "device", "reused_from"}  # fmt: skip
 
 
 def read_csv(path: Path, text: tuple[str, ...] = ()) -> list[dict[str, Any]]:

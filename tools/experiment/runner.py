@@ -376,12 +376,14 @@ def run_experiment(
     ray: str | None = None,
     device: str = "cpu",
     allow_unverified: bool | None = None,
+    reuse_from: str | Path | None = None,
 ) -> dict[str, Any]:
     """Run every cell not yet done (in `workers` processes, default 1, or as tasks on the Ray
     cluster at `ray`; none with `report_only`), then write the tables, figures and report from
     the cells done, their files checked against the folder's cells.sha256.json first
     (tools/experiment/files.py; `allow_unverified`, None: whether --allow-unverified was
-    given, adopts unlisted cells). Returns counts and paths."""
+    given, adopts unlisted cells). `reuse_from`: first copy the cells another campaign
+    folder has already computed (tools/experiment/reuse.py). Returns counts and paths."""
     if ray is not None and workers is not None:
         raise ConfigError(
             "--workers",
@@ -408,6 +410,10 @@ def run_experiment(
             "--out", str(out), f"holds no {MANIFEST}: --report-only needs a campaign folder"
         )
     todo = [c for c in all_cells if not (out / c.folder / "eval.json").is_file()]
+    if reuse_from is not None:  # refused before anything is written
+        from skycell.tools.experiment.reuse import check_source
+
+        check_source(Path(reuse_from))
     cluster = None
     if not report_only and todo:
         gpu = device != "cpu" and any(c.learner for c in todo)
@@ -419,7 +425,7 @@ def run_experiment(
             _check_local_gpu(device)
     try:
         return _run(exp, schedule, out, commit, all_cells, todo, workers, cluster, progress,
-                    report_only, allow_unverified)  # fmt: skip
+                    report_only, allow_unverified, reuse_from)  # fmt: skip
     finally:
         if cluster is not None:
             cluster.close()
@@ -438,7 +444,7 @@ def _check_local_gpu(device: str) -> None:
 
 
 def _run(exp, schedule, out, commit, all_cells, todo, workers, cluster, progress, report_only,
-         allow):  # fmt: skip
+         allow, reuse_from=None):  # fmt: skip
     """run_experiment once its input is checked (and its cluster, if any, connected)."""
     prepare_out(out, exp, schedule, commit)
     # every finished cell's files as the manifest says before one is read (or a warning that
@@ -448,6 +454,12 @@ def _run(exp, schedule, out, commit, all_cells, todo, workers, cluster, progress
         check_cell_folder(out, cell)
     if not report_only:
         hashed = files.start(out)
+    if reuse_from is not None and todo:
+        from skycell.tools.experiment.reuse import reuse
+
+        todo, line = reuse(out, todo, Path(reuse_from), hashed)
+        if progress:
+            print(line, file=sys.stderr, flush=True)
     if report_only:
         done_cells = [c for c in all_cells if c not in todo]
         if not done_cells:
@@ -545,68 +557,3 @@ def write_outputs(
         "report": str(report_md),
         "figures": [str(p) for p in figures],
     }
-
-
-def register(sub) -> None:
-    p = sub.add_parser(
-        "experiment",
-        help="the paper's comparisons (experiments/*.toml): train, evaluate, plot, report",
-    )
-    p.add_argument("name", metavar="NAME", help="one of: " + ", ".join(spec.available()))
-    p.add_argument("--schedule", default="smoke", help="smoke, cpu or paper (default: smoke)")
-    p.add_argument(
-        "--workers", type=int, default=None, help="cells run in parallel processes (default 1)"
-    )
-    p.add_argument(
-        "--ray",
-        default=None,
-        metavar="ADDRESS",
-        help="run every cell as a task on a Ray cluster: HOST:PORT of its head, auto (the "
-        "cluster this machine belongs to) or local (start one here); docs/CLUSTER.md",
-    )
-    p.add_argument(
-        "--device",
-        default="cpu",
-        help="where the learners train: cpu (default), cuda or cuda:N (a GPU per learner cell)",
-    )
-    p.add_argument("--out", default=None, help="default: results/NAME-SCHEDULE")
-    p.add_argument("--methods", default=None, help="a comma-separated subset of the file's")
-    p.add_argument("--csv", default=None, metavar="PATH", help="user positions (dublin)")
-    p.add_argument("--quiet", action="store_true")
-    p.add_argument(
-        "--report-only",
-        action="store_true",
-        help="compute nothing: rebuild tables, figures and report from the finished cells",
-    )
-    p.add_argument(
-        "--export",
-        default=None,
-        metavar="DIR",
-        help="then copy what a campaign commits (finished cells without checkpoints, the "
-        "tables) to DIR, e.g. results/NAME-SCHEDULE (results/README.md)",
-    )
-    p.set_defaults(func=_cmd)
-
-
-def _cmd(args) -> int:
-    methods = [m.strip() for m in args.methods.split(",")] if args.methods else None
-    res = run_experiment(
-        args.name,
-        args.schedule,
-        out=args.out,
-        workers=args.workers,
-        methods=methods,
-        csv=args.csv,
-        progress=not args.quiet,
-        report_only=args.report_only,
-        ray=args.ray,
-        device=args.device,
-    )
-    missing = f", {res['missing']} not yet computed" if res.get("missing") else ""
-    if args.export:
-        print(files.export(Path(res["out"]), Path(args.export)))
-    print(
-        f"experiment: {res['cells']} cells ({res['computed']} computed now{missing}); "
-        f"{res['cells_csv']}, {res['summary_csv']}, {res['report']} and the figures in {res['out']}"
-    )
-    return 0
