@@ -19,7 +19,7 @@ from skycell.tools.cli import main
 from skycell.tools.experiment import spec
 from skycell.tools.experiment import stats as st
 from skycell.tools.experiment.claims import order, rankings
-from skycell.tools.experiment.report import EE
+from skycell.tools.experiment.report import EE, write_csv
 from skycell.tools.experiment.runner import run_cell, run_experiment
 from skycell.tools.learn.train import train
 from skycell.tools.scenario import SCENARIO_DIR
@@ -455,3 +455,20 @@ def test_a_damaged_campaign_file_is_named_in_one_line_not_a_traceback(smoke, tmp
 
     with pytest.raises(CheckpointError, match=r"episodes_done = -5: must be an int in 0..3"):
         _episodes_done(tmp_path, 3)
+
+
+def test_summary_digits_absorb_a_last_bit_and_keep_the_rest(tmp_path):
+    """summary.csv's floats go to 12 significant digits, so a bound summed in another order on
+    another CPU (a difference in the 16th digit) writes the same file; cells.csv's, which the
+    report reads back, are written whole."""
+    bound = 0.651720961387738
+    other = np.nextafter(bound, 1.0)  # one ulp away, as the EPYC and Xeon builds differ
+    assert other != bound
+    rows = [{"point": "8", "lo": bound, "n": 3, "inf": math.inf}]
+    write_csv(tmp_path / "a.csv", rows, digits=12)
+    write_csv(tmp_path / "b.csv", [dict(rows[0], lo=float(other))], digits=12)
+    assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.csv").read_text()
+    got = next(csv.DictReader((tmp_path / "a.csv").open()))
+    assert got == {"point": "8", "lo": "0.651720961388", "n": "3", "inf": "inf"}
+    write_csv(tmp_path / "c.csv", rows)
+    assert next(csv.DictReader((tmp_path / "c.csv").open()))["lo"] == repr(bound)

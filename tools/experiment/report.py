@@ -104,11 +104,24 @@ def tidy_rows(
     return rows
 
 
-def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+def _rounded(v: Any, digits: int) -> Any:
+    return float(f"{v:.{digits}g}") if isinstance(v, float) and math.isfinite(v) else v
+
+
+def write_csv(path: Path, rows: list[dict[str, Any]], digits: int | None = None) -> None:
+    """`digits`: floats to that many significant digits. summary.csv is written so (12): its
+    bootstrap bounds come from sums whose last bit depends on the CPU's numpy kernels
+    (results/README.md), and a committed table must rebuild to the byte on any machine
+    (tests/test_results_committed.py). cells.csv is not rounded: the report's bootstrap reads
+    it back, and BCa's bias correction counts resamples below the estimate, so a resample that
+    ties the estimate exactly would move a bound."""
     with atomic.atomic_path(path) as tmp, tmp.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
-        w.writerows(rows)
+        if digits is None:
+            w.writerows(rows)
+        else:
+            w.writerows({k: _rounded(v, digits) for k, v in row.items()} for row in rows)
 
 
 TEXT_COLUMNS = {"experiment", "point", "method", "schedule", "commit", "ci_over", "cpu", "node",

@@ -544,7 +544,7 @@ def write_outputs(
     grp = report.groups(rows, per_run)
     agg = report.aggregate(rows, [a.name for a in exp.axes], grp)
     summary_csv = out / "summary.csv"
-    report.write_csv(summary_csv, agg)
+    report.write_csv(summary_csv, agg, digits=12)
     figures = report.plot_figures(exp, agg, out)
     learning = {p: report.curves(out, cells, p) for p in dict.fromkeys(c.point for c in cells)}
     if "curves" in exp.figures:
