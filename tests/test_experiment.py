@@ -19,7 +19,7 @@ from skycell.tools.cli import main
 from skycell.tools.experiment import spec
 from skycell.tools.experiment import stats as st
 from skycell.tools.experiment.claims import order, rankings
-from skycell.tools.experiment.report import EE, write_csv
+from skycell.tools.experiment.report import EE, _seed_values, errors, write_csv
 from skycell.tools.experiment.runner import run_cell, run_experiment
 from skycell.tools.learn.train import train
 from skycell.tools.scenario import SCENARIO_DIR
@@ -472,3 +472,19 @@ def test_summary_digits_absorb_a_last_bit_and_keep_the_rest(tmp_path):
     assert got == {"point": "8", "lo": "0.651720961388", "n": "3", "inf": "inf"}
     write_csv(tmp_path / "c.csv", rows)
     assert next(csv.DictReader((tmp_path / "c.csv").open()))["lo"] == repr(bound)
+
+
+def test_a_bar_without_an_interval_shows_its_seeds_and_no_whisker():
+    """Below 5 seeds a learner's bar gets no whisker (NaN, not a zero-length cap that reads
+    as a certain value) and its seeds as dots; a reference's and a settled learner's, none."""
+    rows = [{"point": "8-ee", "method": "cmad", EE: v} for v in (1.0, 2.0, 4.0)]
+    rows += [{"point": "8-paper", "method": "cmad", EE: 9.0}]
+    few = {"point": "8-ee", "method": "cmad", EE: 7 / 3, f"{EE}_lo": math.nan, f"{EE}_hi": math.nan}
+    many = dict(few, **{f"{EE}_lo": 2.0, f"{EE}_hi": 3.0})
+    ref = dict(few, method="hover")
+    assert _seed_values(rows, few, EE) == [1.0, 2.0, 4.0]
+    assert _seed_values(rows, many, EE) == [] and _seed_values(rows, ref, EE) == []
+    assert _seed_values(rows, few, "ee_normalised") == []  # not in cells.csv
+    bars = errors([few, many, None], EE)
+    assert np.isnan(bars[:, 0]).all() and np.isnan(bars[:, 2]).all()
+    assert np.allclose(bars[:, 1], [7 / 3 - 2.0, 3.0 - 7 / 3])

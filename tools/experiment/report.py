@@ -218,11 +218,12 @@ def aggregate(
 
 
 def errors(rows: list[dict[str, Any] | None], key: str) -> np.ndarray:
-    """Matplotlib's asymmetric error bars (2 x n) from the rows' interval bounds; 0 without."""
+    """Matplotlib's asymmetric error bars (2 x n) from the rows' interval bounds; NaN (no
+    whisker, not a zero-length one that reads as a certain value) without."""
     m = np.array([r[key] if r else np.nan for r in rows], dtype=np.float64)
     lo = np.array([r[f"{key}_lo"] if r else np.nan for r in rows], dtype=np.float64)
     hi = np.array([r[f"{key}_hi"] if r else np.nan for r in rows], dtype=np.float64)
-    return np.nan_to_num(np.stack([m - lo, hi - m]), nan=0.0)
+    return np.stack([m - lo, hi - m])
 
 
 def _plt():
@@ -255,10 +256,31 @@ def _series(exp: spec.Experiment, agg: list[dict[str, Any]]):
     return x_axis, xs, series
 
 
-def plot_figures(exp: spec.Experiment, agg: list[dict[str, Any]], out: Path) -> list[Path]:
+def _seed_values(rows: list[dict[str, Any]], cell: dict[str, Any] | None, key: str) -> list:
+    """A learner's per-seed values at an aggregate's point, where it has no interval (below
+    5 seeds the seeds themselves are the evidence, not a bar's whisker); none for a ratio
+    that cells.csv does not hold (EE normalised)."""
+    if (
+        cell is None
+        or cell["method"] in spec.REFERENCES
+        or np.isfinite(cell.get(f"{key}_lo", np.nan))
+    ):
+        return []
+    at = (cell["point"], cell["method"])
+    return [r[key] for r in rows if (r["point"], r["method"]) == at and key in r]
+
+
+def plot_figures(
+    exp: spec.Experiment,
+    agg: list[dict[str, Any]],
+    out: Path,
+    rows: list[dict[str, Any]] | None = None,
+) -> list[Path]:
     """The paper's bar charts: one group per x value, one bar per series, 95 % interval
-    whiskers (summary.csv's bounds);
-    the bits figure marks each bar's bound (tidy CSV: overhead_bound_bits_per_uav_step)."""
+    whiskers (summary.csv's bounds); a learner without an interval (fewer than 5 seeds) has
+    its training seeds drawn as dots instead (cells.csv, `rows`), so a bar never looks more
+    certain than its seeds; the legend sits beside the axes, off the bars.
+    The bits figure marks each bar's bound (tidy CSV: overhead_bound_bits_per_uav_step)."""
     plt = _plt()
     x_axis, xs, series = _series(exp, agg)
     x = np.arange(len(xs))
@@ -268,14 +290,21 @@ def plot_figures(exp: spec.Experiment, agg: list[dict[str, Any]], out: Path) -> 
         if name == "curves":
             continue
         key, ylabel, stem = FIGURES[name]
-        fig, ax = plt.subplots(figsize=(7.5, 4.2), constrained_layout=True)
+        fig, ax = plt.subplots(figsize=(9.0, 4.2), constrained_layout=True)
+        dots = False
         for k, (label, cells) in enumerate(series.items()):
             pos = x + (k - (len(series) - 1) / 2) * width
             y = [c[key] if c else np.nan for c in cells]
             ax.bar(pos, y, width, yerr=errors(cells, key), capsize=2, label=label)
+            for px, c in zip(pos, cells, strict=True):
+                vals = _seed_values(rows or [], c, key)
+                ax.scatter([px] * len(vals), vals, s=6, color="k", zorder=3, linewidths=0)
+                dots = dots or bool(vals)
             if name == "bits":
                 bound = [c["overhead_bound_bits_per_uav_step"] if c else np.nan for c in cells]
                 ax.scatter(pos, bound, marker="_", s=120, color="k", zorder=3)
+        if dots:
+            ax.scatter([], [], s=6, color="k", label="a training seed (no interval below 5)")
         if name == "bits":
             ax.scatter([], [], marker="_", s=120, color="k", label="bound (U - 1) E")
         if name == "ee_normalised":
@@ -285,7 +314,7 @@ def plot_figures(exp: spec.Experiment, agg: list[dict[str, Any]], out: Path) -> 
         ax.set_ylabel(ylabel)
         ax.set_title(f"{exp.name}: {ylabel}", fontsize=10)
         ax.grid(axis="y", alpha=0.3)
-        ax.legend(fontsize=7, ncol=2)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
         path = out / f"{stem}.png"
         fig.savefig(path, dpi=110)
         plt.close(fig)

@@ -545,7 +545,7 @@ def write_outputs(
     agg = report.aggregate(rows, [a.name for a in exp.axes], grp)
     summary_csv = out / "summary.csv"
     report.write_csv(summary_csv, agg, digits=12)
-    figures = report.plot_figures(exp, agg, out)
+    figures = report.plot_figures(exp, agg, out, rows)
     learning = {p: report.curves(out, cells, p) for p in dict.fromkeys(c.point for c in cells)}
     if "curves" in exp.figures:
         figures += report.plot_curves(exp, out, learning)
