@@ -100,7 +100,7 @@ def test_an_unfinished_cell_gives_way_to_the_finished_copy(campaigns, tmp_path, 
     run_experiment("channel", "smoke", out=out, methods=METHODS, report_only=True)
 
 
-def test_a_cell_of_another_commit_is_not_reused(campaigns, tmp_path):
+def test_a_cell_of_another_commit_is_not_reused(campaigns, tmp_path, capsys):
     source, _, _, _ = campaigns
     out = tmp_path / "channel"
     out.mkdir()
@@ -113,6 +113,11 @@ def test_a_cell_of_another_commit_is_not_reused(campaigns, tmp_path):
             "channel", "smoke", out=out, methods=METHODS, report_only=True, reuse_from=source
         )
     assert not (out / "cells").exists()
+    # and the line says why: the source's cells are of another commit, named
+    said = capsys.readouterr().err
+    assert "0 cell(s) reused" in said
+    finished = len(list(source.glob("cells/*/*/*/eval.json")))
+    assert f"passed over for another commit: {finished} at {held['commit'][:12]}" in said
 
 
 def test_a_folder_that_is_no_campaign_is_refused_before_anything_is_written(tmp_path):

@@ -70,16 +70,23 @@ class _Scenarios:
         return self.held[key]
 
 
-def matches(todo: list[spec.Cell], src: Path, commit: str) -> dict[Path, str]:
-    """The cells of `todo` (by folder) that a finished cell of `src` (its folder) computes."""
+def matches(
+    todo: list[spec.Cell], src: Path, commit: str
+) -> tuple[dict[Path, str], dict[str, int]]:
+    """The cells of `todo` (by folder) that a finished cell of `src` (its folder) computes,
+    and how many of `src`'s finished cells were passed over for another commit (by commit):
+    the one reason a user is told about when nothing matches."""
     check_source(src)
     folders = files.finished(src)
     files.check(src, folders)
     scenarios = _Scenarios()
     by_budget: dict[tuple, list[tuple[spec.Cell, str]]] = {}
+    passed: dict[str, int] = {}
     for folder in folders:
         result = read_json(src / folder / "eval.json")
         if result.get("commit") != commit:
+            key = str(result.get("commit", "?"))
+            passed[key] = passed.get(key, 0) + 1
             continue
         try:
             cell = spec.Cell(**read_json(src / folder / "cell.json"))
@@ -95,7 +102,7 @@ def matches(todo: list[spec.Cell], src: Path, commit: str) -> dict[Path, str]:
             if scenarios(cell) == scenarios(other):
                 found[cell.folder] = folder
                 break
-    return found
+    return found, passed
 
 
 def reuse(out: Path, todo: list[spec.Cell], src: Path, hashed: bool) -> tuple[list[spec.Cell], str]:
@@ -104,7 +111,7 @@ def reuse(out: Path, todo: list[spec.Cell], src: Path, hashed: bool) -> tuple[li
     from skycell.agent.checkpoint import sha256_file
 
     commit = read_json(out / MANIFEST).get("commit", "")
-    found = matches(todo, src, commit)
+    found, passed = matches(todo, src, commit)
     experiment = read_json(src / MANIFEST).get("experiment")
     replaced = 0
     for cell in todo:
@@ -137,4 +144,10 @@ def reuse(out: Path, todo: list[spec.Cell], src: Path, hashed: bool) -> tuple[li
         f"commit {commit[:12]}), {replaced} of them replacing an unfinished training; "
         f"{len(rest)} to compute"
     )
+    if passed:
+        at = ", ".join(f"{n} at {c[:12]}" for c, n in sorted(passed.items()))
+        line += (
+            f"; passed over for another commit: {at} (a cell is reused only from the commit "
+            "this campaign runs: run it from a worktree of that commit to reuse them)"
+        )
     return rest, line
