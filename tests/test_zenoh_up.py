@@ -133,9 +133,21 @@ def test_up_survives_a_crashed_agent_and_leaves_nothing(tmp_path):
             break
         assert time.monotonic() < t_end, f"no fork server with 3 agents among {parents}"
         time.sleep(0.05)
+
     # wait until all three are ready (the swarm's folder holds the hub's stderr, hub.log; its
-    # command line reads only "skycell hub", its process title)
-    hub = next(pid for pid in pids if b"skycell hub" in Path(f"/proc/{pid}/cmdline").read_bytes())
+    # command line reads only "skycell hub", its process title, once the hub has set it: the
+    # agents may be up before, so it is polled for)
+    def titled(pid: int) -> bool:
+        try:
+            return b"skycell hub" in Path(f"/proc/{pid}/cmdline").read_bytes()
+        except OSError:
+            return False
+
+    t_end = time.monotonic() + 60
+    while not (hubs := [pid for pid in tagged(tag) if titled(pid)]):
+        assert time.monotonic() < t_end, "no process titled 'skycell hub'"
+        time.sleep(0.05)
+    hub = hubs[0]
     workdir = Path(os.readlink(f"/proc/{hub}/fd/2")).parent
     t_end = time.monotonic() + 60
     while len(list(workdir.glob("agent-*.id"))) < 3:
